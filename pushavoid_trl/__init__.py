@@ -1,0 +1,1 @@
+"""pushavoid_trl: avoid the rigid, push through the soft (TorchRL pipeline)."""
