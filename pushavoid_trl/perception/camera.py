@@ -1,0 +1,69 @@
+"""Pinhole camera model shared by the simulator, the Gaussian map and the renderer.
+
+Conventions (used by every stage, see docs/interfaces.md):
+- ``camera/pose`` is the world<-camera rigid transform in the OpenCV optical frame
+  (x right, y down, z forward). MuJoCo cameras look along their -z axis with +y up, so the
+  optical frame is the MuJoCo camera frame rotated by diag(1, -1, -1).
+- ``camera/intrinsics`` is K = [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] in pixels, with pixel
+  (row i, column j) centred at (u, v) = (j + 0.5, i + 0.5).
+- ``camera/depth`` is z-depth (along the optical axis) in metres; 0 means no return.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+
+# MuJoCo camera frame -> OpenCV optical frame.
+MJ_TO_CV = np.diag([1.0, -1.0, -1.0])
+
+
+def intrinsics_from_fovy(fovy_deg: float, width: int, height: int) -> np.ndarray:
+    """K for a MuJoCo camera: MuJoCo fixes the vertical FOV and keeps pixels square."""
+    fy = 0.5 * height / math.tan(math.radians(fovy_deg) / 2.0)
+    return np.array([[fy, 0.0, width / 2.0], [0.0, fy, height / 2.0], [0.0, 0.0, 1.0]])
+
+
+def horizontal_fov_deg(fovy_deg: float, width: int, height: int) -> float:
+    return math.degrees(2.0 * math.atan(width / height * math.tan(math.radians(fovy_deg) / 2.0)))
+
+
+def mujoco_camera_pose(cam_xpos: np.ndarray, cam_xmat: np.ndarray) -> np.ndarray:
+    """World<-camera (OpenCV frame) 4x4 from MuJoCo's ``data.cam_xpos`` / ``data.cam_xmat``."""
+    pose = np.eye(4)
+    pose[:3, :3] = np.asarray(cam_xmat).reshape(3, 3) @ MJ_TO_CV
+    pose[:3, 3] = cam_xpos
+    return pose
+
+
+def check_rigid_transform(pose: torch.Tensor, atol: float = 1e-3, name: str = "camera/pose") -> None:
+    """Raise ValueError unless ``pose`` (..., 4, 4) is a proper rigid transform."""
+    if pose.shape[-2:] != (4, 4):
+        raise ValueError(f"{name} must have shape (..., 4, 4), got {tuple(pose.shape)}")
+    if not torch.isfinite(pose).all():
+        raise ValueError(f"{name} is not a rigid transform: it holds NaN or inf")
+    rot = pose[..., :3, :3].double()
+    eye = torch.eye(3, dtype=rot.dtype, device=rot.device)
+    ortho_err = (rot.transpose(-1, -2) @ rot - eye).abs().amax()
+    det = torch.linalg.det(rot)
+    bottom = pose[..., 3, :].double()
+    bottom_ref = torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=rot.dtype, device=rot.device)
+    if ortho_err > atol or (det - 1).abs().amax() > atol or (bottom - bottom_ref).abs().amax() > atol:
+        raise ValueError(
+            f"{name} is not a rigid transform: |R^T R - I| = {float(ortho_err):.2e}, "
+            f"det R = {float(det.flatten()[0]):.4f}, bottom row = {bottom.flatten()[:4].tolist()}"
+        )
+
+
+def pixel_rays(K: torch.Tensor, height: int, width: int) -> torch.Tensor:
+    """Unit-depth rays (H, W, 3) in the optical frame: X = ray * depth."""
+    K = torch.as_tensor(K)
+    v, u = torch.meshgrid(
+        torch.arange(height, dtype=K.dtype, device=K.device) + 0.5,
+        torch.arange(width, dtype=K.dtype, device=K.device) + 0.5,
+        indexing="ij",
+    )
+    x = (u - K[..., 0, 2]) / K[..., 0, 0]
+    y = (v - K[..., 1, 2]) / K[..., 1, 1]
+    return torch.stack([x, y, torch.ones_like(x)], dim=-1)
