@@ -1,0 +1,25 @@
+"""The semantic Gaussian map: construction and fusion (map), splatting (render), queries (geometry)."""
+from pushavoid_trl.gaussians.geometry import estimate_fruit_center, min_distance_to_class
+from pushavoid_trl.gaussians.map import (
+    MAP_KEYS,
+    GaussianMapConfig,
+    empty_map,
+    one_shot_covariance,
+    sigma_axial,
+    update_map,
+)
+from pushavoid_trl.gaussians.render import RenderConfig, pool_render, render_gaussians
+
+__all__ = [
+    "MAP_KEYS",
+    "GaussianMapConfig",
+    "RenderConfig",
+    "empty_map",
+    "estimate_fruit_center",
+    "min_distance_to_class",
+    "one_shot_covariance",
+    "pool_render",
+    "render_gaussians",
+    "sigma_axial",
+    "update_map",
+]

@@ -15,6 +15,11 @@ import math
 import numpy as np
 import torch
 
+# Depth-noise model of the paper's ToF camera, Eq. (1): sigma_z = ETA * d^2 + BETA (d in m);
+# a least-squares fit to the manufacturer's +-4 mm + 0.25% x depth curve.
+ETA = 4.48e-4  # 1/m
+BETA = 6.65e-3  # m
+
 # MuJoCo camera frame -> OpenCV optical frame.
 MJ_TO_CV = np.diag([1.0, -1.0, -1.0])
 
@@ -57,13 +62,41 @@ def check_rigid_transform(pose: torch.Tensor, atol: float = 1e-3, name: str = "c
 
 
 def pixel_rays(K: torch.Tensor, height: int, width: int) -> torch.Tensor:
-    """Unit-depth rays (H, W, 3) in the optical frame: X = ray * depth."""
+    """Unit-depth rays (..., H, W, 3) in the optical frame: X = ray * depth.
+
+    ``K`` may carry leading batch dims (..., 3, 3); the rays then carry them too.
+    """
     K = torch.as_tensor(K)
     v, u = torch.meshgrid(
         torch.arange(height, dtype=K.dtype, device=K.device) + 0.5,
         torch.arange(width, dtype=K.dtype, device=K.device) + 0.5,
         indexing="ij",
     )
-    x = (u - K[..., 0, 2]) / K[..., 0, 0]
-    y = (v - K[..., 1, 2]) / K[..., 1, 1]
+    fx = K[..., 0, 0, None, None]
+    fy = K[..., 1, 1, None, None]
+    cx = K[..., 0, 2, None, None]
+    cy = K[..., 1, 2, None, None]
+    x = (u - cx) / fx
+    y = (v - cy) / fy
     return torch.stack([x, y, torch.ones_like(x)], dim=-1)
+
+
+def project_points(points_cam: torch.Tensor, K: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Pixel coordinates (u, v) (..., 2) and z-depth (...,) of optical-frame points (..., 3).
+
+    ``K`` (..., 3, 3) broadcasts against the points' leading dims (insert singleton dims as needed).
+    Points with z <= 0 get a finite but meaningless (u, v); callers mask them with z.
+    """
+    z = points_cam[..., 2]
+    zs = z.clamp_min(1e-6)
+    u = K[..., 0, 0] * points_cam[..., 0] / zs + K[..., 0, 2]
+    v = K[..., 1, 1] * points_cam[..., 1] / zs + K[..., 1, 2]
+    return torch.stack([u, v], dim=-1), z
+
+
+def scale_intrinsics(K: torch.Tensor, src_hw: tuple[int, int], dst_hw: tuple[int, int]) -> torch.Tensor:
+    """K for the same camera rendered at another resolution (pixel-centre convention preserved)."""
+    sy = dst_hw[0] / src_hw[0]
+    sx = dst_hw[1] / src_hw[1]
+    scale = torch.tensor([[sx], [sy], [1.0]], dtype=K.dtype, device=K.device)
+    return K * scale

@@ -1,0 +1,72 @@
+"""Queries on the map used by the proprioceptive state: fruit centre, distance to a class."""
+from __future__ import annotations
+
+import torch
+
+from pushavoid_trl.perception.classes import FRUIT
+
+
+def class_weights(sem: torch.Tensor, opacity: torch.Tensor, valid: torch.Tensor, cls: int) -> torch.Tensor:
+    """(…, N) weight ``opacity * P(cls)`` of the Gaussians whose argmax class is ``cls``, else 0."""
+    is_cls = sem.argmax(-1) == cls
+    return torch.where(valid & is_cls, opacity * sem[..., cls], torch.zeros_like(opacity))
+
+
+def estimate_fruit_center(
+    mean: torch.Tensor,
+    sem: torch.Tensor,
+    opacity: torch.Tensor,
+    valid: torch.Tensor,
+    radius_range: tuple[float, float] = (0.015, 0.08),
+    min_gaussians: int = 8,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Fruit centre (…, 3) and evidence flag (…,) bool from the fruit Gaussians (not privileged).
+
+    The map only holds the fruit's visible surface, whose opacity/probability-weighted mean sits
+    about 2r/3 in front of the centre (a 2-3 cm bias for an apple). So the centre is the weighted
+    algebraic least-squares sphere fit ``|x|^2 = 2 c.x + k`` (one batched 4x4 solve per env), which
+    is unbiased on a spherical cap. Where the fit is not trustworthy (fewer than ``min_gaussians``
+    fruit Gaussians, or a radius outside ``radius_range``, e.g. two fruits in view), the weighted
+    mean is returned instead: a documented rule, not a silent fallback. No fruit evidence: (0, 0, 0)
+    and flag False.
+    """
+    w = class_weights(sem, opacity, valid, FRUIT).double()
+    x = mean.double()
+    wsum = w.sum(-1)
+    seen = wsum > 0
+    m = (w[..., None] * x).sum(-2) / wsum.clamp_min(1e-12)[..., None]
+    y = x - m[..., None, :]
+    A = torch.cat([2.0 * y, torch.ones_like(y[..., :1])], dim=-1)  # (…, N, 4)
+    b = (y * y).sum(-1)
+    M = torch.einsum("...n,...ni,...nj->...ij", w, A, A)
+    rhs = torch.einsum("...n,...ni,...n->...i", w, A, b)
+    ridge = 1e-12 * torch.eye(4, dtype=M.dtype, device=M.device) * (1.0 + M.diagonal(dim1=-2, dim2=-1).sum(-1))[..., None, None]
+    sol = torch.linalg.solve(M + ridge, rhs[..., None])[..., 0]
+    c = sol[..., :3]
+    r2 = sol[..., 3] + (c * c).sum(-1)
+    r = r2.clamp_min(0).sqrt()
+    n = (w > 0).sum(-1)
+    ok = seen & (n >= min_gaussians) & torch.isfinite(sol).all(-1) & (r >= radius_range[0]) & (r <= radius_range[1])
+    ok = ok & (c.norm(dim=-1) <= radius_range[1])
+    centre = torch.where(ok[..., None], m + c, m)
+    centre = torch.where(seen[..., None], centre, torch.zeros_like(centre))
+    return centre.to(mean.dtype), seen
+
+
+def min_distance_to_class(
+    point: torch.Tensor,
+    mean: torch.Tensor,
+    sem: torch.Tensor,
+    opacity: torch.Tensor,
+    valid: torch.Tensor,
+    cls: int,
+    d_max: float,
+) -> torch.Tensor:
+    """(…,) distance from ``point`` (…, 3) to the nearest Gaussian mean of class ``cls`` (argmax,
+    opacity > 0), clipped to ``d_max``; ``d_max`` when the map holds none."""
+    sel = (class_weights(sem, opacity, valid, cls) > 0)
+    d = (mean - point[..., None, :]).norm(dim=-1)
+    d = torch.where(sel, d, torch.full_like(d, float(d_max)))
+    if d.shape[-1] == 0:
+        return torch.full(point.shape[:-1], float(d_max), dtype=point.dtype, device=point.device)
+    return d.amin(-1).clamp_max(d_max)

@@ -1,0 +1,445 @@
+"""The semantic Gaussian map: a fixed-capacity, padded TensorDict updated online (Algorithm A1).
+
+One update, all tensor ops over every env of the batch at once (no per-Gaussian Python loop):
+
+1. ROI: pixels with a valid depth whose foreground probability ``1 - P_sem[bg]`` reaches
+   ``roi_threshold`` (fruit, flexible and rigid classes).
+2. Back-projection and the one-shot covariance (:func:`one_shot_covariance`): axial
+   ``sigma_z = eta * d**2 + beta`` (Eq. 1) along the viewing ray, lateral ``lateral_scale * d / f``
+   (pixel footprint) widened along the local depth gradient, rotated into the world frame.
+3. Voxel-grid subsampling: the ROI pixels of one voxel merge into one candidate by moment matching
+   (mean of the points; covariance = mean pixel covariance + scatter of the points; mean semantic
+   vector). A voxel with one pixel keeps the exact one-shot covariance. If more than
+   ``max_new_per_frame`` voxels remain, a seeded random subset of that size is kept.
+4. Fusion by projective association: existing Gaussians are projected into the current view; a
+   candidate matches the existing Gaussian in its own or a neighbouring pixel (3x3) whose depth
+   re-projection error ``|z_existing - z_candidate|`` is below ``match_epsilon`` (nearest in 3D
+   wins). Matched pairs fuse in information form (inverse-variance weighted mean and covariance);
+   semantics fuse by a hits-weighted running mean (see :class:`GaussianMapConfig`).
+5. Visibility pruning: an unmatched Gaussian that projects inside the image, in front of the
+   observed surface by more than ``prune_sigmas * sigma_z + prune_margin`` (the depth seen at its
+   pixel, or the minimum over a ``prune_window`` square), loses ``prune_decay`` opacity and is
+   removed at zero: a pushed branch leaves no ghost. Silhouette edges are not eroded because a
+   Gaussian that is still observed is matched by this frame's candidates and so is never pruned.
+6. Unmatched candidates are appended into free slots; when the map is full the stalest, then
+   least-seen, Gaussians are evicted and counted in ``dropped``.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from tensordict import TensorDict, TensorDictBase
+
+from pushavoid_trl.perception.camera import BETA, ETA, pixel_rays, project_points
+from pushavoid_trl.perception.classes import NUM_CLASSES
+
+MAP_KEYS = ("mean", "cov", "sem", "opacity", "hits", "last_seen", "valid", "dropped", "frame")
+
+
+@dataclass(frozen=True)
+class GaussianMapConfig:
+    """Parameters of the map update.
+
+    Semantic fusion rule: hits-weighted running mean ``s <- (w s + sum s_new) / (w + n_new)`` with
+    ``w = min(hits, sem_memory)``. A normalised product (naive Bayes) was rejected: the detector's
+    errors are correlated from frame to frame (the same branch is confused again and again), so a
+    product turns a persistent confusion into certainty, and one zero probability can never recover.
+    The capped mean keeps the vector a calibrated average of recent evidence and lets a Gaussian
+    whose class was wrong at first converge to the majority of its observations.
+    """
+
+    capacity: int = 16384
+    max_new_per_frame: int = 1024
+    voxel_size: float = 0.01  # m
+    eta: float = ETA
+    beta: float = BETA
+    lateral_scale: float = 0.4  # lateral sigma = lateral_scale * pixel footprint d / f
+    max_slope: float = 3.0  # clip of |grad d| / footprint, so depth edges do not make huge Gaussians
+    min_depth: float = 0.02  # m, below: invalid (0 is "no return")
+    max_depth: float = 4.0  # m, beyond: invalid
+    roi_threshold: float = 0.5  # pixel is ROI when 1 - P(background) >= this
+    match_epsilon: float = 0.02  # m, depth re-projection error for fusion
+    sem_memory: float = 20.0  # cap of the semantic fusion weight
+    opacity_init: float = 1.0
+    opacity_gain: float = 0.25  # opacity regained when re-observed
+    prune_decay: float = 0.35  # opacity lost per frame with free space observed behind
+    prune_sigmas: float = 3.0
+    prune_margin: float = 0.01  # m
+    prune_window: int = 1  # px; 3 takes the nearest depth of the 3x3 around the Gaussian (more
+    # conservative, but leaves ghosts next to any nearer occluder)
+
+    def __post_init__(self) -> None:
+        for name in ("capacity", "max_new_per_frame"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"GaussianMapConfig.{name} must be >= 1, got {getattr(self, name)}")
+        for name in ("voxel_size", "eta", "beta", "lateral_scale", "match_epsilon", "prune_decay"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"GaussianMapConfig.{name} must be > 0, got {getattr(self, name)}")
+
+
+def sigma_axial(depth: torch.Tensor, eta: float = ETA, beta: float = BETA) -> torch.Tensor:
+    """Eq. (1): axial standard deviation sigma_z = eta * d^2 + beta (m)."""
+    return eta * depth * depth + beta
+
+
+def empty_map(batch_size: torch.Size | tuple[int, ...], capacity: int, device=None) -> TensorDict:
+    """An empty map: every slot invalid, zero opacity, identity-scaled covariance, no NaN."""
+    bs = torch.Size(batch_size)
+    n = capacity
+    cov = torch.eye(3, device=device).mul(1e-4).expand(*bs, n, 3, 3).clone()
+    return TensorDict(
+        {
+            "mean": torch.zeros(*bs, n, 3, device=device),
+            "cov": cov,
+            "sem": torch.zeros(*bs, n, NUM_CLASSES, device=device),
+            "opacity": torch.zeros(*bs, n, device=device),
+            "hits": torch.zeros(*bs, n, dtype=torch.int64, device=device),
+            "last_seen": torch.zeros(*bs, n, dtype=torch.int64, device=device),
+            "valid": torch.zeros(*bs, n, dtype=torch.bool, device=device),
+            "dropped": torch.zeros(*bs, 1, dtype=torch.int64, device=device),
+            "frame": torch.zeros(*bs, 1, dtype=torch.int64, device=device),
+        },
+        batch_size=bs,
+        device=device,
+    )
+
+
+def valid_depth_mask(depth: torch.Tensor, cfg: GaussianMapConfig) -> torch.Tensor:
+    """Finite depth inside [min_depth, max_depth]; NaN, inf, 0 (no return) and negatives are invalid."""
+    return torch.isfinite(depth) & (depth >= cfg.min_depth) & (depth <= cfg.max_depth)
+
+
+def depth_gradient(depth: torch.Tensor, valid: torch.Tensor, max_step: torch.Tensor | None = None) -> torch.Tensor:
+    """Central differences (..., H, W, 2) = (dd/du, dd/dv) in m per pixel.
+
+    A neighbour only counts when its depth is valid and, if ``max_step`` (..., H, W) is given, within
+    ``max_step`` of the centre: across a depth discontinuity (silhouette edge) the difference is
+    not a surface slope. Such neighbours fall back to the centre value (one-sided difference).
+    """
+    d = torch.where(valid, depth, torch.zeros_like(depth))
+    lead = d.shape[:-2]
+    h, w = d.shape[-2:]
+    d4 = d.reshape(-1, 1, h, w)
+    v4 = valid.reshape(-1, 1, h, w)
+    dp = F.pad(d4, (1, 1, 1, 1), mode="replicate")
+    vp = F.pad(v4.to(d.dtype), (1, 1, 1, 1), mode="constant", value=0.0) > 0
+    step = None if max_step is None else max_step.reshape(-1, 1, h, w)
+
+    def nb(dy: int, dx: int) -> torch.Tensor:
+        dn = dp[..., 1 + dy : 1 + dy + h, 1 + dx : 1 + dx + w]
+        ok = vp[..., 1 + dy : 1 + dy + h, 1 + dx : 1 + dx + w]
+        if step is not None:
+            ok = ok & ((dn - d4).abs() <= step)
+        return torch.where(ok, dn, d4)
+
+    gu = 0.5 * (nb(0, 1) - nb(0, -1))
+    gv = 0.5 * (nb(1, 0) - nb(-1, 0))
+    g = torch.stack([gu, gv], dim=-1).reshape(*lead, h, w, 2)
+    return g * valid[..., None]
+
+
+def one_shot_covariance(
+    depth: torch.Tensor,
+    rays: torch.Tensor,
+    grad: torch.Tensor,
+    fx: torch.Tensor,
+    fy: torch.Tensor,
+    cfg: GaussianMapConfig,
+) -> torch.Tensor:
+    """Optical-frame covariance (P, 3, 3) of P pixels (Algorithm A1, OneShotCovariance).
+
+    ``depth`` (P,) z-depth, ``rays`` (P, 3) unit-depth rays, ``grad`` (P, 2) depth gradient in m/px,
+    ``fx``/``fy`` (P,) focal lengths. Axial: sigma_z of Eq. (1) along the unit viewing ray, exactly
+    (the lateral part lies in the plane orthogonal to the ray). Lateral: footprint s = lateral_scale
+    * d / f per image axis, stretched along the depth gradient: Sigma_lat = S (I + g g^T) S with
+    g = grad / (d / f) the surface slope (clipped to max_slope), i.e. a tilted patch covers
+    sqrt(1 + |g|^2) times more surface along its slope.
+    """
+    r = rays / rays.norm(dim=-1, keepdim=True)
+    ex = torch.zeros_like(r)
+    ex[:, 0] = 1.0
+    a1 = ex - (ex * r).sum(-1, keepdim=True) * r
+    a1 = a1 / a1.norm(dim=-1, keepdim=True).clamp_min(1e-9)
+    a2 = torch.linalg.cross(r, a1)
+    foot_x = depth / fx
+    foot_y = depth / fy
+    g = torch.stack([grad[:, 0] / foot_x, grad[:, 1] / foot_y], dim=-1)
+    gnorm = g.norm(dim=-1, keepdim=True)
+    g = g * (cfg.max_slope / gnorm.clamp_min(cfg.max_slope))
+    s = cfg.lateral_scale * torch.stack([foot_x, foot_y], dim=-1)  # (P, 2)
+    eye2 = torch.eye(2, dtype=depth.dtype, device=depth.device)
+    lat = s[:, :, None] * (eye2 + g[:, :, None] * g[:, None, :]) * s[:, None, :]  # (P, 2, 2)
+    A = torch.stack([a1, a2], dim=-1)  # (P, 3, 2)
+    sz = sigma_axial(depth, cfg.eta, cfg.beta)
+    return A @ lat @ A.transpose(-1, -2) + (sz * sz)[:, None, None] * (r[:, :, None] * r[:, None, :])
+
+
+def _min_pool_valid_depth(depth: torch.Tensor, valid: torch.Tensor, window: int) -> torch.Tensor:
+    """``window`` x ``window`` minimum over valid depths (B, H, W); +inf where the centre is invalid."""
+    big = torch.full_like(depth, float("inf"))
+    d = torch.where(valid, depth, big)
+    if window <= 1:
+        return d
+    m = -F.max_pool2d(-d[:, None], kernel_size=window, stride=1, padding=window // 2)[:, 0]
+    return torch.where(valid, m, big)
+
+
+def _sym(c: torch.Tensor) -> torch.Tensor:
+    return 0.5 * (c + c.transpose(-1, -2))
+
+
+def inv3(a: torch.Tensor) -> torch.Tensor:
+    """Inverse of (..., 3, 3) matrices by the adjugate. Hand-written because torch.linalg.inv
+    dispatches one LAPACK call per tiny matrix on CPU, ~10x slower for thousands of 3x3 blocks."""
+    a00, a01, a02 = a[..., 0, 0], a[..., 0, 1], a[..., 0, 2]
+    a10, a11, a12 = a[..., 1, 0], a[..., 1, 1], a[..., 1, 2]
+    a20, a21, a22 = a[..., 2, 0], a[..., 2, 1], a[..., 2, 2]
+    c00 = a11 * a22 - a12 * a21
+    c01 = a02 * a21 - a01 * a22
+    c02 = a01 * a12 - a02 * a11
+    c10 = a12 * a20 - a10 * a22
+    c11 = a00 * a22 - a02 * a20
+    c12 = a02 * a10 - a00 * a12
+    c20 = a10 * a21 - a11 * a20
+    c21 = a01 * a20 - a00 * a21
+    c22 = a00 * a11 - a01 * a10
+    det = a00 * c00 + a01 * c10 + a02 * c20
+    adj = torch.stack([c00, c01, c02, c10, c11, c12, c20, c21, c22], dim=-1).reshape(a.shape)
+    return adj / det[..., None, None]
+
+
+def min_eigenvalue_sym3(a: torch.Tensor) -> torch.Tensor:
+    """Smallest eigenvalue of symmetric (..., 3, 3) matrices, closed form (trigonometric solution of
+    the characteristic cubic); same reason as :func:`inv3` for not calling torch.linalg.eigvalsh."""
+    p1 = a[..., 0, 1] ** 2 + a[..., 0, 2] ** 2 + a[..., 1, 2] ** 2
+    q = (a[..., 0, 0] + a[..., 1, 1] + a[..., 2, 2]) / 3.0
+    p2 = (a[..., 0, 0] - q) ** 2 + (a[..., 1, 1] - q) ** 2 + (a[..., 2, 2] - q) ** 2 + 2.0 * p1
+    p = (p2 / 6.0).sqrt()
+    eye = torch.eye(3, dtype=a.dtype, device=a.device)
+    bm = (a - q[..., None, None] * eye) / p.clamp_min(1e-300)[..., None, None]
+    r = (torch.linalg.det(bm) / 2.0).clamp(-1.0, 1.0)
+    phi = torch.acos(r) / 3.0
+    lam_min = q + 2.0 * p * torch.cos(phi + 2.0 * torch.pi / 3.0)
+    return torch.where(p > 0, lam_min, q)
+
+
+@torch.no_grad()
+def update_map(
+    gmap: TensorDictBase,
+    depth: torch.Tensor,
+    sem_probs: torch.Tensor,
+    pose: torch.Tensor,
+    K: torch.Tensor,
+    cfg: GaussianMapConfig,
+    generator: torch.Generator | None = None,
+) -> TensorDict:
+    """One frame of Algorithm A1 (+ pruning and eviction) for every env of the batch.
+
+    gmap: map TensorDict with batch dims ``L`` (see :func:`empty_map`); depth (*L, H, W);
+    sem_probs (*L, H, W, 4); pose (*L, 4, 4) world<-camera (OpenCV); K (*L, 3, 3).
+    Returns a new map TensorDict (the input is not modified).
+    """
+    lead = gmap.batch_size
+    H, W = depth.shape[-2:]
+    expect = {"depth": (*lead, H, W), "sem_probs": (*lead, H, W, NUM_CLASSES), "pose": (*lead, 4, 4), "K": (*lead, 3, 3)}
+    for name, t in (("depth", depth), ("sem_probs", sem_probs), ("pose", pose), ("K", K)):
+        if tuple(t.shape) != tuple(expect[name]):
+            raise ValueError(f"update_map: {name} has shape {tuple(t.shape)}, expected {expect[name]}")
+    B = max(1, int(torch.Size(lead).numel()))
+    N = gmap["mean"].shape[-2]
+    dev = depth.device
+    f64 = torch.float64
+    m = gmap.reshape(B).clone()
+    depth = depth.reshape(B, H, W).to(f64)
+    probs = sem_probs.reshape(B, H, W, NUM_CLASSES).to(f64)
+    probs = torch.where(torch.isfinite(probs), probs, torch.zeros_like(probs))
+    pose = pose.reshape(B, 4, 4).to(f64)
+    K = K.reshape(B, 3, 3).to(f64)
+    R = pose[:, :3, :3]
+    t = pose[:, :3, 3]
+    frame = m["frame"][:, 0] + 1
+    m["frame"] = frame[:, None]
+
+    # ---- 1-2: ROI, back-projection, one-shot covariance --------------------------------------
+    dvalid = valid_depth_mask(depth, cfg)
+    dclean = torch.where(dvalid, depth, torch.zeros_like(depth))
+    roi = dvalid & ((1.0 - probs[..., 0]) >= cfg.roi_threshold)
+    # a step larger than max_slope pixel footprints is a depth edge, not a slope
+    max_step = cfg.max_slope * dclean / torch.minimum(K[:, 0, 0], K[:, 1, 1])[:, None, None]
+    grad = depth_gradient(dclean, dvalid, max_step)
+    rays = pixel_rays(K, H, W)  # (B, H, W, 3)
+    pb, pi, pj = roi.nonzero(as_tuple=True)
+    d_p = dclean[pb, pi, pj]
+    ray_p = rays[pb, pi, pj]
+    cov_c = one_shot_covariance(d_p, ray_p, grad[pb, pi, pj], K[pb, 0, 0], K[pb, 1, 1], cfg)
+    pts_w = torch.einsum("pij,pj->pi", R[pb], ray_p * d_p[:, None]) + t[pb]
+    cov_w = _sym(R[pb] @ cov_c @ R[pb].transpose(-1, -2))
+    sem_p = probs[pb, pi, pj]
+    sem_p = sem_p / sem_p.sum(-1, keepdim=True).clamp_min(1e-12)
+    foot_p = cfg.lateral_scale * d_p / torch.sqrt(K[pb, 0, 0] * K[pb, 1, 1])  # lateral sigma (m)
+
+    # ---- 3: voxel-grid merge (moment matching), then at most K per env -----------------------
+    if pb.numel() > 0:
+        vox = torch.floor(pts_w / cfg.voxel_size).long()
+        vox = vox - vox.amin(0)
+        dims = vox.amax(0) + 1
+        key = ((pb * dims[0] + vox[:, 0]) * dims[1] + vox[:, 1]) * dims[2] + vox[:, 2]
+        _, inv = torch.unique(key, return_inverse=True)
+        V = int(inv.max()) + 1
+        cnt = torch.bincount(inv, minlength=V).to(f64)
+        vb = torch.zeros(V, dtype=torch.long, device=dev).scatter_(0, inv, pb)
+        vmean = torch.zeros(V, 3, dtype=f64, device=dev).index_add_(0, inv, pts_w) / cnt[:, None]
+        dev_p = pts_w - vmean[inv]
+        vcov = torch.zeros(V, 3, 3, dtype=f64, device=dev).index_add_(
+            0, inv, cov_w + dev_p[:, :, None] * dev_p[:, None, :]
+        ) / cnt[:, None, None]
+        vsem = torch.zeros(V, NUM_CLASSES, dtype=f64, device=dev).index_add_(0, inv, sem_p) / cnt[:, None]
+        vfoot = torch.zeros(V, dtype=f64, device=dev).index_add_(0, inv, foot_p) / cnt
+        # seeded random subset of at most K voxels per env
+        prio = torch.rand(V, generator=generator, device=dev, dtype=f64)
+        order = torch.argsort(vb.to(f64) * 2.0 + (1.0 - prio))
+        vb_sorted = vb[order]
+        env_count = torch.bincount(vb, minlength=B)
+        env_start = torch.cumsum(env_count, 0) - env_count
+        rank = torch.arange(V, device=dev) - env_start[vb_sorted]
+        keep = order[rank < min(cfg.max_new_per_frame, N)]
+        vb, vmean, vcov, vsem, vfoot = vb[keep], vmean[keep], _sym(vcov[keep]), vsem[keep], vfoot[keep]
+    else:
+        vfoot = torch.zeros(0, dtype=f64, device=dev)
+        vb = torch.zeros(0, dtype=torch.long, device=dev)
+        vmean = torch.zeros(0, 3, dtype=f64, device=dev)
+        vcov = torch.zeros(0, 3, 3, dtype=f64, device=dev)
+        vsem = torch.zeros(0, NUM_CLASSES, dtype=f64, device=dev)
+    J = vb.numel()
+
+    # ---- 4: projective association with the existing map -----------------------------------
+    flat = {k: m[k].reshape(B * N, *m[k].shape[2:]) for k in ("mean", "cov", "sem", "opacity", "hits", "last_seen", "valid")}
+    eb, en = m["valid"].nonzero(as_tuple=True)
+    eidx = eb * N + en
+    e_mean = flat["mean"][eidx].to(f64)
+    e_cam = torch.einsum("eji,ej->ei", R[eb], e_mean - t[eb])  # R^T (mu - t)
+    e_uv, e_z = project_points(e_cam, K[eb])
+    e_col = torch.floor(e_uv[:, 0]).long()
+    e_row = torch.floor(e_uv[:, 1]).long()
+    e_in = (e_z > cfg.min_depth) & (e_col >= 0) & (e_col < W) & (e_row >= 0) & (e_row < H)
+    matched_e = torch.zeros(eidx.numel(), dtype=torch.bool, device=dev)
+    match_j = torch.full((J,), -1, dtype=torch.long, device=dev)  # index into the existing list
+    zs = 2.0 * cfg.max_depth + 4.0  # key stride: cell * zs + z, with 0 <= z < zs
+    if J > 0 and bool(e_in.any()):
+        ins = e_in.nonzero(as_tuple=True)[0]
+        e_cell = (eb[ins] * H + e_row[ins]) * W + e_col[ins]
+        e_key = e_cell.to(f64) * zs + e_z[ins].clamp(0.0, zs - 1.0)
+        skey, sorder = torch.sort(e_key)
+        s_cell = e_cell[sorder]
+        s_list = ins[sorder]  # position in the existing list
+        v_cam = torch.einsum("jki,jk->ji", R[vb], vmean - t[vb])
+        v_uv, v_z = project_points(v_cam, K[vb])
+        v_col = torch.floor(v_uv[:, 0]).long().clamp(0, W - 1)
+        v_row = torch.floor(v_uv[:, 1]).long().clamp(0, H - 1)
+        best_d = torch.full((J,), float("inf"), dtype=f64, device=dev)
+        best = torch.full((J,), -1, dtype=torch.long, device=dev)
+        n_sorted = skey.numel()
+        for dy in (-1, 0, 1):  # 3x3 neighbourhood: 9 vectorised searches, not a per-Gaussian loop
+            for dx in (-1, 0, 1):
+                r_, c_ = v_row + dy, v_col + dx
+                inb = (r_ >= 0) & (r_ < H) & (c_ >= 0) & (c_ < W)
+                cell = (vb * H + r_) * W + c_
+                q = cell.to(f64) * zs + v_z.clamp(0.0, zs - 1.0)
+                pos = torch.searchsorted(skey, q)
+                for cand in (pos - 1, pos):
+                    cc = cand.clamp(0, n_sorted - 1)
+                    li = s_list[cc]
+                    ok = inb & (cand >= 0) & (cand < n_sorted) & (s_cell[cc] == cell)
+                    ok = ok & ((e_z[li] - v_z).abs() < cfg.match_epsilon)
+                    dist = (e_mean[li] - vmean).norm(dim=-1)
+                    better = ok & (dist < best_d)
+                    best_d = torch.where(better, dist, best_d)
+                    best = torch.where(better, li, best)
+        match_j = best
+
+    # ---- fusion (information form, float64) ---------------------------------------------------
+    mj = (match_j >= 0).nonzero(as_tuple=True)[0]
+    if mj.numel() > 0:
+        tgt = match_j[mj]
+        uniq, tinv = torch.unique(tgt, return_inverse=True)
+        e_cov = flat["cov"][eidx[uniq]].to(f64)
+        lam_e = inv3(e_cov)
+        lam_n = inv3(vcov[mj])
+        lam = lam_e.clone().index_add_(0, tinv, lam_n)
+        info = torch.einsum("eij,ej->ei", lam_e, e_mean[uniq]).index_add_(
+            0, tinv, torch.einsum("jik,jk->ji", lam_n, vmean[mj])
+        )
+        fused = _sym(inv3(lam))
+        new_mean = torch.einsum("eij,ej->ei", fused, info)
+        # extent floor: repeated views shrink the uncertainty, but not the surface patch a Gaussian
+        # stands for; keep every axis at least the finest lateral footprint among its observations,
+        # or a long static observation leaves holes between shrunken splats.
+        floor = torch.full((uniq.numel(),), float("inf"), dtype=f64, device=dev).scatter_reduce_(
+            0, tinv, vfoot[mj], reduce="amin"
+        )
+        lift = (floor * floor - min_eigenvalue_sym3(fused)).clamp_min(0.0)
+        new_cov = fused + lift[:, None, None] * torch.eye(3, dtype=f64, device=dev)
+        n_new = torch.zeros(uniq.numel(), dtype=f64, device=dev).index_add_(0, tinv, torch.ones_like(tinv, dtype=f64))
+        sem_sum = torch.zeros(uniq.numel(), NUM_CLASSES, dtype=f64, device=dev).index_add_(0, tinv, vsem[mj])
+        hits = flat["hits"][eidx[uniq]]
+        w = hits.to(f64).clamp_max(cfg.sem_memory)
+        new_sem = (w[:, None] * flat["sem"][eidx[uniq]].to(f64) + sem_sum) / (w + n_new)[:, None]
+        gi = eidx[uniq]
+        flat["mean"][gi] = new_mean.to(flat["mean"].dtype)
+        flat["cov"][gi] = new_cov.to(flat["cov"].dtype)
+        flat["sem"][gi] = new_sem.to(flat["sem"].dtype)
+        flat["hits"][gi] = hits + 1
+        flat["last_seen"][gi] = frame[eb[uniq]]
+        flat["opacity"][gi] = (flat["opacity"][gi] + cfg.opacity_gain).clamp_max(1.0)
+        matched_e[uniq] = True
+
+    # ---- 5: visibility pruning -----------------------------------------------------------------
+    if eidx.numel() > 0:
+        dmin = _min_pool_valid_depth(dclean, dvalid, cfg.prune_window)
+        r_ = e_row.clamp(0, H - 1)
+        c_ = e_col.clamp(0, W - 1)
+        seen = dmin[eb, r_, c_]
+        margin = cfg.prune_sigmas * sigma_axial(e_z, cfg.eta, cfg.beta) + cfg.prune_margin
+        free = e_in & ~matched_e & torch.isfinite(seen) & (seen > e_z + margin)
+        if bool(free.any()):
+            gi = eidx[free]
+            op = flat["opacity"][gi] - cfg.prune_decay
+            flat["opacity"][gi] = op.clamp_min(0.0)
+            flat["valid"][gi] = op > 1e-6
+
+    # ---- 6: append unmatched candidates, evicting stalest / least-seen when full --------------
+    uj = (match_j < 0).nonzero(as_tuple=True)[0]
+    dropped = m["dropped"][:, 0].clone()
+    if uj.numel() > 0:
+        ub = vb[uj]
+        cnt_b = torch.bincount(ub, minlength=B)
+        kmax = int(cnt_b.max())
+        valid2 = flat["valid"].reshape(B, N)
+        # eviction key: free slots first, then smallest last_seen, ties broken by fewest hits
+        hits2 = flat["hits"].reshape(B, N).to(f64)
+        evict_key = flat["last_seen"].reshape(B, N).to(f64) + hits2 / (hits2 + 1.0)
+        evict_key = torch.where(valid2, evict_key, torch.full_like(evict_key, -1.0))
+        slots = torch.topk(evict_key, kmax, dim=1, largest=False, sorted=True).indices  # (B, kmax)
+        order = torch.argsort(ub, stable=True)
+        ub_s = ub[order]
+        start = torch.cumsum(cnt_b, 0) - cnt_b
+        rank = torch.arange(uj.numel(), device=dev) - start[ub_s]
+        src = uj[order]
+        slot = slots[ub_s, rank]
+        gi = ub_s * N + slot
+        was_valid = flat["valid"][gi]
+        dropped = dropped + torch.bincount(ub_s[was_valid], minlength=B)
+        flat["mean"][gi] = vmean[src].to(flat["mean"].dtype)
+        flat["cov"][gi] = vcov[src].to(flat["cov"].dtype)
+        flat["sem"][gi] = vsem[src].to(flat["sem"].dtype)
+        flat["opacity"][gi] = cfg.opacity_init
+        flat["hits"][gi] = 1
+        flat["last_seen"][gi] = frame[ub_s]
+        flat["valid"][gi] = True
+
+    for k, v in flat.items():
+        m[k] = v.reshape(B, N, *v.shape[1:])
+    m["dropped"] = dropped[:, None]
+    return m.reshape(lead)
