@@ -147,20 +147,24 @@ def one_shot_covariance(
     fx: torch.Tensor,
     fy: torch.Tensor,
     cfg: GaussianMapConfig,
+    x_axis: torch.Tensor | None = None,
 ) -> torch.Tensor:
-    """Optical-frame covariance (P, 3, 3) of P pixels (Algorithm A1, OneShotCovariance).
+    """Covariance (P, 3, 3) of P pixels (Algorithm A1, OneShotCovariance).
 
     ``depth`` (P,) z-depth, ``rays`` (P, 3) unit-depth rays, ``grad`` (P, 2) depth gradient in m/px,
-    ``fx``/``fy`` (P,) focal lengths. Axial: sigma_z of Eq. (1) along the unit viewing ray, exactly
-    (the lateral part lies in the plane orthogonal to the ray). Lateral: footprint s = lateral_scale
-    * d / f per image axis, stretched along the depth gradient: Sigma_lat = S (I + g g^T) S with
-    g = grad / (d / f) the surface slope (clipped to max_slope), i.e. a tilted patch covers
-    sqrt(1 + |g|^2) times more surface along its slope.
+    ``fx``/``fy`` (P,) focal lengths. The result is in the frame of ``rays``: the optical frame by
+    default, or any frame (the world) if ``x_axis`` (P, 3) gives the camera's x axis in it.
+    Axial: sigma_z of Eq. (1) along the unit viewing ray, exactly (the lateral part lies in the
+    plane orthogonal to the ray). Lateral: footprint s = lateral_scale * d / f per image axis,
+    stretched along the depth gradient: Sigma_lat = S (I + g g^T) S with g = grad / (d / f) the
+    surface slope (clipped to max_slope), i.e. a tilted patch covers sqrt(1 + |g|^2) times more
+    surface along its slope.
     """
     r = rays / rays.norm(dim=-1, keepdim=True)
-    ex = torch.zeros_like(r)
-    ex[:, 0] = 1.0
-    a1 = ex - (ex * r).sum(-1, keepdim=True) * r
+    if x_axis is None:
+        x_axis = torch.zeros_like(r)
+        x_axis[:, 0] = 1.0
+    a1 = x_axis - (x_axis * r).sum(-1, keepdim=True) * r
     a1 = a1 / a1.norm(dim=-1, keepdim=True).clamp_min(1e-9)
     a2 = torch.linalg.cross(r, a1)
     foot_x = depth / fx
@@ -168,12 +172,23 @@ def one_shot_covariance(
     g = torch.stack([grad[:, 0] / foot_x, grad[:, 1] / foot_y], dim=-1)
     gnorm = g.norm(dim=-1, keepdim=True)
     g = g * (cfg.max_slope / gnorm.clamp_min(cfg.max_slope))
-    s = cfg.lateral_scale * torch.stack([foot_x, foot_y], dim=-1)  # (P, 2)
-    eye2 = torch.eye(2, dtype=depth.dtype, device=depth.device)
-    lat = s[:, :, None] * (eye2 + g[:, :, None] * g[:, None, :]) * s[:, None, :]  # (P, 2, 2)
-    A = torch.stack([a1, a2], dim=-1)  # (P, 3, 2)
+    sx = cfg.lateral_scale * foot_x
+    sy = cfg.lateral_scale * foot_y
+    l00 = sx * sx * (1.0 + g[:, 0] * g[:, 0])
+    l01 = sx * sy * g[:, 0] * g[:, 1]
+    l11 = sy * sy * (1.0 + g[:, 1] * g[:, 1])
     sz = sigma_axial(depth, cfg.eta, cfg.beta)
-    return A @ lat @ A.transpose(-1, -2) + (sz * sz)[:, None, None] * (r[:, :, None] * r[:, None, :])
+
+    def outer(u: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+        return u[:, :, None] * v[:, None, :]
+
+    # A Sigma_lat A^T + sigma_z^2 r r^T, A = [a1 a2], written out (no tiny batched matmuls)
+    return (
+        l00[:, None, None] * outer(a1, a1)
+        + l01[:, None, None] * (outer(a1, a2) + outer(a2, a1))
+        + l11[:, None, None] * outer(a2, a2)
+        + (sz * sz)[:, None, None] * outer(r, r)
+    )
 
 
 def _min_pool_valid_depth(depth: torch.Tensor, valid: torch.Tensor, window: int) -> torch.Tensor:
@@ -184,6 +199,11 @@ def _min_pool_valid_depth(depth: torch.Tensor, valid: torch.Tensor, window: int)
         return d
     m = -F.max_pool2d(-d[:, None], kernel_size=window, stride=1, padding=window // 2)[:, 0]
     return torch.where(valid, m, big)
+
+
+def _rotate_inv(R: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    """R^T x for (P, 3, 3) and (P, 3), elementwise (a batched matvec of 3x3 is slower as bmm)."""
+    return (x[:, :, None] * R).sum(1)
 
 
 def _sym(c: torch.Tensor) -> torch.Tensor:
@@ -219,7 +239,12 @@ def min_eigenvalue_sym3(a: torch.Tensor) -> torch.Tensor:
     p = (p2 / 6.0).sqrt()
     eye = torch.eye(3, dtype=a.dtype, device=a.device)
     bm = (a - q[..., None, None] * eye) / p.clamp_min(1e-300)[..., None, None]
-    r = (torch.linalg.det(bm) / 2.0).clamp(-1.0, 1.0)
+    det = (
+        bm[..., 0, 0] * (bm[..., 1, 1] * bm[..., 2, 2] - bm[..., 1, 2] * bm[..., 2, 1])
+        - bm[..., 0, 1] * (bm[..., 1, 0] * bm[..., 2, 2] - bm[..., 1, 2] * bm[..., 2, 0])
+        + bm[..., 0, 2] * (bm[..., 1, 0] * bm[..., 2, 1] - bm[..., 1, 1] * bm[..., 2, 0])
+    )
+    r = (det / 2.0).clamp(-1.0, 1.0)
     phi = torch.acos(r) / 3.0
     lam_min = q + 2.0 * p * torch.cos(phi + 2.0 * torch.pi / 3.0)
     return torch.where(p > 0, lam_min, q)
@@ -269,16 +294,21 @@ def update_map(
     # a step larger than max_slope pixel footprints is a depth edge, not a slope
     max_step = cfg.max_slope * dclean / torch.minimum(K[:, 0, 0], K[:, 1, 1])[:, None, None]
     grad = depth_gradient(dclean, dvalid, max_step)
-    rays = pixel_rays(K, H, W)  # (B, H, W, 3)
-    pb, pi, pj = roi.nonzero(as_tuple=True)
-    d_p = dclean[pb, pi, pj]
-    ray_p = rays[pb, pi, pj]
-    cov_c = one_shot_covariance(d_p, ray_p, grad[pb, pi, pj], K[pb, 0, 0], K[pb, 1, 1], cfg)
-    pts_w = torch.einsum("pij,pj->pi", R[pb], ray_p * d_p[:, None]) + t[pb]
-    cov_w = _sym(R[pb] @ cov_c @ R[pb].transpose(-1, -2))
-    sem_p = probs[pb, pi, pj]
+    # rays rotated into the world once per env (one batched matmul over the image)
+    rays_w = torch.bmm(pixel_rays(K, H, W).reshape(B, H * W, 3), R.transpose(-1, -2)).reshape(B * H * W, 3)
+    pflat = roi.reshape(-1).nonzero(as_tuple=True)[0]  # flat (env, row, col) index of ROI pixels
+    pb = torch.div(pflat, H * W, rounding_mode="floor")
+    d_p = dclean.reshape(-1).index_select(0, pflat)
+    ray_p = rays_w.index_select(0, pflat)
+    Kp = K.index_select(0, pb)
+    cov_w = one_shot_covariance(
+        d_p, ray_p, grad.reshape(-1, 2).index_select(0, pflat), Kp[:, 0, 0], Kp[:, 1, 1], cfg,
+        x_axis=R[:, :, 0].index_select(0, pb),
+    )
+    pts_w = ray_p * d_p[:, None] + t.index_select(0, pb)
+    sem_p = probs.reshape(-1, NUM_CLASSES).index_select(0, pflat)
     sem_p = sem_p / sem_p.sum(-1, keepdim=True).clamp_min(1e-12)
-    foot_p = cfg.lateral_scale * d_p / torch.sqrt(K[pb, 0, 0] * K[pb, 1, 1])  # lateral sigma (m)
+    foot_p = cfg.lateral_scale * d_p / torch.sqrt(Kp[:, 0, 0] * Kp[:, 1, 1])  # lateral sigma (m)
 
     # ---- 3: voxel-grid merge (moment matching), then at most K per env -----------------------
     if pb.numel() > 0:
@@ -318,9 +348,9 @@ def update_map(
     flat = {k: m[k].reshape(B * N, *m[k].shape[2:]) for k in ("mean", "cov", "sem", "opacity", "hits", "last_seen", "valid")}
     eb, en = m["valid"].nonzero(as_tuple=True)
     eidx = eb * N + en
-    e_mean = flat["mean"][eidx].to(f64)
-    e_cam = torch.einsum("eji,ej->ei", R[eb], e_mean - t[eb])  # R^T (mu - t)
-    e_uv, e_z = project_points(e_cam, K[eb])
+    e_mean = flat["mean"].index_select(0, eidx).to(f64)
+    e_cam = _rotate_inv(R.index_select(0, eb), e_mean - t.index_select(0, eb))  # R^T (mu - t)
+    e_uv, e_z = project_points(e_cam, K.index_select(0, eb))
     e_col = torch.floor(e_uv[:, 0]).long()
     e_row = torch.floor(e_uv[:, 1]).long()
     e_in = (e_z > cfg.min_depth) & (e_col >= 0) & (e_col < W) & (e_row >= 0) & (e_row < H)
@@ -334,29 +364,33 @@ def update_map(
         skey, sorder = torch.sort(e_key)
         s_cell = e_cell[sorder]
         s_list = ins[sorder]  # position in the existing list
-        v_cam = torch.einsum("jki,jk->ji", R[vb], vmean - t[vb])
-        v_uv, v_z = project_points(v_cam, K[vb])
+        v_cam = _rotate_inv(R.index_select(0, vb), vmean - t.index_select(0, vb))
+        v_uv, v_z = project_points(v_cam, K.index_select(0, vb))
         v_col = torch.floor(v_uv[:, 0]).long().clamp(0, W - 1)
         v_row = torch.floor(v_uv[:, 1]).long().clamp(0, H - 1)
-        best_d = torch.full((J,), float("inf"), dtype=f64, device=dev)
-        best = torch.full((J,), -1, dtype=torch.long, device=dev)
+        # the 3x3 neighbourhood as one vectorised search: 9 cells x 2 sorted neighbours per candidate
+        off = torch.tensor([-1, 0, 1], device=dev)
+        dy = off.repeat_interleave(3)[:, None]
+        dx = off.repeat(3)[:, None]
+        r_, c_ = v_row[None] + dy, v_col[None] + dx  # (9, J)
+        inb = (r_ >= 0) & (r_ < H) & (c_ >= 0) & (c_ < W)
+        cell = (vb[None] * H + r_) * W + c_
+        q = cell.to(f64) * zs + v_z.clamp(0.0, zs - 1.0)[None]
+        pos = torch.searchsorted(skey, q.reshape(-1)).reshape(9, J)
         n_sorted = skey.numel()
-        for dy in (-1, 0, 1):  # 3x3 neighbourhood: 9 vectorised searches, not a per-Gaussian loop
-            for dx in (-1, 0, 1):
-                r_, c_ = v_row + dy, v_col + dx
-                inb = (r_ >= 0) & (r_ < H) & (c_ >= 0) & (c_ < W)
-                cell = (vb * H + r_) * W + c_
-                q = cell.to(f64) * zs + v_z.clamp(0.0, zs - 1.0)
-                pos = torch.searchsorted(skey, q)
-                for cand in (pos - 1, pos):
-                    cc = cand.clamp(0, n_sorted - 1)
-                    li = s_list[cc]
-                    ok = inb & (cand >= 0) & (cand < n_sorted) & (s_cell[cc] == cell)
-                    ok = ok & ((e_z[li] - v_z).abs() < cfg.match_epsilon)
-                    dist = (e_mean[li] - vmean).norm(dim=-1)
-                    better = ok & (dist < best_d)
-                    best_d = torch.where(better, dist, best_d)
-                    best = torch.where(better, li, best)
+        cand = torch.cat([pos - 1, pos], 0)  # (18, J)
+        cc = cand.clamp(0, n_sorted - 1).reshape(-1)
+        li = s_list.index_select(0, cc)  # position in the existing list
+        cell2 = torch.cat([cell, cell], 0).reshape(-1)
+        ok = torch.cat([inb, inb], 0).reshape(-1) & (cand.reshape(-1) >= 0) & (cand.reshape(-1) < n_sorted)
+        ok = ok & (s_cell.index_select(0, cc) == cell2)
+        vz2 = v_z.repeat(18)
+        ok = ok & ((e_z.index_select(0, li) - vz2).abs() < cfg.match_epsilon)
+        dist = (e_mean.index_select(0, li) - vmean.repeat(18, 1)).norm(dim=-1)
+        dist = torch.where(ok, dist, torch.full_like(dist, float("inf"))).reshape(18, J)
+        best_d, arg = dist.min(0)
+        best = li.reshape(18, J).gather(0, arg[None])[0]
+        best = torch.where(torch.isfinite(best_d), best, torch.full_like(best, -1))
         match_j = best
 
     # ---- fusion (information form, float64) ---------------------------------------------------
@@ -364,15 +398,15 @@ def update_map(
     if mj.numel() > 0:
         tgt = match_j[mj]
         uniq, tinv = torch.unique(tgt, return_inverse=True)
-        e_cov = flat["cov"][eidx[uniq]].to(f64)
-        lam_e = inv3(e_cov)
-        lam_n = inv3(vcov[mj])
-        lam = lam_e.clone().index_add_(0, tinv, lam_n)
-        info = torch.einsum("eij,ej->ei", lam_e, e_mean[uniq]).index_add_(
-            0, tinv, torch.einsum("jik,jk->ji", lam_n, vmean[mj])
-        )
+        gi = eidx.index_select(0, uniq)
+        nu = uniq.numel()
+        lam_all = inv3(torch.cat([flat["cov"].index_select(0, gi).to(f64), vcov.index_select(0, mj)], 0))
+        mean_all = torch.cat([e_mean.index_select(0, uniq), vmean.index_select(0, mj)], 0)
+        info_all = (lam_all * mean_all[:, None, :]).sum(-1)  # Lambda mu
+        lam = lam_all[:nu].index_add_(0, tinv, lam_all[nu:])
+        info = info_all[:nu].index_add_(0, tinv, info_all[nu:])
         fused = _sym(inv3(lam))
-        new_mean = torch.einsum("eij,ej->ei", fused, info)
+        new_mean = (fused * info[:, None, :]).sum(-1)
         # extent floor: repeated views shrink the uncertainty, but not the surface patch a Gaussian
         # stands for; keep every axis at least the finest lateral footprint among its observations,
         # or a long static observation leaves holes between shrunken splats.
@@ -383,15 +417,14 @@ def update_map(
         new_cov = fused + lift[:, None, None] * torch.eye(3, dtype=f64, device=dev)
         n_new = torch.zeros(uniq.numel(), dtype=f64, device=dev).index_add_(0, tinv, torch.ones_like(tinv, dtype=f64))
         sem_sum = torch.zeros(uniq.numel(), NUM_CLASSES, dtype=f64, device=dev).index_add_(0, tinv, vsem[mj])
-        hits = flat["hits"][eidx[uniq]]
+        hits = flat["hits"].index_select(0, gi)
         w = hits.to(f64).clamp_max(cfg.sem_memory)
-        new_sem = (w[:, None] * flat["sem"][eidx[uniq]].to(f64) + sem_sum) / (w + n_new)[:, None]
-        gi = eidx[uniq]
+        new_sem = (w[:, None] * flat["sem"].index_select(0, gi).to(f64) + sem_sum) / (w + n_new)[:, None]
         flat["mean"][gi] = new_mean.to(flat["mean"].dtype)
         flat["cov"][gi] = new_cov.to(flat["cov"].dtype)
         flat["sem"][gi] = new_sem.to(flat["sem"].dtype)
         flat["hits"][gi] = hits + 1
-        flat["last_seen"][gi] = frame[eb[uniq]]
+        flat["last_seen"][gi] = frame.index_select(0, eb.index_select(0, uniq))
         flat["opacity"][gi] = (flat["opacity"][gi] + cfg.opacity_gain).clamp_max(1.0)
         matched_e[uniq] = True
 
