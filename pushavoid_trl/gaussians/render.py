@@ -119,26 +119,39 @@ def render_gaussians(
         if keep.numel() > 0:
             # depth-sort the splats once; fragments are emitted in that order, so a stable sort by
             # pixel afterwards leaves every pixel's fragments front to back (no float key sort)
-            keep = keep[torch.argsort(z[keep])]
-            counts = counts[keep]
+            keep = keep.index_select(0, torch.argsort(z.index_select(0, keep)))
+            inv_det = 1.0 / det
+            # per-splat tables in depth order: offsets of the box's first pixel centre from the
+            # mean, the conic as power = ca du^2 + cb du dv + cc dv^2, opacity; box width and the
+            # flat index of the box's first pixel
+            geo = torch.stack(
+                [x0.to(dt) + 0.5 - uv[:, 0], y0.to(dt) + 0.5 - uv[:, 1], -0.5 * c * inv_det, b * inv_det,
+                 -0.5 * a * inv_det, op_flat.index_select(0, gi)], dim=-1,
+            ).index_select(0, keep)
+            ints = torch.stack([nx, (gb * Hw + y0) * Ww + x0], dim=-1).index_select(0, keep)
+            sg = sem.reshape(B * N, -1).index_select(0, gi)[:, 1:4].to(dt)
+            feats = torch.cat([z[:, None], sg, torch.ones_like(z)[:, None]], dim=1).index_select(0, keep)
+            counts = counts.index_select(0, keep)
             start = torch.cumsum(counts, 0) - counts
             gid = torch.repeat_interleave(torch.arange(keep.numel(), device=dev), counts)
             local = torch.arange(gid.numel(), device=dev) - start.index_select(0, gid)
-            gk = keep.index_select(0, gid)
-            box = torch.stack([nx, x0, y0, gb], dim=-1).index_select(0, gk)
-            nxg = box[:, 0]
-            col = box[:, 1] + local % nxg
-            row = box[:, 2] + torch.div(local, nxg, rounding_mode="floor")
-            geo = torch.stack([uv[:, 0], uv[:, 1], a, b, c, 1.0 / det, op_flat.index_select(0, gi)], dim=-1).index_select(0, gk)
-            du = col.to(dt) + 0.5 - geo[:, 0]
-            dv = row.to(dt) + 0.5 - geo[:, 1]
-            power = -0.5 * (geo[:, 4] * du * du - 2.0 * geo[:, 3] * du * dv + geo[:, 2] * dv * dv) * geo[:, 5]
-            alpha = (geo[:, 6] * torch.exp(power)).clamp_max(cfg.alpha_max)
+            ig = ints.index_select(0, gid)
+            iy = torch.div(local, ig[:, 0], rounding_mode="floor")
+            ix = local - iy * ig[:, 0]
+            g = geo.index_select(0, gid)
+            du = ix.to(dt) + g[:, 0]
+            dv = iy.to(dt) + g[:, 1]
+            power = g[:, 2] * du * du + g[:, 3] * du * dv + g[:, 4] * dv * dv
+            alpha = (g[:, 5] * torch.exp(power)).clamp_max(cfg.alpha_max)
             alpha = torch.where(alpha >= cfg.alpha_min, alpha, torch.zeros_like(alpha))
-            pix = (box[:, 3] * Hw + row) * Ww + col
-            pix, order = torch.sort(pix, stable=True)
+            pix = ig[:, 1] + iy * Ww + ix
+            # fragments were emitted front to back; a stable sort by pixel keeps that order within
+            # each pixel. Small integer keys sort several times faster (radix sort).
+            key_dtype = torch.int16 if P < 2**15 else (torch.int32 if P < 2**31 else torch.int64)
+            _, order = torch.sort(pix.to(key_dtype), stable=True)
+            pix = pix.index_select(0, order)
             alpha = alpha.index_select(0, order)
-            gk = gk.index_select(0, order)
+            gid = gid.index_select(0, order)
             # exclusive cumulative log-transmittance; float64 because the running sum spans every
             # pixel of the batch and the per-segment subtraction would cancel float32 digits
             la = torch.log1p(-alpha.double())
@@ -147,9 +160,7 @@ def render_gaussians(
             seg_start = torch.cumsum(seg_counts, 0) - seg_counts
             cs = cs - torch.repeat_interleave(cs.index_select(0, seg_start), seg_counts)
             w = alpha * torch.exp(cs).to(dt)
-            sg = sem.reshape(B * N, -1).index_select(0, gi)[:, 1:4].to(dt)
-            feats = torch.cat([z[:, None], sg, torch.ones_like(z)[:, None]], dim=1)
-            acc.index_add_(0, pix, w[:, None] * feats.index_select(0, gk))
+            acc.index_add_(0, pix, w[:, None] * feats.index_select(0, gid))
     acc = acc.reshape(B, Hw, Ww, 5).permute(0, 3, 1, 2)  # (B, 5, Hw, Ww)
     cover = acc[:, 4]
     has = cover > cfg.min_coverage
