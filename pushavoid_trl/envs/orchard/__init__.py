@@ -1,0 +1,5 @@
+"""The orchard world: dm_control composer entities, the HarvestTask and its scenarios."""
+from pushavoid_trl.envs.orchard.scenarios import LAB_SCENARIOS, SCENARIOS, sample_scene
+from pushavoid_trl.envs.orchard.task import PHASES, HarvestTask, RewardConfig
+
+__all__ = ["HarvestTask", "RewardConfig", "PHASES", "SCENARIOS", "LAB_SCENARIOS", "sample_scene"]

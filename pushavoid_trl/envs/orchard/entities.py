@@ -1,0 +1,284 @@
+"""Composer entities of the orchard: each owns its MJCF and its observables.
+
+Collision bits (contype / conaffinity), chosen so that the task's explicit contact pairs (Table 2 friction)
+are the only contacts between fingers, fruit and flexible branches:
+
+    robot links   1 / 0      trunk, rigid branches, bin, floor   2 / 1
+    fingers       8 / 2      flexible branch segments            4 / 1
+    fruit        16 / 0      (fruit touches only through the task's pairs)
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from dm_control import composer, mjcf
+from dm_control.composer.observation import observable
+
+from pushavoid_trl.kinematics import ARM_XML, JOINTS
+from pushavoid_trl.perception.camera import intrinsics_from_fovy, mujoco_camera_pose
+
+ROBOT_BITS = dict(contype=1, conaffinity=0)
+FINGER_BITS = dict(contype=8, conaffinity=2)
+RIGID_BITS = dict(contype=2, conaffinity=1)
+FLEX_BITS = dict(contype=4, conaffinity=1)
+FRUIT_BITS = dict(contype=16, conaffinity=0)
+HIDDEN_Z = -20.0  # unused tree slots are parked below the floor
+
+
+class Arm(composer.Entity):
+    """The RPPR arm of ``assets/arm.xml`` (the file pytorch-kinematics loads too)."""
+
+    def _build(self, name: str = "arm"):
+        self._mjcf_root = mjcf.from_path(str(ARM_XML))
+        self._mjcf_root.model = name
+        self.joints = [self._mjcf_root.find("joint", j) for j in JOINTS]
+        self.actuators = [self._mjcf_root.find("actuator", j) for j in JOINTS]
+        self.tcp_site = self._mjcf_root.find("site", "tcp")
+        self.gripper_mount = self._mjcf_root.find("site", "gripper_mount")
+        self.camera_mount = self._mjcf_root.find("site", "camera_mount")
+        self.link_geoms = self._mjcf_root.find_all("geom")
+
+    def _build_observables(self):
+        return ArmObservables(self)
+
+    @property
+    def mjcf_model(self):
+        return self._mjcf_root
+
+
+class ArmObservables(composer.Observables):
+    @composer.observable
+    def joint_pos(self):
+        return observable.MJCFFeature("qpos", self._entity.joints)
+
+    @composer.observable
+    def joint_vel(self):
+        return observable.MJCFFeature("qvel", self._entity.joints)
+
+    @composer.observable
+    def ee_pos(self):
+        return observable.MJCFFeature("xpos", self._entity.tcp_site)
+
+    @composer.observable
+    def ee_quat(self):
+        def quat(physics):
+            q = np.zeros(4)
+            import mujoco
+
+            mujoco.mju_mat2Quat(q, physics.bind(self._entity.tcp_site).xmat)
+            return q
+
+        return observable.Generic(quat)
+
+
+class Gripper(composer.Entity):
+    """3-finger gripper, 120 mm maximal opening, silicone-like fingers, and an entrapment detector:
+    a cylinder between the fingers that collides with nothing (contype 0) and is queried by distance."""
+
+    TRAVEL = 0.048  # finger travel from open (r = 60 mm) to closed (r = 12 mm)
+
+    def _build(self, name: str = "gripper", r_open: float = 0.060):
+        root = mjcf.RootElement(model=name)
+        root.default.geom.set_attributes(rgba=(0.2, 0.6, 0.3, 1), **ROBOT_BITS)
+        palm = root.worldbody.add("body", name="palm")
+        self.palm = palm
+        self.palm_geom = palm.add("geom", name="palm", type="cylinder", fromto=(0, 0, 0, 0.02, 0, 0), size=(0.065,),
+                                  mass=0.15, rgba=(0.25, 0.25, 0.25, 1))
+        self.fingers, self.finger_geoms, self.finger_joints, self.actuators = [], [], [], []
+        for i, ang in enumerate((math.pi / 2, math.pi / 2 + 2 * math.pi / 3, math.pi / 2 + 4 * math.pi / 3)):
+            cy, sz = math.cos(ang), math.sin(ang)
+            body = palm.add("body", name=f"finger{i}", pos=(0, r_open * cy, r_open * sz))
+            joint = body.add("joint", name=f"finger{i}", type="slide", axis=(0, -cy, -sz),
+                             range=(0, self.TRAVEL), damping=5.0, armature=0.005)
+            geom = body.add("geom", name=f"finger{i}", type="capsule", fromto=(0.02, 0, 0, 0.125, 0, 0),
+                            size=(0.009,), mass=0.03, friction=(0.8, 0.005, 0.0001),
+                            rgba=(0.85, 0.75, 0.55, 1), **FINGER_BITS)
+            act = root.actuator.add("position", name=f"finger{i}", joint=joint, kp=400, kv=10,
+                                    ctrlrange=(0, self.TRAVEL), forcerange=(-40, 40))
+            self.fingers.append(body)
+            self.finger_geoms.append(geom)
+            self.finger_joints.append(joint)
+            self.actuators.append(act)
+        self.detector = palm.add("geom", name="entrapment_detector", type="cylinder",
+                                 fromto=(0.03, 0, 0, 0.115, 0, 0), size=(0.034,), contype=0, conaffinity=0,
+                                 group=3, rgba=(1, 0, 0, 0.15), mass=0.0)
+        self._mjcf_root = root
+
+    def _build_observables(self):
+        return GripperObservables(self)
+
+    @property
+    def mjcf_model(self):
+        return self._mjcf_root
+
+    def closure(self, physics) -> float:
+        return float(np.mean(physics.bind(self.finger_joints).qpos) / self.TRAVEL)
+
+    def set_command(self, physics, closed: bool) -> None:
+        physics.bind(self.actuators).ctrl = self.TRAVEL if closed else 0.0
+
+
+class GripperObservables(composer.Observables):
+    @composer.observable
+    def state(self):
+        return observable.Generic(lambda physics: np.array([self._entity.closure(physics)]))
+
+
+class EyeInHandCamera(composer.Entity):
+    """ToF RGB-D camera, FOV 81 x 56 deg (64 x 40 px keeps square pixels: 2 atan(1.6 tan 28 deg) = 80.8 deg).
+    Depth is z-depth in metres with 0 where there is no return (beyond ``max_range``)."""
+
+    FOVY = 56.0
+
+    def _build(self, name: str = "camera", width: int = 64, height: int = 40, max_range: float = 3.0):
+        root = mjcf.RootElement(model=name)
+        # looks along the mount's +x with +z up (MuJoCo cameras look along their -z, +y up)
+        self.camera = root.worldbody.add("camera", name="eye", pos=(0, 0, 0), xyaxes=(0, -1, 0, 0, 0, 1),
+                                         fovy=self.FOVY)
+        self.width, self.height, self.max_range = width, height, max_range
+        self.K = intrinsics_from_fovy(self.FOVY, width, height)
+        self.cached_depth = np.zeros((height, width), np.float32)
+        self.cached_segmentation = np.full((height, width), -1, np.int32)
+        self._mjcf_root = root
+
+    def _build_observables(self):
+        return CameraObservables(self)
+
+    @property
+    def mjcf_model(self):
+        return self._mjcf_root
+
+    def render_depth(self, physics) -> np.ndarray:
+        d = physics.render(self.height, self.width, camera_id=self.camera.full_identifier, depth=True)
+        d = np.where((d > 0) & (d < self.max_range), d, 0.0)
+        return d.astype(np.float32)
+
+    def render_segmentation(self, physics) -> np.ndarray:
+        seg = physics.render(self.height, self.width, camera_id=self.camera.full_identifier, segmentation=True)
+        import mujoco
+
+        ids = np.where(seg[..., 1] == int(mujoco.mjtObj.mjOBJ_GEOM), seg[..., 0], -1)
+        return ids.astype(np.int32)
+
+    def cache_frame(self, physics) -> None:
+        """Render depth and segmentation once per control step; the observables and the task share them."""
+        self.cached_depth = self.render_depth(physics)
+        self.cached_segmentation = self.render_segmentation(physics)
+
+    def pose(self, physics) -> np.ndarray:
+        cam = physics.bind(self.camera)
+        return mujoco_camera_pose(cam.xpos, cam.xmat).astype(np.float32)
+
+
+class CameraObservables(composer.Observables):
+    @composer.observable
+    def depth(self):
+        return observable.Generic(lambda physics: self._entity.cached_depth)
+
+    @composer.observable
+    def segmentation(self):
+        return observable.Generic(lambda physics: self._entity.cached_segmentation)
+
+    @composer.observable
+    def pose(self):
+        return observable.Generic(self._entity.pose)
+
+    @composer.observable
+    def intrinsics(self):
+        K = self._entity.K.astype(np.float32)
+        return observable.Generic(lambda physics: K)
+
+
+class Tree(composer.Entity):
+    """Trunk, rigid branch slots and flexible branch slots of fixed topology (so geom ids, and with them the
+    semantic lookup, stay fixed); a scenario places, sizes or parks each slot at episode start.
+
+    A flexible branch is a chain of capsule segments, each on two hinges (bend about both axes normal to the
+    segment) with k_theta = 12 N m/rad, c_theta = 0.6 N m s/rad (Table 2); contacts on branches use the
+    compliance k_b = 1.2e4, c_b = 1.2e2 as solref (-stiffness, -damping)."""
+
+    def _build(self, name: str = "tree", n_rigid: int = 3, n_flexible: int = 4, n_segments: int = 6,
+               k_theta: float = 12.0, c_theta: float = 0.6, k_b: float = 1.2e4, c_b: float = 1.2e2,
+               trunk_height: float = 2.5, trunk_radius: float = 0.05):
+        root = mjcf.RootElement(model=name)
+        solref = (-k_b, -c_b)
+        bark = (0.45, 0.3, 0.18, 1)
+        self.trunk = root.worldbody.add("body", name="trunk")
+        self.trunk_geom = self.trunk.add("geom", name="trunk", type="capsule", fromto=(0, 0, 0, 0, 0, trunk_height),
+                                         size=(trunk_radius,), rgba=bark, solref=solref, **RIGID_BITS)
+        self.rigid, self.rigid_geoms = [], []
+        for i in range(n_rigid):
+            b = root.worldbody.add("body", name=f"rigid{i}", pos=(0, 0, HIDDEN_Z))
+            g = b.add("geom", name=f"rigid{i}", type="capsule", fromto=(0, 0, 0, 0.5, 0, 0), size=(0.03,),
+                      rgba=bark, solref=solref, **RIGID_BITS)
+            self.rigid.append(b)
+            self.rigid_geoms.append(g)
+        self.flexible, self.flex_geoms, self.flex_joints = [], [], []
+        seg_len = 0.1
+        for i in range(n_flexible):
+            parent = root.worldbody.add("body", name=f"flex{i}", pos=(0, 0, HIDDEN_Z))
+            self.flexible.append(parent)
+            geoms, joints = [], []
+            for s in range(n_segments):
+                body = parent.add("body", name=f"flex{i}_s{s}", pos=(0 if s == 0 else seg_len, 0, 0))
+                for ax, axis in (("y", (0, 1, 0)), ("z", (0, 0, 1))):
+                    joints.append(body.add("joint", name=f"flex{i}_s{s}_{ax}", type="hinge", axis=axis,
+                                           stiffness=k_theta, damping=c_theta, armature=0.002,
+                                           range=(-1.2, 1.2)))
+                geoms.append(body.add("geom", name=f"flex{i}_s{s}", type="capsule",
+                                      fromto=(0, 0, 0, seg_len, 0, 0), size=(0.012,), mass=0.04,
+                                      rgba=(0.35, 0.6, 0.2, 1), solref=solref, **FLEX_BITS))
+                parent = body
+            self.flex_geoms.append(geoms)
+            self.flex_joints.append(joints)
+        self.spur = root.worldbody.add("body", name="spur", pos=(0, 0, HIDDEN_Z))
+        self.spur.add("geom", name="spur", type="sphere", size=(0.004,), contype=0, conaffinity=0, group=3)
+        self._mjcf_root = root
+
+    @property
+    def mjcf_model(self):
+        return self._mjcf_root
+
+    @property
+    def all_flex_geoms(self):
+        return [g for gs in self.flex_geoms for g in gs]
+
+
+class Fruit(composer.Entity):
+    """An apple (radius 35-45 mm, set per episode) on a free joint; its stem is the task's weld to the spur."""
+
+    def _build(self, name: str = "fruit", radius: float = 0.04):
+        root = mjcf.RootElement(model=name)
+        self.body = root.worldbody.add("body", name="apple")
+        self.geom = self.body.add("geom", name="apple", type="sphere", size=(radius,), mass=0.2,
+                                  rgba=(0.8, 0.1, 0.1, 1), **FRUIT_BITS)
+        self._mjcf_root = root
+
+    @property
+    def mjcf_model(self):
+        return self._mjcf_root
+
+
+class Bin(composer.Entity):
+    """An open box that fruit is released into."""
+
+    def _build(self, name: str = "bin", half: tuple[float, float, float] = (0.14, 0.14, 0.1)):
+        root = mjcf.RootElement(model=name)
+        hx, hy, hz = half
+        t = 0.01
+        body = root.worldbody.add("body", name="bin")
+        c = dict(rgba=(0.3, 0.35, 0.8, 1), **RIGID_BITS)
+        self.geoms = [
+            body.add("geom", name="bottom", type="box", size=(hx, hy, t), pos=(0, 0, t), **c),
+            body.add("geom", name="wall_px", type="box", size=(t, hy, hz), pos=(hx, 0, hz), **c),
+            body.add("geom", name="wall_nx", type="box", size=(t, hy, hz), pos=(-hx, 0, hz), **c),
+            body.add("geom", name="wall_py", type="box", size=(hx, t, hz), pos=(0, hy, hz), **c),
+            body.add("geom", name="wall_ny", type="box", size=(hx, t, hz), pos=(0, -hy, hz), **c),
+        ]
+        self.half = np.array(half)
+        self._mjcf_root = root
+
+    @property
+    def mjcf_model(self):
+        return self._mjcf_root

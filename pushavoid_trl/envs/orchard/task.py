@@ -1,0 +1,464 @@
+"""HarvestTask: the composer task that owns the episode logic, the phases and the six reward terms.
+
+Phases are event-driven (paper section 3.2): Observation (fruit not yet localized) -> Approach (fruit seen,
+moving to the pre-grasp pose) -> Grasping (close executed with the fruit in the graspable region) ->
+Placing (three-finger closure detected; the fruit is carried) -> success when released over the bin.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields
+
+import mujoco
+import numpy as np
+import torch
+from dm_control import composer, mjcf
+from dm_env import specs
+from dm_control.composer.observation import observable
+
+from pushavoid_trl.envs.orchard import scenarios as sc
+from pushavoid_trl.envs.orchard.entities import (
+    HIDDEN_Z, RIGID_BITS, Arm, Bin, EyeInHandCamera, Fruit, Gripper, Tree,
+)
+from pushavoid_trl.kinematics import CLOSE, OPEN, PRIMITIVE_DIRECTIONS, STEP, ArmKinematics
+from pushavoid_trl.perception import classes
+
+OBSERVATION, APPROACH, GRASPING, PLACING = range(4)
+PHASES = ("observation", "approach", "grasping", "placing")
+BIN_POS = np.array([0.35, -0.55, 0.0])
+
+
+@dataclass
+class RewardConfig:
+    """Coefficients of section 2.6; their order must respect k_sc > sigma_danger > (k_g, k_p, k_t, gamma_t)."""
+
+    k_g: float = 4.0  # per metre of progress to the current phase's target
+    k_p: float = 4.0  # per metre of progress to the fruit (Approach, Grasping)
+    k_t: float = 4.0  # per metre of progress to the bin (Placing)
+    k_sc: float = 25.0  # per completed phase
+    gamma_t: float = 1e-4  # r_time = -gamma_t * t
+    sigma_danger: float = 5.0  # entrapment or rigid contact in a step
+
+    def __post_init__(self):
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
+                raise ValueError(f"reward.{f.name} must be a finite number >= 0, got {v!r}")
+        if not self.k_sc > self.sigma_danger > max(self.k_g, self.k_p, self.k_t, self.gamma_t):
+            raise ValueError(
+                "reward coefficients break the paper's priority k_sc > sigma_danger > k_g, k_p, k_t, gamma_t: "
+                f"k_sc={self.k_sc}, sigma_danger={self.sigma_danger}, k_g={self.k_g}, k_p={self.k_p}, "
+                f"k_t={self.k_t}, gamma_t={self.gamma_t}"
+            )
+
+
+def _quat_x_to(direction: np.ndarray) -> np.ndarray:
+    """Quaternion (wxyz) that turns the +x axis onto ``direction``."""
+    d = direction / np.linalg.norm(direction)
+    x = np.array([1.0, 0.0, 0.0])
+    axis = np.cross(x, d)
+    s, c = np.linalg.norm(axis), float(x @ d)
+    if s < 1e-9:
+        return np.array([1.0, 0, 0, 0]) if c > 0 else np.array([0.0, 0, 0, 1])
+    angle = math.atan2(s, c)
+    axis = axis / s
+    return np.concatenate([[math.cos(angle / 2)], axis * math.sin(angle / 2)])
+
+
+class HarvestTask(composer.Task):
+    """One fruit, one tree, one arm: reach the fruit behind its branches, grasp it, detach it, bin it."""
+
+    def __init__(self, scenario: str = "random", reward: RewardConfig | None = None, camera_width: int = 64,
+                 camera_height: int = 40, control_timestep: float = 0.05, physics_timestep: float = 0.002,
+                 grasp_radius: float = 0.03, stem_break_force: float = 15.0, stem_break_distance: float = 0.015,
+                 pregrasp_standoff: float = 0.12):
+        if scenario not in sc.SCENARIOS:
+            raise ValueError(f"unknown scenario {scenario!r}; expected one of {sc.SCENARIOS}")
+        self.scenario = scenario
+        self.reward_cfg = reward or RewardConfig()
+        self.grasp_radius = grasp_radius
+        self.stem_break_force = stem_break_force
+        self.stem_break_distance = stem_break_distance
+        self.pregrasp_standoff = pregrasp_standoff
+        self.kin = ArmKinematics()
+
+        self._arena = composer.Arena()
+        root = self._arena.mjcf_model
+        root.option.integrator = "implicitfast"
+        root.option.cone = "elliptic"
+        root.visual.quality.shadowsize = 0  # shadows cost 20x in RGB renders and carry no information here
+        root.worldbody.add("light", pos=(0.3, 0, 3.0), dir=(0.2, 0, -1), directional=True)
+        root.worldbody.add("geom", name="floor", type="plane", size=(3, 3, 0.1), rgba=(0.35, 0.3, 0.25, 1),
+                           **RIGID_BITS)
+
+        self.arm = Arm()
+        self.gripper = Gripper()
+        self.camera = EyeInHandCamera(width=camera_width, height=camera_height)
+        self.arm.attach(self.gripper, attach_site=self.arm.gripper_mount)
+        self.arm.attach(self.camera, attach_site=self.arm.camera_mount)
+        self._arena.attach(self.arm)
+        self.tree = Tree()
+        self._arena.attach(self.tree)
+        self.bin = Bin()
+        self._arena.attach(self.bin).pos = BIN_POS
+        self.fruit = Fruit()
+        self._arena.add_free_entity(self.fruit)
+
+        # Interaction parameters between entities belong to the task (Table 2 friction pairs).
+        fingers = self.gripper.finger_geoms + [self.gripper.palm_geom]
+        flex = self.tree.all_flex_geoms
+        for g in fingers:
+            root.contact.add("pair", geom1=self.fruit.geom, geom2=g, condim=4, friction=(0.80, 0.80, 0.005, 1e-4, 1e-4))
+            for b in flex:
+                root.contact.add("pair", geom1=g, geom2=b, condim=3, friction=(0.60, 0.60, 0.005, 1e-4, 1e-4))
+        for b in flex:
+            root.contact.add("pair", geom1=self.fruit.geom, geom2=b, condim=3, friction=(0.35, 0.35, 0.005, 1e-4, 1e-4))
+        for b in self.bin.geoms:
+            root.contact.add("pair", geom1=self.fruit.geom, geom2=b, condim=3, friction=(0.5, 0.5, 0.005, 1e-4, 1e-4))
+        # the stem (breaks on pull) and the grasp (holds a detected three-finger grasp firmly, so that carrying
+        # the fruit does not hinge on friction tuning; the fingers still close and collide physically)
+        self._stem = root.equality.add("weld", name="stem", body1=self.tree.spur, body2=self.fruit.body,
+                                       solref=(0.02, 1.0))
+        self._grasp = root.equality.add("weld", name="grasp", body1=self.gripper.palm, body2=self.fruit.body,
+                                        active=False, solref=(0.01, 1.0))
+
+        for obs in (self.arm.observables, self.gripper.observables, self.camera.observables):
+            for o in obs.as_dict().values():
+                o.enabled = True
+        self._task_observables = {
+            "task/phase": observable.Generic(lambda p: np.array([self._phase], dtype=np.int64)),
+            "info/rigid_contact": observable.Generic(lambda p: np.array([self._rigid_contact])),
+            "info/entrapment": observable.Generic(lambda p: np.array([self._entrapment])),
+            "info/grasped": observable.Generic(lambda p: np.array([self._ever_grasped])),
+            "info/harvested": observable.Generic(lambda p: np.array([self._harvested])),
+            "info/diverged": observable.Generic(lambda p: np.array([self._diverged])),
+            "info/localized": observable.Generic(lambda p: np.array([self._localized])),
+            "info/sim_time": observable.Generic(lambda p: np.array([self._sim_time], dtype=np.float32)),
+            "info/fruit_pos": observable.Generic(
+                lambda p: np.asarray(p.bind(self.fruit.body).xpos, dtype=np.float32).copy()),
+        }
+        for o in self._task_observables.values():
+            o.enabled = True
+        self.set_timesteps(control_timestep=control_timestep, physics_timestep=physics_timestep)
+        self._reset_state()
+
+    # ------------------------------------------------------------------------------- composer API
+    @property
+    def root_entity(self):
+        return self._arena
+
+    def action_spec(self, physics):
+        """One primitive index: 0 +x, 1 -x, 2 +y, 3 -y, 4 +z, 5 -z, 6 open, 7 close."""
+        return specs.DiscreteArray(8, dtype=np.int64, name="primitive")
+
+    @property
+    def task_observables(self):
+        return self._task_observables
+
+    def _reset_state(self):
+        self._phase = OBSERVATION
+        self._rigid_contact = self._entrapment = self._grasped = self._ever_grasped = False
+        self._harvested = self._diverged = self._dropped = self._localized = self._stem_broken = False
+        self._sim_time = 0.0
+        self._steps = 0
+        self._reward = 0.0
+        self._reward_terms: dict[str, float] = {}
+        self.scene: sc.Scene | None = None
+
+    def after_compile(self, physics, random_state):
+        m = physics.model
+        ids = lambda elems: np.array([physics.bind(e).element_id for e in elems], dtype=np.int64)
+        ngeom = m.ngeom
+        self._robot_mask = np.zeros(ngeom, bool)
+        self._robot_mask[ids(self.arm.link_geoms + self.gripper.finger_geoms + [self.gripper.palm_geom])] = True
+        self._rigid_mask = np.zeros(ngeom, bool)
+        self._rigid_mask[ids([self.tree.trunk_geom] + self.tree.rigid_geoms)] = True
+        self._flex_ids = ids(self.tree.all_flex_geoms)
+        self._tree_ids = np.concatenate([ids([self.tree.trunk_geom] + self.tree.rigid_geoms), self._flex_ids])
+        self._finger_ids = ids(self.gripper.finger_geoms)
+        self._fruit_id = int(physics.bind(self.fruit.geom).element_id)
+        self._detector_id = int(physics.bind(self.gripper.detector).element_id)
+        self._stem_id = int(physics.bind(self._stem).element_id)
+        self._grasp_id = int(physics.bind(self._grasp).element_id)
+        gc = np.zeros(ngeom, np.int64)
+        gc[ids([self.tree.trunk_geom] + self.tree.rigid_geoms)] = classes.RIGID
+        gc[self._flex_ids] = classes.FLEXIBLE
+        gc[self._fruit_id] = classes.FRUIT
+        self.geom_classes = gc
+
+    def initialize_episode(self, physics, random_state):
+        self._reset_state()
+        self.scene = scene = sc.sample_scene(self.scenario, random_state)
+        self._apply_scene(physics, scene)
+        q0 = self.kin.observation_configuration(scene.fruit, standoff=sc.OBSERVATION_STANDOFF)
+        physics.bind(self.arm.joints).qpos = q0
+        physics.bind(self.arm.joints).qvel = 0.0
+        physics.bind(self.arm.actuators).ctrl = q0
+        physics.bind(self.gripper.finger_joints).qpos = 0.0
+        self.gripper.set_command(physics, closed=False)
+        self._q_cmd = q0.copy()
+        physics.data.eq_active[self._stem_id] = 1
+        physics.data.eq_active[self._grasp_id] = 0
+        physics.forward()
+        self._fruit_rest = physics.bind(self.fruit.body).xpos.copy()
+        self._set_weld(physics, self._stem_id, self.tree.spur, self.fruit.body)
+        self._warnings = int(physics.data.warning.number.sum())
+        self._render(physics)
+        self._prev_dist = self._distances(physics)
+
+    def _apply_scene(self, physics, scene: sc.Scene) -> None:
+        t = self.tree
+        physics.bind(t.trunk).pos = scene.trunk
+        for i, (body, geom) in enumerate(zip(t.rigid, t.rigid_geoms)):
+            if i < len(scene.rigid):
+                rb = scene.rigid[i]
+                length = float(np.linalg.norm(rb.end - rb.start))
+                physics.bind(body).pos = rb.start
+                physics.bind(body).quat = _quat_x_to(rb.end - rb.start)
+                self._resize_capsule(physics, geom, rb.radius, length)
+            elif i < len(scene.rigid) + len(scene.neighbours):
+                # neighbour trunks of the row (spacing 1.0 m) reuse the rigid slots, standing upright
+                physics.bind(body).pos = scene.neighbours[i - len(scene.rigid)]
+                physics.bind(body).quat = _quat_x_to(np.array([0.0, 0.0, 1.0]))
+                self._resize_capsule(physics, geom, sc.TRUNK_RADIUS, sc.TREE_HEIGHT)
+            else:
+                physics.bind(body).pos = (3.0 + i, 0.0, HIDDEN_Z)
+        for i, (parent, geoms) in enumerate(zip(t.flexible, t.flex_geoms)):
+            joints = physics.bind(t.flex_joints[i])
+            joints.qpos = 0.0
+            joints.qvel = 0.0
+            if i < len(scene.flexible):
+                fb = scene.flexible[i]
+                physics.bind(parent).pos = fb.root
+                physics.bind(parent).quat = _quat_x_to(fb.direction)
+                for s, g in enumerate(geoms):
+                    if s > 0:
+                        physics.bind(g.parent).pos = (fb.seg_len, 0.0, 0.0)
+                    self._resize_capsule(physics, g, fb.radius, fb.seg_len)
+            else:
+                physics.bind(parent).pos = (-3.0 - i, 0.0, HIDDEN_Z)
+        physics.bind(t.spur).pos = scene.fruit + np.array([0.0, 0.0, scene.fruit_radius + 0.03])
+        fg = physics.bind(self.fruit.geom)
+        fg.size = (scene.fruit_radius, 0, 0)
+        fg.rbound = scene.fruit_radius
+        fg.aabb = (0, 0, 0, scene.fruit_radius, scene.fruit_radius, scene.fruit_radius)
+        self.fruit.set_pose(physics, position=scene.fruit, quaternion=(1.0, 0.0, 0.0, 0.0))
+        self.fruit.set_velocity(physics, velocity=(0, 0, 0), angular_velocity=(0, 0, 0))
+
+    @staticmethod
+    def _resize_capsule(physics, geom, radius: float, length: float) -> None:
+        """Capsule from the body origin along +x: MuJoCo stores it as a z-capsule centred at length/2."""
+        g = physics.bind(geom)
+        g.size = (radius, length / 2, 0)
+        g.pos = (length / 2, 0, 0)
+        g.rbound = length / 2 + radius
+        g.aabb = (0, 0, 0, radius, radius, length / 2 + radius)
+
+    @staticmethod
+    def _set_weld(physics, eq_id: int, body1, body2) -> None:
+        """Weld body2 to body1 at their current relative pose (eq_data: anchor, relpos, relquat, torquescale)."""
+        b1, b2 = physics.bind(body1), physics.bind(body2)
+        R1 = b1.xmat.reshape(3, 3)
+        R2 = b2.xmat.reshape(3, 3)
+        relquat = np.zeros(4)
+        mujoco.mju_mat2Quat(relquat, (R1.T @ R2).flatten())
+        data = physics.model.eq_data[eq_id]
+        data[0:3] = 0.0
+        data[3:6] = R1.T @ (b2.xpos - b1.xpos)
+        data[6:10] = relquat
+        data[10] = 1.0
+
+    # -------------------------------------------------------------------------------------- steps
+    def before_step(self, physics, action, random_state):
+        a = np.asarray(action)
+        if a.shape not in ((), (1,)) or not np.issubdtype(a.dtype, np.integer):
+            raise ValueError(f"action must be one primitive index (int, shape () or (1,)), got shape "
+                             f"{a.shape} dtype {a.dtype}: {a!r}")
+        a = int(a.reshape(()))
+        if not 0 <= a < 8:
+            raise ValueError(f"primitive index must be in 0..7, got {a}")
+        self._action = a
+        self._saved_state = physics.get_state().copy()
+        self._saved_ctrl = physics.data.ctrl.copy()
+        self._step_rigid = self._step_entrap = False
+        if a < OPEN:
+            q_meas = physics.bind(self.arm.joints).qpos.copy()
+            # integrate on the commanded configuration, re-synchronising when the arm is held back (contact),
+            # so that the commanded target never runs away from a blocked arm
+            if np.max(np.abs(q_meas - self._q_cmd) * np.array([0.8, 1.0, 1.0, 0.0])) > 0.005:
+                self._q_cmd = q_meas
+            dx = (PRIMITIVE_DIRECTIONS[a] * STEP).double()
+            q_new = self.kin.ik_step(torch.as_tensor(self._q_cmd, dtype=torch.float32), dx.float())
+            self._q_cmd = q_new.double().numpy()
+            physics.bind(self.arm.actuators).ctrl = self._q_cmd
+        else:
+            self.gripper.set_command(physics, closed=(a == CLOSE))
+
+    def after_substep(self, physics, random_state):
+        d = physics.data
+        if d.ncon:
+            g = d.contact.geom[: d.ncon]
+            g1, g2 = g[:, 0], g[:, 1]
+            hit = (self._robot_mask[g1] & self._rigid_mask[g2]) | (self._robot_mask[g2] & self._rigid_mask[g1])
+            if hit.any():
+                self._step_rigid = True
+
+    def after_step(self, physics, random_state):
+        self._steps += 1
+        self._sim_time = self._steps * self.control_timestep
+        d = physics.data
+        warnings = int(d.warning.number.sum())
+        finite = np.isfinite(d.qpos).all() and np.isfinite(d.qvel).all()
+        if warnings > self._warnings or not finite:
+            # physics diverged: keep the last good state so that observations stay finite, and flag it
+            self._warnings = warnings
+            physics.set_state(self._saved_state)
+            d.ctrl[:] = self._saved_ctrl
+            physics.forward()
+            self._diverged = True
+            self._reward = 0.0
+            return
+        self._rigid_contact = self._step_rigid
+        self._entrapment = self._check_entrapment(physics)
+        self._step_entrap = self._entrapment
+        completed = 0
+        a = self._action
+
+        if self._phase == OBSERVATION:
+            self._render(physics)
+            if self._localized:
+                self._phase = APPROACH
+                completed += 1
+        else:
+            self._render(physics)
+        tcp = physics.bind(self.arm.tcp_site).xpos
+        fruit = physics.bind(self.fruit.body).xpos
+        if a == CLOSE and not self._grasped and self._phase in (APPROACH, GRASPING):
+            if np.linalg.norm(tcp - fruit) < self.grasp_radius:
+                if self._phase == APPROACH:
+                    self._phase = GRASPING
+                    completed += 1
+        if (not self._grasped and self._phase == GRASPING and a == CLOSE and self._fingers_on_fruit(physics) >= 2
+                and np.linalg.norm(tcp - fruit) < self.grasp_radius + 0.01):
+            self._grasped = self._ever_grasped = True
+            self._set_weld(physics, self._grasp_id, self.gripper.palm, self.fruit.body)
+            d.eq_active[self._grasp_id] = 1
+            self._phase = PLACING
+            completed += 1
+        if self._grasped and not self._stem_broken:
+            pull = np.linalg.norm(fruit - self._fruit_rest)
+            if self._stem_force(physics) > self.stem_break_force or pull > self.stem_break_distance:
+                d.eq_active[self._stem_id] = 0
+                self._stem_broken = True
+        if a == OPEN and self._grasped:
+            d.eq_active[self._grasp_id] = 0
+            self._grasped = False
+            if self._stem_broken and self._in_bin(fruit):
+                self._harvested = True
+                completed += 1
+            elif self._stem_broken:
+                self._dropped = True
+            else:
+                self._phase = GRASPING  # released while still on the stem: the fruit still hangs there
+        if a == OPEN and self._phase == GRASPING and not self._grasped:
+            pass  # re-opening to retry is allowed
+
+        dist = self._distances(physics)
+        prev = self._prev_dist
+        r = self.reward_cfg
+        terms = {
+            "r_g": r.k_g * (prev["goal"] - dist["goal"]) if prev["phase"] == self._phase else 0.0,
+            "r_p": r.k_p * (prev["fruit"] - dist["fruit"]) if self._phase in (APPROACH, GRASPING) else 0.0,
+            "r_place": r.k_t * (prev["bin"] - dist["bin"]) if self._phase == PLACING and prev["phase"] == PLACING else 0.0,
+            "r_sc": r.k_sc * completed,
+            "r_time": -r.gamma_t * self._steps,
+            "r_danger": -r.sigma_danger * float(self._entrapment or self._rigid_contact),
+        }
+        self._reward_terms = terms
+        self._reward = float(sum(terms.values()))
+        self._prev_dist = dist
+
+    def _render(self, physics) -> None:
+        self.camera.cache_frame(physics)
+        seg = self.camera.cached_segmentation
+        if not self._localized and (seg == self._fruit_id).any():
+            self._localized = True
+
+    def _distances(self, physics) -> dict:
+        tcp = physics.bind(self.arm.tcp_site).xpos
+        fruit = physics.bind(self.fruit.body).xpos
+        goal = self.phase_target(physics)
+        return {"phase": self._phase, "goal": float(np.linalg.norm(tcp - goal)),
+                "fruit": float(np.linalg.norm(tcp - fruit)), "bin": float(np.linalg.norm(tcp - self.bin_drop_point))}
+
+    @property
+    def bin_drop_point(self) -> np.ndarray:
+        return BIN_POS + np.array([0.0, 0.0, 0.4])
+
+    def pregrasp_point(self, physics) -> np.ndarray:
+        fruit = physics.bind(self.fruit.body).xpos.copy()
+        horiz = np.append(fruit[:2] / np.linalg.norm(fruit[:2]), 0.0)
+        return fruit - horiz * self.pregrasp_standoff
+
+    def phase_target(self, physics) -> np.ndarray:
+        if self._phase in (OBSERVATION, APPROACH):
+            return self.pregrasp_point(physics)
+        if self._phase == GRASPING:
+            return physics.bind(self.fruit.body).xpos.copy()
+        return self.bin_drop_point
+
+    def _in_bin(self, p: np.ndarray) -> bool:
+        rel = p - BIN_POS
+        return bool(abs(rel[0]) < self.bin.half[0] and abs(rel[1]) < self.bin.half[1] and 0.0 < rel[2] < 0.8)
+
+    def _fingers_on_fruit(self, physics) -> int:
+        d = physics.data
+        if not d.ncon:
+            return 0
+        g = d.contact.geom[: d.ncon]
+        fr = (g[:, 0] == self._fruit_id) | (g[:, 1] == self._fruit_id)
+        other = np.where(g[:, 0] == self._fruit_id, g[:, 1], g[:, 0])[fr]
+        return int(np.isin(self._finger_ids, other).sum())
+
+    def _stem_force(self, physics) -> float:
+        d = physics.data
+        rows = (d.efc_type == int(mujoco.mjtConstraint.mjCNSTR_EQUALITY)) & (d.efc_id == self._stem_id)
+        return float(np.linalg.norm(d.efc_force[rows][:3])) if rows.any() else 0.0
+
+    def _check_entrapment(self, physics) -> bool:
+        """A branch (flexible or rigid) inside the detector volume between the fingers."""
+        m, d = physics.model, physics.data
+        det = d.geom_xpos[self._detector_id]
+        near = self._tree_ids[np.linalg.norm(d.geom_xpos[self._tree_ids] - det, axis=1)
+                              < m.geom_rbound[self._tree_ids] + 0.1]
+        for gid in near:
+            if mujoco.mj_geomDistance(m.ptr, d.ptr, self._detector_id, int(gid), 0.05, None) < 0.0:
+                return True
+        return False
+
+    # ----------------------------------------------------------------------------------- rewards
+    def get_reward(self, physics):
+        return self._reward
+
+    def get_discount(self, physics):
+        return 0.0 if (self._harvested or self._dropped) else 1.0
+
+    def should_terminate_episode(self, physics):
+        return self._harvested or self._dropped or self._diverged
+
+    # ------------------------------------------------------------------------------- inspection
+    @property
+    def phase(self) -> int:
+        return self._phase
+
+    @property
+    def reward_terms(self) -> dict:
+        return dict(self._reward_terms)
+
+    @property
+    def grasped(self) -> bool:
+        return self._grasped
+
+    @property
+    def dropped(self) -> bool:
+        return self._dropped
