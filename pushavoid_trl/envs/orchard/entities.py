@@ -26,6 +26,11 @@ FRUIT_BITS = dict(contype=16, conaffinity=0)
 HIDDEN_Z = -20.0  # unused tree slots are parked below the floor
 
 
+def _f32(value, random_state=None):
+    """Observables are float32 like the rest of the pipeline (a corruptor is composer's post-process hook)."""
+    return np.asarray(value, dtype=np.float32)
+
+
 class Arm(composer.Entity):
     """The RPPR arm of ``assets/arm.xml`` (the file pytorch-kinematics loads too)."""
 
@@ -50,15 +55,15 @@ class Arm(composer.Entity):
 class ArmObservables(composer.Observables):
     @composer.observable
     def joint_pos(self):
-        return observable.MJCFFeature("qpos", self._entity.joints)
+        return observable.MJCFFeature("qpos", self._entity.joints, corruptor=_f32)
 
     @composer.observable
     def joint_vel(self):
-        return observable.MJCFFeature("qvel", self._entity.joints)
+        return observable.MJCFFeature("qvel", self._entity.joints, corruptor=_f32)
 
     @composer.observable
     def ee_pos(self):
-        return observable.MJCFFeature("xpos", self._entity.tcp_site)
+        return observable.MJCFFeature("xpos", self._entity.tcp_site, corruptor=_f32)
 
     @composer.observable
     def ee_quat(self):
@@ -67,7 +72,7 @@ class ArmObservables(composer.Observables):
             import mujoco
 
             mujoco.mju_mat2Quat(q, physics.bind(self._entity.tcp_site).xmat)
-            return q
+            return q.astype(np.float32)
 
         return observable.Generic(quat)
 
@@ -122,7 +127,7 @@ class Gripper(composer.Entity):
 class GripperObservables(composer.Observables):
     @composer.observable
     def state(self):
-        return observable.Generic(lambda physics: np.array([self._entity.closure(physics)]))
+        return observable.Generic(lambda physics: np.array([self._entity.closure(physics)], np.float32))
 
 
 class EyeInHandCamera(composer.Entity):

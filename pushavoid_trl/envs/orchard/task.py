@@ -393,7 +393,7 @@ class HarvestTask(composer.Task):
 
     @property
     def bin_drop_point(self) -> np.ndarray:
-        return BIN_POS + np.array([0.0, 0.0, 0.4])
+        return BIN_POS + np.array([0.0, 0.0, 0.6])
 
     def pregrasp_point(self, physics) -> np.ndarray:
         fruit = physics.bind(self.fruit.body).xpos.copy()
