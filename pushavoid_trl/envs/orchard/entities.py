@@ -203,7 +203,7 @@ class Tree(composer.Entity):
     segment) with k_theta = 12 N m/rad, c_theta = 0.6 N m s/rad (Table 2); contacts on branches use the
     compliance k_b = 1.2e4, c_b = 1.2e2 as solref (-stiffness, -damping)."""
 
-    def _build(self, name: str = "tree", n_rigid: int = 3, n_flexible: int = 4, n_segments: int = 6,
+    def _build(self, name: str = "tree", n_rigid: int = 5, n_flexible: int = 4, n_segments: int = 6,
                k_theta: float = 12.0, c_theta: float = 0.6, k_b: float = 1.2e4, c_b: float = 1.2e2,
                trunk_height: float = 2.5, trunk_radius: float = 0.05):
         root = mjcf.RootElement(model=name)

@@ -6,6 +6,7 @@ Placing (three-finger closure detected; the fruit is carried) -> success when re
 """
 from __future__ import annotations
 
+import contextlib
 import math
 from dataclasses import dataclass, fields
 
@@ -65,6 +66,16 @@ def _quat_x_to(direction: np.ndarray) -> np.ndarray:
     return np.concatenate([[math.cos(angle / 2)], axis * math.sin(angle / 2)])
 
 
+def _look_at_xyaxes(eye, target) -> tuple:
+    """MuJoCo camera xyaxes that look from ``eye`` at ``target`` with +z up (cameras look along -z)."""
+    f = np.asarray(target, float) - np.asarray(eye, float)
+    f /= np.linalg.norm(f)
+    x = np.cross(f, [0.0, 0.0, 1.0])
+    x /= np.linalg.norm(x)
+    y = np.cross(x, f)
+    return tuple(np.concatenate([x, y]).round(6))
+
+
 class HarvestTask(composer.Task):
     """One fruit, one tree, one arm: reach the fruit behind its branches, grasp it, detach it, bin it."""
 
@@ -88,6 +99,8 @@ class HarvestTask(composer.Task):
         root.option.cone = "elliptic"
         root.visual.quality.shadowsize = 0  # shadows cost 20x in RGB renders and carry no information here
         root.worldbody.add("light", pos=(0.3, 0, 3.0), dir=(0.2, 0, -1), directional=True)
+        self.overview = root.worldbody.add("camera", name="overview", pos=(-0.25, 1.45, 1.95),
+                                           xyaxes=_look_at_xyaxes((-0.25, 1.45, 1.95), (0.7, 0.0, 1.05)))
         root.worldbody.add("geom", name="floor", type="plane", size=(3, 3, 0.1), rgba=(0.35, 0.3, 0.25, 1),
                            **RIGID_BITS)
 
@@ -200,11 +213,13 @@ class HarvestTask(composer.Task):
         physics.data.eq_active[self._stem_id] = 1
         physics.data.eq_active[self._grasp_id] = 0
         physics.forward()
+        self._balance_branches(physics)
         self._fruit_rest = physics.bind(self.fruit.body).xpos.copy()
         self._set_weld(physics, self._stem_id, self.tree.spur, self.fruit.body)
         self._warnings = int(physics.data.warning.number.sum())
         self._render(physics)
         self._prev_dist = self._distances(physics)
+        self._save_good_state(physics)
 
     def _apply_scene(self, physics, scene: sc.Scene) -> None:
         t = self.tree
@@ -245,6 +260,14 @@ class HarvestTask(composer.Task):
         self.fruit.set_pose(physics, position=scene.fruit, quaternion=(1.0, 0.0, 0.0, 0.0))
         self.fruit.set_velocity(physics, velocity=(0, 0, 0), angular_velocity=(0, 0, 0))
 
+    def _balance_branches(self, physics) -> None:
+        """Set each branch hinge's spring reference so that the sampled straight branch is the equilibrium under
+        gravity: k (q - q_ref) + bias(q) = 0 at q = 0 gives q_ref = bias / k. The scene is then at rest at t = 0,
+        exactly as sampled, and a pushed branch springs back to it."""
+        joints = physics.bind([j for js in self.tree.flex_joints for j in js])
+        bias = physics.data.qfrc_bias[joints.dofadr]
+        physics.model.qpos_spring[joints.qposadr] = bias / joints.stiffness
+
     @staticmethod
     def _resize_capsule(physics, geom, radius: float, length: float) -> None:
         """Capsule from the body origin along +x: MuJoCo stores it as a z-capsule centred at length/2."""
@@ -278,8 +301,10 @@ class HarvestTask(composer.Task):
         if not 0 <= a < 8:
             raise ValueError(f"primitive index must be in 0..7, got {a}")
         self._action = a
-        self._saved_state = physics.get_state().copy()
-        self._saved_ctrl = physics.data.ctrl.copy()
+        # MuJoCo resets the state on a bad qacc/qpos and dm_control would raise mid-step, which leaves composer's
+        # observation schedule stale; the task handles divergence itself in after_step instead.
+        self._suppress = contextlib.ExitStack()
+        self._suppress.enter_context(physics.suppress_physics_errors())
         self._step_rigid = self._step_entrap = False
         if a < OPEN:
             q_meas = physics.bind(self.arm.joints).qpos.copy()
@@ -304,6 +329,7 @@ class HarvestTask(composer.Task):
                 self._step_rigid = True
 
     def after_step(self, physics, random_state):
+        self._suppress.close()
         self._steps += 1
         self._sim_time = self._steps * self.control_timestep
         d = physics.data
@@ -312,8 +338,8 @@ class HarvestTask(composer.Task):
         if warnings > self._warnings or not finite:
             # physics diverged: keep the last good state so that observations stay finite, and flag it
             self._warnings = warnings
-            physics.set_state(self._saved_state)
-            d.ctrl[:] = self._saved_ctrl
+            physics.set_state(self._good_state)
+            d.ctrl[:] = self._good_ctrl
             physics.forward()
             self._diverged = True
             self._reward = 0.0
@@ -377,6 +403,12 @@ class HarvestTask(composer.Task):
         self._reward_terms = terms
         self._reward = float(sum(terms.values()))
         self._prev_dist = dist
+        self._save_good_state(physics)
+
+    def _save_good_state(self, physics) -> None:
+        """The last verified-finite state, restored if the physics diverges."""
+        self._good_state = physics.get_state().copy()
+        self._good_ctrl = physics.data.ctrl.copy()
 
     def _render(self, physics) -> None:
         self.camera.cache_frame(physics)
@@ -447,6 +479,10 @@ class HarvestTask(composer.Task):
         return self._harvested or self._dropped or self._diverged
 
     # ------------------------------------------------------------------------------- inspection
+    def render_overview(self, physics, width: int = 320, height: int = 240) -> np.ndarray:
+        """RGB frame of the scene from a fixed camera beside the row (for videos, not for the policy)."""
+        return physics.render(height, width, camera_id="overview")
+
     @property
     def phase(self) -> int:
         return self._phase
