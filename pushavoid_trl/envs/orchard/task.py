@@ -82,7 +82,7 @@ class HarvestTask(composer.Task):
     def __init__(self, scenario: str = "random", reward: RewardConfig | None = None, camera_width: int = 64,
                  camera_height: int = 40, control_timestep: float = 0.05, physics_timestep: float = 0.002,
                  grasp_radius: float = 0.03, stem_break_force: float = 15.0, stem_break_distance: float = 0.015,
-                 pregrasp_standoff: float = 0.12):
+                 pregrasp_standoff: float = 0.12, render_camera: bool = True):
         if scenario not in sc.SCENARIOS:
             raise ValueError(f"unknown scenario {scenario!r}; expected one of {sc.SCENARIOS}")
         self.scenario = scenario
@@ -91,6 +91,9 @@ class HarvestTask(composer.Task):
         self.stem_break_force = stem_break_force
         self.stem_break_distance = stem_break_distance
         self.pregrasp_standoff = pregrasp_standoff
+        # render_camera=False skips the camera (frames stay blank, the fruit counts as localized): only for
+        # measuring the env's own overhead against raw physics
+        self.render_camera = render_camera
         self.kin = ArmKinematics()
 
         self._arena = composer.Arena()
@@ -411,6 +414,9 @@ class HarvestTask(composer.Task):
         self._good_ctrl = physics.data.ctrl.copy()
 
     def _render(self, physics) -> None:
+        if not self.render_camera:
+            self._localized = True
+            return
         self.camera.cache_frame(physics)
         seg = self.camera.cached_segmentation
         if not self._localized and (seg == self._fruit_id).any():
