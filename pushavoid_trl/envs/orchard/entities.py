@@ -82,9 +82,11 @@ class Gripper(composer.Entity):
     a cylinder between the fingers that collides with nothing (contype 0) and is queried by distance."""
 
     TRAVEL = 0.048  # finger travel from open (r = 60 mm) to closed (r = 12 mm)
+    FINGER_RADIUS = 0.009
 
     def _build(self, name: str = "gripper", r_open: float = 0.060):
         root = mjcf.RootElement(model=name)
+        self.r_open = r_open
         root.default.geom.set_attributes(rgba=(0.2, 0.6, 0.3, 1), **ROBOT_BITS)
         palm = root.worldbody.add("body", name="palm")
         self.palm = palm
@@ -97,7 +99,7 @@ class Gripper(composer.Entity):
             joint = body.add("joint", name=f"finger{i}", type="slide", axis=(0, -cy, -sz),
                              range=(0, self.TRAVEL), damping=5.0, armature=0.005)
             geom = body.add("geom", name=f"finger{i}", type="capsule", fromto=(0.02, 0, 0, 0.125, 0, 0),
-                            size=(0.009,), mass=0.03, friction=(0.8, 0.005, 0.0001),
+                            size=(self.FINGER_RADIUS,), mass=0.03, friction=(0.8, 0.005, 0.0001),
                             rgba=(0.85, 0.75, 0.55, 1), **FINGER_BITS)
             act = root.actuator.add("position", name=f"finger{i}", joint=joint, kp=400, kv=10,
                                     ctrlrange=(0, self.TRAVEL), forcerange=(-40, 40))
@@ -106,7 +108,7 @@ class Gripper(composer.Entity):
             self.finger_joints.append(joint)
             self.actuators.append(act)
         self.detector = palm.add("geom", name="entrapment_detector", type="cylinder",
-                                 fromto=(0.03, 0, 0, 0.115, 0, 0), size=(0.034,), contype=0, conaffinity=0,
+                                 fromto=(0.03, 0, 0, 0.115, 0, 0), size=(r_open - self.FINGER_RADIUS - 0.003,), contype=0, conaffinity=0,
                                  group=3, rgba=(1, 0, 0, 0.15), mass=0.0)
         self._mjcf_root = root
 

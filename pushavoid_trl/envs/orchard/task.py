@@ -464,8 +464,15 @@ class HarvestTask(composer.Task):
         return float(np.linalg.norm(d.efc_force[rows][:3])) if rows.any() else 0.0
 
     def _check_entrapment(self, physics) -> bool:
-        """A branch (flexible or rigid) inside the detector volume between the fingers."""
+        """A branch (flexible or rigid) inside the finger cage. The detector cylinder follows the fingers: its
+        radius is the cage's inner radius at the current closure, so closed fingers enclose nothing."""
         m, d = physics.model, physics.data
+        r_cage = self.gripper.r_open - self.gripper.TRAVEL * self.gripper.closure(physics)
+        r_det = max(r_cage - self.gripper.FINGER_RADIUS - 0.003, 1e-4)
+        half = m.geom_size[self._detector_id, 1]
+        m.geom_size[self._detector_id, 0] = r_det
+        m.geom_rbound[self._detector_id] = math.hypot(r_det, half)
+        m.geom_aabb[self._detector_id, 3:] = (r_det, r_det, half)
         det = d.geom_xpos[self._detector_id]
         near = self._tree_ids[np.linalg.norm(d.geom_xpos[self._tree_ids] - det, axis=1)
                               < m.geom_rbound[self._tree_ids] + 0.1]
