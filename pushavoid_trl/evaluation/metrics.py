@@ -24,11 +24,13 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
-
-import torch
-from tensordict import TensorDictBase
+from typing import TYPE_CHECKING
 
 from pushavoid_trl.perception.classes import FRUIT
+
+if TYPE_CHECKING:  # records need neither: keep worker processes that only build records light
+    import torch
+    from tensordict import TensorDictBase
 
 TIME_BASES = ("localized", "harvested")
 
@@ -155,6 +157,18 @@ def _per_step(x: torch.Tensor, t: int, name: str) -> torch.Tensor:
     return x.reshape(t, -1)
 
 
+def fruit_seen(gaussians: TensorDictBase, fruit_prob: float = 0.5) -> torch.Tensor:
+    """Per leading index, whether some valid Gaussian has fruit probability >= ``fruit_prob``.
+
+    ``gaussians`` holds ``valid`` (..., N) and ``sem`` (..., N, 4); the result has shape (...,). The evaluator
+    stores this flag per step instead of the map itself (a 600-step map history would not fit in memory).
+    """
+    for k in ("valid", "sem"):
+        if k not in gaussians.keys():
+            raise KeyError(f"Gaussian map lacks {k!r}; has {list(gaussians.keys())}")
+    return (gaussians["valid"].bool() & (gaussians["sem"][..., FRUIT] >= fruit_prob)).any(-1)
+
+
 def record_from_rollout(
     td: TensorDictBase,
     *,
@@ -208,8 +222,7 @@ def record_from_rollout(
                 "cannot tell whether the fruit was localized: pass localized_key=... or keep "
                 "gaussians/valid and gaussians/sem in the rollout"
             )
-        seen = valid.bool() & (sem[..., FRUIT] >= fruit_prob)
-        localized = bool(seen.any())
+        localized = bool((valid.bool() & (sem[..., FRUIT] >= fruit_prob)).any())
 
     hv = harvested.nonzero()
     end = int(hv[0]) if hv.numel() else t - 1

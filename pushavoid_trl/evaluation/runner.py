@@ -1,0 +1,236 @@
+"""The evaluation loop behind ``recipes/evaluate.py``: paired trials, episodes, every output file.
+
+Episodes come from an *episode function* ``EpisodeSpec -> EpisodeOutcome``. The default,
+:func:`orchard_episode`, runs the real orchard env with the method's policy; it fails with an error that names
+what is missing when the env or the agents cannot be imported, so the evaluator never makes up results. Tests
+plug their own function (``episode_fn=module:function`` in the config, or the ``episode_fn`` argument).
+"""
+from __future__ import annotations
+
+import csv
+import importlib
+import zlib
+from collections.abc import Callable, Mapping, Sequence
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import multiprocessing as mp
+import numpy as np
+
+from pushavoid_trl.evaluation.metrics import TIME_BASES, EpisodeRecord, fruit_seen, record_from_rollout
+
+METHODS = ("ae_td3", "td3", "dqn", "rrt_connect", "expert", "ddpg", "sac")
+LEARNED = ("ae_td3", "td3", "dqn", "ddpg", "sac")  # these load a checkpoint
+SCENARIOS = ("single_flexible", "multi_flexible", "rigid", "hybrid")
+
+
+@dataclass(frozen=True)
+class EpisodeSpec:
+    method: str
+    scenario: str
+    trial: int
+    seed: int  # the scene's seed: the same for every method in a trial (paired design)
+    max_steps: int
+    checkpoint: str | None
+    record_video: bool
+    options: Mapping = field(default_factory=dict)  # the config's ``episode`` block, passed through
+
+
+@dataclass
+class EpisodeOutcome:
+    record: EpisodeRecord
+    camera_frames: list | None = None  # (H, W, 3) uint8 images (e.g. figures.colorize_depth), one per step
+    map_frames: list | None = None  # (h, w, 3) uint8 map renders (figures.render_gaussian_obs), one per step
+
+
+EpisodeFn = Callable[[EpisodeSpec], EpisodeOutcome]
+
+
+def paired_seed(seed: int, scenario: str, trial: int) -> int:
+    """Scene seed of one trial, independent of the method and of the order of the scenario list."""
+    return int(np.random.SeedSequence([int(seed), zlib.crc32(scenario.encode()), int(trial)]).generate_state(1)[0])
+
+
+def resolve(path: str) -> Callable:
+    """``"package.module:function"`` -> the function (the form the config and worker processes use)."""
+    if ":" not in path:
+        raise ValueError(f"episode_fn={path!r}: expected 'package.module:function'")
+    mod, name = path.split(":", 1)
+    try:
+        return getattr(importlib.import_module(mod), name)
+    except (ImportError, AttributeError) as e:
+        raise ValueError(f"episode_fn={path!r} cannot be loaded: {e}") from e
+
+
+def check_config(cfg: Mapping) -> None:
+    """Fail at start, naming the bad key or value."""
+    for key in ("methods", "scenarios", "trials", "seed", "reference", "time_basis", "max_steps"):
+        if key not in cfg:
+            raise KeyError(f"evaluate config lacks {key!r}")
+    bad = [m for m in cfg["methods"] if m not in METHODS]
+    if bad:
+        raise ValueError(f"methods: unknown {bad}; known {list(METHODS)}")
+    bad = [s for s in cfg["scenarios"] if s not in SCENARIOS]
+    if bad:
+        raise ValueError(f"scenarios: unknown {bad}; known {list(SCENARIOS)}")
+    if len(set(cfg["methods"])) != len(cfg["methods"]) or len(set(cfg["scenarios"])) != len(cfg["scenarios"]):
+        raise ValueError(f"methods/scenarios must not repeat: {list(cfg['methods'])}, {list(cfg['scenarios'])}")
+    if int(cfg["trials"]) < 1:
+        raise ValueError(f"trials={cfg['trials']}: need at least 1")
+    if cfg["reference"] not in cfg["methods"]:
+        raise ValueError(f"reference={cfg['reference']!r} is not among methods {list(cfg['methods'])}")
+    if cfg["time_basis"] not in TIME_BASES:
+        raise ValueError(f"time_basis={cfg['time_basis']!r}; expected one of {TIME_BASES}")
+    if int(cfg.get("workers", 1)) < 1:
+        raise ValueError(f"workers={cfg['workers']}: need at least 1")
+
+
+def make_specs(cfg: Mapping) -> list[EpisodeSpec]:
+    """Every (method, scenario, trial) episode; trial i of a scenario has the same scene for all methods."""
+    ckpt_dir = Path(cfg.get("checkpoints_dir", "assets/checkpoints"))
+    overrides = dict(cfg.get("checkpoints") or {})
+    specs = []
+    for s in cfg["scenarios"]:
+        for i in range(int(cfg["trials"])):
+            seed = paired_seed(int(cfg["seed"]), s, i)
+            for m in cfg["methods"]:
+                ckpt = overrides.get(m) or (str(ckpt_dir / f"{m}.pt") if m in LEARNED else None)
+                specs.append(EpisodeSpec(m, s, i, seed, int(cfg["max_steps"]), ckpt,
+                                         bool(cfg.get("video", True)) and i == 0, dict(cfg.get("episode") or {})))
+    return specs
+
+
+def _run_one(args: tuple[str, EpisodeSpec]) -> EpisodeOutcome:
+    fn_path, spec = args
+    return _checked(resolve(fn_path)(spec), spec)
+
+
+def _checked(out: EpisodeOutcome, spec: EpisodeSpec) -> EpisodeOutcome:
+    r = out.record
+    if (r.method, r.scenario, r.seed) != (spec.method, spec.scenario, spec.seed):
+        raise ValueError(
+            f"episode function returned a record for {(r.method, r.scenario, r.seed)}, "
+            f"asked for {(spec.method, spec.scenario, spec.seed)}"
+        )
+    return out
+
+
+def write_records(records: Sequence[EpisodeRecord], path: Path) -> Path:
+    fields = list(records[0].as_dict())
+    with open(path, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=fields)
+        w.writeheader()
+        for r in records:
+            w.writerow(r.as_dict())
+    return path
+
+
+def run_evaluation(cfg: Mapping, run_dir: str | Path, episode_fn: EpisodeFn | None = None) -> dict[str, Path]:
+    """Run every episode, then write records.csv, the tables, figure12.png and the videos into ``run_dir``.
+
+    ``episode_fn`` overrides ``cfg["episode_fn"]`` (a ``module:function`` path). With ``workers > 1`` the
+    episodes run in spawned processes, which need the path form.
+    """
+    from tqdm.auto import tqdm
+
+    from pushavoid_trl.evaluation.figures import figure12, video_extension, write_episode_video
+    from pushavoid_trl.evaluation.tables import pooled_table, scenario_table, write_tables
+
+    check_config(cfg)
+    run_dir = Path(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    specs = make_specs(cfg)
+    workers = int(cfg.get("workers", 1))
+    fn_path = str(cfg.get("episode_fn", "pushavoid_trl.evaluation.runner:orchard_episode"))
+    bar = tqdm(total=len(specs), desc="episodes", unit="ep")
+    outcomes: list[EpisodeOutcome] = []
+    if workers == 1 or episode_fn is not None:
+        fn = episode_fn or resolve(fn_path)
+        for spec in specs:
+            outcomes.append(_checked(fn(spec), spec))
+            bar.update()
+    else:
+        with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as ex:
+            for out in ex.map(_run_one, [(fn_path, s) for s in specs]):  # map keeps the spec order
+                outcomes.append(out)
+                bar.update()
+    bar.close()
+
+    records = [o.record for o in outcomes]
+    methods, scenarios = list(cfg["methods"]), list(cfg["scenarios"])
+    paths = {"records.csv": write_records(records, run_dir / "records.csv")}
+    kw = dict(methods=methods, reference=cfg["reference"], alpha=float(cfg.get("alpha", 0.05)),
+              time_basis=cfg["time_basis"])
+    paths |= write_tables(records, run_dir, scenarios=scenarios, **kw)
+    t3 = scenario_table(records, methods, scenarios, cfg["time_basis"])
+    pooled = pooled_table(records, **kw)
+    paths["figure12.png"] = figure12(t3, pooled, run_dir / "figure12.png", methods, scenarios)
+    ext = video_extension()
+    for spec, out in zip(specs, outcomes):
+        if spec.record_video and out.camera_frames:
+            name = f"videos/{spec.method}_{spec.scenario}{ext}"
+            paths[name] = write_episode_video(out.camera_frames, out.map_frames, run_dir / name,
+                                              fps=float(cfg.get("video_fps", 10)))
+    return paths
+
+
+# --------------------------------------------------------------------------------------------------
+# The real episode: orchard env + the method's policy
+# --------------------------------------------------------------------------------------------------
+
+
+def _import(module: str, name: str, what: str):
+    try:
+        return getattr(importlib.import_module(module), name)
+    except (ImportError, AttributeError) as e:
+        raise RuntimeError(
+            f"the evaluation needs {what} ({module}.{name}), which cannot be imported: {e}. "
+            "The evaluator does not make up results; plug an episode function with episode_fn=module:function."
+        ) from e
+
+
+def orchard_episode(spec: EpisodeSpec) -> EpisodeOutcome:
+    """One episode of ``spec.method`` in the orchard scenario, seeded by ``spec.seed``.
+
+    Needs ``pushavoid_trl.envs.make_orchard_env(scenario=, seed=, **episode options)`` (the env with the
+    perception, map, render and shield transforms of DESIGN.md) and
+    ``pushavoid_trl.modules.load_policy(method, env=, checkpoint=, seed=)`` (a TensorDictModule; for
+    ``rrt_connect`` it builds :class:`~pushavoid_trl.planners.rrt_connect.RRTConnectPolicy`). The episode
+    ends at the env's done, at ``max_steps``, or when the policy writes ``planner/done``.
+    """
+    import torch
+    from tensordict import TensorDict
+    from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
+
+    from pushavoid_trl.evaluation.figures import colorize_depth, render_gaussian_obs
+
+    make_env = _import("pushavoid_trl.envs", "make_orchard_env", "the orchard env")
+    load_policy = _import("pushavoid_trl.modules", "load_policy", "the agents' policy loader")
+    if spec.checkpoint is not None and not Path(spec.checkpoint).is_file():
+        raise FileNotFoundError(f"{spec.method}: checkpoint {spec.checkpoint} does not exist")
+    env = make_env(scenario=spec.scenario, seed=spec.seed, **dict(spec.options))
+    policy = load_policy(spec.method, env=env, checkpoint=spec.checkpoint, seed=spec.seed)
+    steps, cams, maps = [], [], []
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        td = env.reset()
+        for _ in range(spec.max_steps):
+            td = env.step(policy(td))
+            nxt = td["next"]
+            keep = TensorDict(
+                next=TensorDict(info=nxt["info"].clone(), done=nxt["done"].clone(),
+                                eval=TensorDict(localized=fruit_seen(nxt["gaussians"]).reshape(1))),
+            )
+            if ("planner", "time_s") in td.keys(True):
+                keep["planner"] = td["planner"].clone()
+            steps.append(keep)
+            if spec.record_video:
+                cams.append(colorize_depth(nxt["camera", "depth"].cpu().numpy()))
+                maps.append(render_gaussian_obs(nxt["gaussian_obs"].cpu().numpy()))
+            if bool(nxt["done"].any()) or bool(td.get(("planner", "done"), torch.zeros(1)).any()):
+                break
+            td = step_mdp(td)
+    env.close()
+    record = record_from_rollout(torch.stack(steps), method=spec.method, scenario=spec.scenario,
+                                 seed=spec.seed, localized_key=("eval", "localized"))
+    return EpisodeOutcome(record, cams or None, maps or None)

@@ -1,0 +1,23 @@
+# Evaluation protocol of paper section 3.3: every method on the same paired scenes, 20 trials per scenario.
+methods: [ae_td3, td3, dqn, rrt_connect]      # also: expert, ddpg, sac
+scenarios: [single_flexible, multi_flexible, rigid, hybrid]
+trials: 20
+seed: 0                                        # trial i of a scenario gets the same scene for every method
+reference: ae_td3                              # compared against every other method (Holm-adjusted)
+alpha: 0.05
+time_basis: localized                          # localized | harvested (see evaluation/metrics.py)
+max_steps: 600
+workers: 1                                     # >1: episodes in spawned worker processes
+video: true                                    # one episode (trial 0) per method and scenario
+video_fps: 10
+checkpoints_dir: assets/checkpoints            # <dir>/<method>.pt for the learned methods
+checkpoints: {}                                # per-method override, e.g. checkpoints.td3=/path/td3.pt
+episode_fn: pushavoid_trl.evaluation.runner:orchard_episode
+episode: {}                                    # extra keyword arguments for make_orchard_env
+run_dir: null                                  # default: Hydra's run folder below
+
+hydra:
+  run:
+    dir: runs/evaluate/${now:%Y-%m-%d_%H-%M-%S}
+  job:
+    chdir: false

@@ -1,0 +1,29 @@
+"""Evaluate every method on the paper's four scenarios and write the tables, Figure 12 and the videos.
+
+    python recipes/evaluate.py trials=5 methods=[ae_td3,rrt_connect]
+
+Outputs go into the Hydra run folder (``runs/evaluate/<time>/``) or ``run_dir=...``: records.csv,
+table3.{md,csv,tex}, pooled.{md,csv,tex}, figure12.png, videos/, config.yaml.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import hydra
+from hydra.core.hydra_config import HydraConfig
+from omegaconf import DictConfig, OmegaConf
+
+from pushavoid_trl.evaluation.runner import run_evaluation
+
+
+@hydra.main(version_base="1.3", config_path="conf", config_name="evaluate")
+def main(cfg: DictConfig) -> None:
+    run_dir = Path(cfg.run_dir) if cfg.run_dir else Path(HydraConfig.get().runtime.output_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    (run_dir / "config.yaml").write_text(OmegaConf.to_yaml(cfg))
+    paths = run_evaluation(OmegaConf.to_container(cfg, resolve=True), run_dir)
+    print(f"wrote {len(paths) + 1} files to {run_dir}")
+
+
+if __name__ == "__main__":
+    main()

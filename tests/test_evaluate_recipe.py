@@ -1,0 +1,88 @@
+"""The evaluator end to end with a stand-in episode function: every output file, paired seeds, and a clear
+failure when the real env cannot be imported."""
+import csv
+import os
+import subprocess
+import sys
+import types
+from pathlib import Path
+
+import pytest
+from hydra import compose, initialize_config_dir
+from omegaconf import OmegaConf
+
+from _fake_episodes import fake_episode
+from pushavoid_trl.evaluation.runner import check_config, make_specs, run_evaluation
+
+ROOT = Path(__file__).resolve().parents[1]
+CONF = ROOT / "recipes" / "conf"
+
+
+def config(*overrides):
+    with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
+        cfg = compose(config_name="evaluate", overrides=list(overrides))
+    return OmegaConf.to_container(cfg, resolve=True)
+
+
+def test_defaults_are_the_papers_protocol():
+    cfg = config()
+    assert cfg["methods"] == ["ae_td3", "td3", "dqn", "rrt_connect"]
+    assert cfg["scenarios"] == ["single_flexible", "multi_flexible", "rigid", "hybrid"]
+    assert cfg["trials"] == 20 and cfg["reference"] == "ae_td3"
+    specs = make_specs(cfg)
+    assert len(specs) == 4 * 4 * 20
+    by_trial = {}
+    for s in specs:
+        by_trial.setdefault((s.scenario, s.trial), set()).add(s.seed)
+    assert all(len(v) == 1 for v in by_trial.values())  # paired: one scene per trial for all methods
+    assert len({next(iter(v)) for v in by_trial.values()}) == len(by_trial)  # distinct scenes
+    ck = {s.method: s.checkpoint for s in specs}
+    assert ck["ae_td3"].endswith("assets/checkpoints/ae_td3.pt") and ck["rrt_connect"] is None
+
+
+def test_one_trial_smoke_writes_every_file(tmp_path, capsys):
+    cfg = config("trials=1")
+    paths = run_evaluation(cfg, tmp_path, episode_fn=fake_episode)
+    expected = {"records.csv", "figure12.png"} | {f"{n}.{e}" for n in ("table3", "pooled") for e in ("md", "csv", "tex")}
+    expected |= {f"videos/{m}_{s}.gif" for m in cfg["methods"] for s in cfg["scenarios"]}
+    assert set(paths) == expected
+    for name in expected:
+        assert (tmp_path / name).stat().st_size > 0, name
+    rows = list(csv.DictReader(open(tmp_path / "records.csv")))
+    assert len(rows) == 16 and {r["method"] for r in rows} == set(cfg["methods"])
+    out = capsys.readouterr().out
+    assert "Table 3 equivalent" in out and "p (Holm)" in out
+
+
+def test_bad_config_names_the_value():
+    with pytest.raises(ValueError, match="foo"):
+        check_config(config("methods=[ae_td3,foo]"))
+    with pytest.raises(ValueError, match="reference"):
+        check_config(config("methods=[td3,dqn]"))
+    with pytest.raises(ValueError, match="time_basis"):
+        check_config(config("time_basis=median"))
+
+
+def test_real_episode_without_env_fails_clearly(tmp_path, monkeypatch):
+    monkeypatch.setitem(sys.modules, "pushavoid_trl.envs", types.ModuleType("pushavoid_trl.envs"))
+    with pytest.raises(RuntimeError, match="make_orchard_env.*does not make up results"):
+        run_evaluation(config("trials=1", "methods=[ae_td3]", "scenarios=[rigid]"), tmp_path)
+    assert not (tmp_path / "table3.md").exists()
+
+
+def test_hydra_entry_with_workers(tmp_path):
+    """The Hydra entry point in a fresh process, with episodes in 2 spawned workers."""
+    env = dict(os.environ, PYTHONPATH=f"{ROOT}{os.pathsep}{ROOT / 'tests'}", MPLBACKEND="Agg")
+    cmd = [sys.executable, str(ROOT / "recipes" / "evaluate.py"), "trials=2", "methods=[ae_td3,rrt_connect]",
+           "scenarios=[rigid]", f"run_dir={tmp_path}", "episode_fn=_fake_episodes:fake_episode", "workers=2",
+           f"hydra.run.dir={tmp_path / 'hydra'}"]
+    res = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert (tmp_path / "config.yaml").exists() and (tmp_path / "figure12.png").exists()
+    rows = list(csv.DictReader(open(tmp_path / "records.csv")))
+    assert len(rows) == 4
+    # the same records as an in-process run: workers change nothing
+    again = tmp_path / "inproc"
+    run_evaluation(config("trials=2", "methods=[ae_td3,rrt_connect]", "scenarios=[rigid]"), again,
+                   episode_fn=fake_episode)
+    assert (again / "records.csv").read_text() == (tmp_path / "records.csv").read_text()
