@@ -196,3 +196,13 @@ def test_policy_follows_a_given_path_and_reports_a_failed_plan(planner):
     assert float(td["planner", "time_s"]) == pytest.approx(2.0 * pol.state.plan.planning_s, rel=1e-5)
     with pytest.raises(ValueError, match="exactly one"):
         RRTConnectPolicy(fk, GOAL[:3], GOAL[:3])
+
+
+def test_preference_output_for_shielded_pipelines(planner):
+    res = planner.plan(START, GOAL, gmap(blob()), seed=1)
+    idx = RRTConnectPolicy(fk, GOAL[:3], GOAL[:3], path=res.path)
+    pref = RRTConnectPolicy(fk, GOAL[:3], GOAL[:3], path=res.path, output="preference")
+    obs = PointRobotEnv(START, gmap(blob())).obs()
+    a = int(idx(obs.clone())["action"])
+    v = pref(obs.clone())["action"]
+    assert v.shape == (8,) and int(v.argmax()) == a and v.sum() == -6.0

@@ -265,9 +265,12 @@ class RRTConnectPolicy(TensorDictModuleBase):
     ``path`` (a planned joint path) or ``planner`` + ``goal_config`` (then it plans on its first call from
     ``arm/joint_pos`` over the ``gaussians`` map in the input, with ``seed``).
 
-    Reads ``arm/ee_pos`` (and ``gripper/state`` if present); writes ``action`` (int64 primitive index,
-    the raw env's ``Categorical(8)``), ``planner/time_s`` (the planning charge on the step that planned),
-    ``planner/failed`` and ``planner/done`` (bool, for the evaluator to end the episode early).
+    Reads ``arm/ee_pos`` (and ``gripper/state`` if present); writes ``action``, ``planner/time_s`` (the
+    planning charge on the step that planned), ``planner/failed`` and ``planner/done`` (bool, for the
+    evaluator to end the episode early). ``output="index"`` writes the int64 primitive index of the raw env's
+    ``Categorical(8)`` (the paper's RRT baseline runs without the action shield); ``output="preference"``
+    writes an (8,) vector, +1 for the chosen primitive and -1 elsewhere, for env pipelines whose action is the
+    preference vector.
 
     A primitive is chosen greedily: the Cartesian step (of length ``step``) that brings the ee closest to the
     current target; a target is reached when it is within ``tol`` or no nominal step gets closer, and abandoned
@@ -295,8 +298,15 @@ class RRTConnectPolicy(TensorDictModuleBase):
         gripper_steps: int = 5,
         planning_time_scale: float = 1.0,
         fixed_planning_charge_s: float | None = None,
+        output: str = "index",
     ) -> None:
         super().__init__()
+        if output not in ("index", "preference"):
+            raise ValueError(f"output={output!r}; expected 'index' or 'preference'")
+        self.output = output
+        self.in_keys = [("arm", "ee_pos"), ("gripper", "state")] + (
+            [("arm", "joint_pos"), "gaussians"] if planner is not None else []
+        )
         if (path is None) == (planner is None):
             raise ValueError("give exactly one of path= (a planned joint path) or planner= (plan on first call)")
         if planner is not None and goal_config is None:
@@ -431,7 +441,12 @@ class RRTConnectPolicy(TensorDictModuleBase):
         action = self.next_action(ee, grip)
         st.history.append(action)
         bs = tensordict.batch_size
-        tensordict.set("action", torch.full(bs, action, dtype=torch.int64))
+        if self.output == "index":
+            tensordict.set("action", torch.full(bs, action, dtype=torch.int64))
+        else:
+            pref = -torch.ones(*bs, 8)
+            pref[..., action] = 1.0
+            tensordict.set("action", pref)
         tensordict.set(("planner", "time_s"), torch.full((*bs, 1), charge, dtype=torch.float32))
         tensordict.set(("planner", "failed"), torch.full((*bs, 1), st.stage == _Stage.FAILED))
         tensordict.set(("planner", "done"), torch.full((*bs, 1), st.stage in (_Stage.DONE, _Stage.FAILED)))
