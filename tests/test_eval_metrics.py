@@ -1,5 +1,4 @@
 """Metric definitions (paper section 3.3) on synthetic records and rollouts."""
-import math
 
 import pytest
 import torch
@@ -7,7 +6,7 @@ from tensordict import TensorDict
 
 from _paper_table3 import METHODS, SCENARIOS, TABLE3, paper_records
 from pushavoid_trl.evaluation.metrics import EpisodeRecord, aggregate, group_records, record_from_rollout
-from pushavoid_trl.perception.classes import FLEXIBLE, FRUIT
+from pushavoid_trl.perception.classes import FLEXIBLE
 
 
 def rec(**kw):

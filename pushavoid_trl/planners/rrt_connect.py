@@ -369,7 +369,7 @@ class RRTConnectPolicy(TensorDictModuleBase):
             st.stage_steps += 1
         return a
 
-    def _gripper(self, action: int, grip: float | None) -> bool:
+    def _gripper(self, grip: float | None) -> bool:
         """Emit open/close until the gripper stops moving (if its state is observed) or ``gripper_steps``."""
         st = self.state
         moving = grip is None or st.last_grip is None or abs(grip - st.last_grip) > 1e-3
@@ -399,7 +399,7 @@ class RRTConnectPolicy(TensorDictModuleBase):
                     continue
                 return a
             if st.stage == _Stage.CLOSE:
-                if self._gripper(CLOSE, grip):
+                if self._gripper(grip):
                     return CLOSE
                 self._advance(_Stage.PLACE)
                 continue
@@ -411,7 +411,7 @@ class RRTConnectPolicy(TensorDictModuleBase):
                     continue
                 return a
             if st.stage == _Stage.OPEN:
-                if self._gripper(OPEN, grip):
+                if self._gripper(grip):
                     return OPEN
                 self._advance(_Stage.DONE)
                 continue
