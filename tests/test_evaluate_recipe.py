@@ -86,3 +86,24 @@ def test_hydra_entry_with_workers(tmp_path):
     run_evaluation(config("trials=2", "methods=[ae_td3,rrt_connect]", "scenarios=[rigid]"), again,
                    episode_fn=fake_episode)
     assert (again / "records.csv").read_text() == (tmp_path / "records.csv").read_text()
+
+
+def test_real_episode_loop_on_a_toy_env(tmp_path, monkeypatch):
+    """orchard_episode itself (reset, policy, step, step_mdp, record, video) on a toy env that has the
+    interface keys; RRT-Connect plans around the flexible block it cannot tell from a rigid one."""
+    import _toy_orchard
+
+    envs = types.ModuleType("pushavoid_trl.envs")
+    envs.make_orchard_env = _toy_orchard.make_orchard_env
+    mods = types.ModuleType("pushavoid_trl.modules")
+    mods.load_policy = _toy_orchard.load_policy
+    monkeypatch.setitem(sys.modules, "pushavoid_trl.envs", envs)
+    monkeypatch.setitem(sys.modules, "pushavoid_trl.modules", mods)
+    cfg = config("trials=1", "methods=[rrt_connect]", "reference=rrt_connect", "scenarios=[rigid]", "max_steps=400")
+    paths = run_evaluation(cfg, tmp_path)
+    (row,) = list(csv.DictReader(open(tmp_path / "records.csv")))
+    assert row["localized"] == row["grasped"] == row["harvested"] == "True"
+    assert float(row["planning_s"]) == 0.25
+    steps = int(row["steps"])
+    assert 100 < steps < 400 and float(row["time_s"]) == pytest.approx(steps * _toy_orchard.DT + 0.25)
+    assert "videos/rrt_connect_rigid.gif" in paths

@@ -212,25 +212,28 @@ def orchard_episode(spec: EpisodeSpec) -> EpisodeOutcome:
     env = make_env(scenario=spec.scenario, seed=spec.seed, **dict(spec.options))
     policy = load_policy(spec.method, env=env, checkpoint=spec.checkpoint, seed=spec.seed)
     steps, cams, maps = [], [], []
-    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
-        td = env.reset()
-        for _ in range(spec.max_steps):
-            td = env.step(policy(td))
-            nxt = td["next"]
-            keep = TensorDict(
-                next=TensorDict(info=nxt["info"].clone(), done=nxt["done"].clone(),
-                                eval=TensorDict(localized=fruit_seen(nxt["gaussians"]).reshape(1))),
-            )
-            if ("planner", "time_s") in td.keys(True):
-                keep["planner"] = td["planner"].clone()
-            steps.append(keep)
-            if spec.record_video:
-                cams.append(colorize_depth(nxt["camera", "depth"].cpu().numpy()))
-                maps.append(render_gaussian_obs(nxt["gaussian_obs"].cpu().numpy()))
-            if bool(nxt["done"].any()) or bool(td.get(("planner", "done"), torch.zeros(1)).any()):
-                break
-            td = step_mdp(td)
-    env.close()
+    try:
+        with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+            td = env.reset()
+            for _ in range(spec.max_steps):
+                td = env.step(policy(td))
+                nxt = td["next"]
+                # keep the info flags, not the map: a 600-step history of a 16k-Gaussian map would not fit
+                keep = TensorDict(
+                    next=TensorDict(info=nxt["info"].clone(), done=nxt["done"].clone(),
+                                    eval=TensorDict(localized=fruit_seen(nxt["gaussians"]).reshape(1))),
+                )
+                if ("planner", "time_s") in td.keys(True):
+                    keep["planner"] = td["planner"].clone()
+                steps.append(keep)
+                if spec.record_video:
+                    cams.append(colorize_depth(nxt["camera", "depth"].cpu().numpy()))
+                    maps.append(render_gaussian_obs(nxt["gaussian_obs"].cpu().numpy()))
+                if bool(nxt["done"].any()) or bool(td.get(("planner", "done"), torch.zeros(1)).any()):
+                    break
+                td = step_mdp(td)
+    finally:
+        env.close()
     record = record_from_rollout(torch.stack(steps), method=spec.method, scenario=spec.scenario,
                                  seed=spec.seed, localized_key=("eval", "localized"))
     return EpisodeOutcome(record, cams or None, maps or None)
