@@ -6,9 +6,26 @@ import torch
 from pushavoid_trl.perception.classes import FRUIT
 
 
+def argmax_class(sem: torch.Tensor) -> torch.Tensor:
+    """``sem.argmax(-1)`` (first maximum wins) as a running comparison over the 4 channels:
+    torch's reduction over a last dim of 4 is ~50x slower on CPU than these elementwise ops."""
+    best = sem[..., 0]
+    idx = torch.zeros(sem.shape[:-1], dtype=torch.int64, device=sem.device)
+    for c in range(1, sem.shape[-1]):
+        better = sem[..., c] > best
+        best = torch.where(better, sem[..., c], best)
+        idx = torch.where(better, torch.full_like(idx, c), idx)
+    return idx
+
+
+def _norm3(x: torch.Tensor) -> torch.Tensor:
+    """``x.norm(dim=-1)`` for (…, 3), elementwise (same reason as :func:`argmax_class`)."""
+    return (x[..., 0] * x[..., 0] + x[..., 1] * x[..., 1] + x[..., 2] * x[..., 2]).sqrt()
+
+
 def class_weights(sem: torch.Tensor, opacity: torch.Tensor, valid: torch.Tensor, cls: int) -> torch.Tensor:
     """(…, N) weight ``opacity * P(cls)`` of the Gaussians whose argmax class is ``cls``, else 0."""
-    is_cls = sem.argmax(-1) == cls
+    is_cls = argmax_class(sem) == cls
     return torch.where(valid & is_cls, opacity * sem[..., cls], torch.zeros_like(opacity))
 
 
@@ -30,16 +47,17 @@ def estimate_fruit_center(
     mean is returned instead: a documented rule, not a silent fallback. No fruit evidence: (0, 0, 0)
     and flag False.
     """
-    w = class_weights(sem, opacity, valid, FRUIT).double()
-    x = mean.double()
+    w = class_weights(sem, opacity, valid, FRUIT)
     wsum = w.sum(-1)
     seen = wsum > 0
-    m = (w[..., None] * x).sum(-2) / wsum.clamp_min(1e-12)[..., None]
-    y = x - m[..., None, :]
+    # the weighted mean in float64 (positions ~1 m, their spread ~1 cm), the rest relative to it
+    m = ((w[..., None].double() * mean.double()).sum(-2) / wsum.double().clamp_min(1e-12)[..., None])
+    y = mean - m[..., None, :].to(mean.dtype)
     A = torch.cat([2.0 * y, torch.ones_like(y[..., :1])], dim=-1)  # (…, N, 4)
     b = (y * y).sum(-1)
-    M = torch.einsum("...n,...ni,...nj->...ij", w, A, A)
-    rhs = torch.einsum("...n,...ni,...n->...i", w, A, b)
+    Aw = A * w[..., None]
+    M = (Aw.transpose(-1, -2) @ A).double()  # sum_n w A A^T as one matmul
+    rhs = (Aw.transpose(-1, -2) @ b[..., None])[..., 0].double()
     ridge = 1e-12 * torch.eye(4, dtype=M.dtype, device=M.device) * (1.0 + M.diagonal(dim1=-2, dim2=-1).sum(-1))[..., None, None]
     sol = torch.linalg.solve(M + ridge, rhs[..., None])[..., 0]
     c = sol[..., :3]
@@ -51,6 +69,26 @@ def estimate_fruit_center(
     centre = torch.where(ok[..., None], m + c, m)
     centre = torch.where(seen[..., None], centre, torch.zeros_like(centre))
     return centre.to(mean.dtype), seen
+
+
+def min_distance_to_classes(
+    point: torch.Tensor,
+    mean: torch.Tensor,
+    sem: torch.Tensor,
+    opacity: torch.Tensor,
+    valid: torch.Tensor,
+    classes: tuple[int, ...],
+    d_max: float,
+) -> torch.Tensor:
+    """(…, len(classes)): :func:`min_distance_to_class` for several classes, one distance pass."""
+    live = valid & (opacity > 0)
+    cls = argmax_class(sem)
+    d = _norm3(mean - point[..., None, :])
+    out = []
+    for c in classes:  # a handful of classes, not Gaussians
+        dc = torch.where(live & (cls == c), d, torch.full_like(d, float(d_max)))
+        out.append(dc.amin(-1) if d.shape[-1] else torch.full(point.shape[:-1], float(d_max), dtype=point.dtype))
+    return torch.stack(out, dim=-1).clamp_max(d_max)
 
 
 def min_distance_to_class(
@@ -65,7 +103,7 @@ def min_distance_to_class(
     """(…,) distance from ``point`` (…, 3) to the nearest Gaussian mean of class ``cls`` (argmax,
     opacity > 0), clipped to ``d_max``; ``d_max`` when the map holds none."""
     sel = (class_weights(sem, opacity, valid, cls) > 0)
-    d = (mean - point[..., None, :]).norm(dim=-1)
+    d = _norm3(mean - point[..., None, :])
     d = torch.where(sel, d, torch.full_like(d, float(d_max)))
     if d.shape[-1] == 0:
         return torch.full(point.shape[:-1], float(d_max), dtype=point.dtype, device=point.device)

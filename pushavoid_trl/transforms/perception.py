@@ -22,7 +22,7 @@ from tensordict.utils import NestedKey
 from torchrl.data import Binary, Bounded, Composite, Unbounded
 from torchrl.envs.transforms import CatTensors, ExcludeTransform, FlattenObservation, Transform
 
-from pushavoid_trl.gaussians.geometry import estimate_fruit_center, min_distance_to_class
+from pushavoid_trl.gaussians.geometry import estimate_fruit_center, min_distance_to_classes
 from pushavoid_trl.gaussians.map import MAP_KEYS, GaussianMapConfig, empty_map, update_map
 from pushavoid_trl.gaussians.render import RenderConfig, pool_render, render_gaussians
 from pushavoid_trl.perception.camera import check_rigid_transform
@@ -335,8 +335,8 @@ class ProprioState(Transform):
         mean, sem, op, valid = g["mean"], g["sem"], g["opacity"], g["valid"]
         fruit, seen = estimate_fruit_center(mean, sem, op, valid, self.fruit_radius_range)
         ee = parts["ee_pos"]
-        d_rigid = min_distance_to_class(ee, mean, sem, op, valid, RIGID, self.d_max)
-        d_soft = min_distance_to_class(ee, mean, sem, op, valid, FLEXIBLE, self.d_max)
+        d = min_distance_to_classes(ee, mean, sem, op, valid, (RIGID, FLEXIBLE), self.d_max)
+        d_rigid, d_soft = d[..., 0], d[..., 1]
         seen_f = seen.float()[..., None]
         out = torch.cat(
             [
