@@ -169,3 +169,25 @@ def test_a_static_scene_is_not_eroded_by_pruning():
     assert min(counts) == max(counts) == int(td["gaussians"]["valid"].sum()), counts
     assert float(td["gaussians"]["opacity"][td["gaussians"]["valid"]].min()) == 1.0
     scene.close()
+
+
+def test_default_noise_reaches_the_map_which_stays_stable_and_accurate():
+    from pushavoid_trl.perception.segmenter import SegmenterNoise
+
+    scene = Scene()
+    pipe = Pipeline(scene, noise=SegmenterNoise())
+    sizes = []
+    for _ in range(10):
+        td = pipe.step()
+        sizes.append(int(td["gaussians", "valid"].sum()))
+    g = td["gaussians"]
+    assert max(sizes) <= 1.1 * sizes[0], sizes  # depth noise does not breed duplicates
+    flex = g["valid"] & (g["sem"].argmax(-1) == FLEXIBLE)
+    assert (g["sem"][flex][:, RIGID] > 0).float().mean() > 0.5  # the confusion is in the map, softly
+    centre, seen = estimate_fruit_center(g["mean"], g["sem"], g["opacity"], g["valid"])
+    assert float((centre - torch.tensor(FRUIT_CENTER)).norm()) < 0.01
+    _, gt_cls = ground_truth_at_work_res(td, pipe.seg.segmenter, RenderConfig().work_hw)
+    pred = rendered_argmax(td["render_full"])
+    for c in (FRUIT, FLEXIBLE, RIGID):
+        assert iou(pred, gt_cls, c) > 0.8
+    scene.close()
