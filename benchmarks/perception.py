@@ -66,7 +66,8 @@ def main() -> None:
     gm(base.clone())
 
     t_mj = timeit(scene.render, reps)
-    t_seg = timeit(lambda: seg(scene.tensordict()), reps)
+    raw = scene.tensordict()
+    t_seg = timeit(lambda: seg(raw.clone()), reps)
     print(f"torch threads: {torch.get_num_threads()}, camera 64x40, capacity {cfg.capacity}, "
           f"K={cfg.max_new_per_frame}, render {RenderConfig().work_hw} -> {RenderConfig().out_hw}")
     print(f"MuJoCo depth + segmentation render: {t_mj:7.3f} ms/frame")
@@ -80,7 +81,7 @@ def main() -> None:
         nvalid = int(state["valid"].sum())
 
         def upd():
-            gm.map = state.clone()
+            gm.map = state  # update_map never mutates its input map: no clone needed here
             gm(base.clone())
 
         td = base.clone()
