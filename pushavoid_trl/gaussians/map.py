@@ -211,23 +211,15 @@ def _sym(c: torch.Tensor) -> torch.Tensor:
 
 
 def inv3(a: torch.Tensor) -> torch.Tensor:
-    """Inverse of (..., 3, 3) matrices by the adjugate. Hand-written because torch.linalg.inv
-    dispatches one LAPACK call per tiny matrix on CPU, ~10x slower for thousands of 3x3 blocks."""
-    a00, a01, a02 = a[..., 0, 0], a[..., 0, 1], a[..., 0, 2]
-    a10, a11, a12 = a[..., 1, 0], a[..., 1, 1], a[..., 1, 2]
-    a20, a21, a22 = a[..., 2, 0], a[..., 2, 1], a[..., 2, 2]
-    c00 = a11 * a22 - a12 * a21
-    c01 = a02 * a21 - a01 * a22
-    c02 = a01 * a12 - a02 * a11
-    c10 = a12 * a20 - a10 * a22
-    c11 = a00 * a22 - a02 * a20
-    c12 = a02 * a10 - a00 * a12
-    c20 = a10 * a21 - a11 * a20
-    c21 = a01 * a20 - a00 * a21
-    c22 = a00 * a11 - a01 * a10
-    det = a00 * c00 + a01 * c10 + a02 * c20
-    adj = torch.stack([c00, c01, c02, c10, c11, c12, c20, c21, c22], dim=-1).reshape(a.shape)
-    return adj / det[..., None, None]
+    """Inverse of (..., 3, 3) matrices by the adjugate (rows of the inverse are cross products of
+    the columns). Hand-written because torch.linalg.inv dispatches one LAPACK call per tiny matrix
+    on CPU, ~10x slower for thousands of 3x3 blocks."""
+    c0, c1, c2 = a[..., :, 0], a[..., :, 1], a[..., :, 2]
+    r0 = torch.linalg.cross(c1, c2)
+    r1 = torch.linalg.cross(c2, c0)
+    r2 = torch.linalg.cross(c0, c1)
+    det = (c0 * r0).sum(-1)
+    return torch.stack([r0, r1, r2], dim=-2) / det[..., None, None]
 
 
 def min_eigenvalue_sym3(a: torch.Tensor) -> torch.Tensor:
