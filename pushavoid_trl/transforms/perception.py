@@ -286,8 +286,9 @@ class ProprioState(Transform):
     sphere fit, see :func:`estimate_fruit_center`; never privileged state), gripper state (1),
     d_rigid (1) and d_soft (1) (distance from the ee to the nearest rigid / flexible Gaussian,
     clipped to ``d_max``), phase one-hot (4), fruit-visible flag (1), fruit position relative to
-    the ee (3). All finite by construction: unseen fruit gives zeros and flag 0, an empty map gives
-    d = d_max.
+    the ee (3). The map-derived slots are finite by construction (unseen fruit: zeros and flag 0;
+    empty map: d = d_max). Non-finite env inputs (a diverged physics step, which the env flags in
+    ``info/diverged``) are replaced by 0 (+-d_max for inf) so that ``observation`` is never NaN.
     """
 
     def __init__(
