@@ -3,8 +3,9 @@
 Per Gaussian: world -> camera, 2D covariance ``J W Sigma W^T J^T`` (J the Jacobian of the pinhole
 projection at the mean) plus a screen-space low-pass filter of ``filter_var`` px^2 (the EWA
 resampling filter, as in 3DGS), conic = its inverse, footprint radius 3 sigma (capped at
-``max_radius`` px). The footprints become fragments (pixel, depth, alpha); fragments are sorted by
-(pixel, depth) and composited front to back with ``T_k = prod_{l<k} (1 - alpha_l)``,
+``max_radius`` px). The splats are depth-sorted once and their footprints emitted as fragments
+(pixel, alpha) in that order; a stable sort by pixel groups them front to back per pixel, and they
+are composited with ``T_k = prod_{l<k} (1 - alpha_l)``,
 ``w_k = alpha_k T_k``, as a segmented cumulative sum: no per-pixel or per-Gaussian Python loop,
 and work proportional to the number of valid Gaussians and their footprints.
 
@@ -103,7 +104,7 @@ def render_gaussians(
         b = (s0 * t1).sum(-1)
         c = (s1 * t1).sum(-1) + cfg.filter_var
         det = (a * c - b * b).clamp_min(1e-12)
-        # exact axis-aligned bounding box of the 3-sigma ellipse, capped at max_radius px
+        # axis-aligned bounding box of the 3-sigma ellipse (exact: sqrt of the 2D variances), capped at max_radius px
         ex = (3.0 * a.sqrt()).clamp_max(float(cfg.max_radius))
         ey = (3.0 * c.sqrt()).clamp_max(float(cfg.max_radius))
         finite = front & torch.isfinite(uv).all(-1)
