@@ -157,18 +157,24 @@ class EyeInHandCamera(composer.Entity):
         return self._mjcf_root
 
     def _renderer(self, physics):
-        """One persistent ``mujoco.Renderer`` per compiled model: dm_control's ``physics.render`` builds a new
-        scene on every call, which costs ~6 ms a frame at this size against ~0.5 ms for a kept renderer."""
-        model = physics.model.ptr
-        if getattr(self, "_renderer_model", None) is not model:
-            import mujoco
+        """One persistent ``mujoco.Renderer`` per compiled model and thread: dm_control's ``physics.render``
+        builds a new scene on every call (~6 ms a frame here against ~0.5 ms for a kept renderer), and an EGL
+        context can be current in only one thread (Ray actors call from a thread other than the builder's)."""
+        import threading
 
-            if getattr(self, "_mj_renderer", None) is not None:
-                self._mj_renderer.close()
-            self._mj_renderer = mujoco.Renderer(model, self.height, self.width)
-            self._renderer_model = model
+        import mujoco
+
+        model = physics.model.ptr
+        key = threading.get_ident()
+        renderers = self.__dict__.setdefault("_mj_renderers", {})
+        entry = renderers.get(key)
+        if entry is None or entry[0] is not model:
+            if entry is not None:
+                entry[1].close()
+            entry = (model, mujoco.Renderer(model, self.height, self.width))
+            renderers[key] = entry
             self._cam_id = physics.bind(self.camera).element_id
-        return self._mj_renderer
+        return entry[1]
 
     def render_depth(self, physics) -> np.ndarray:
         r = self._renderer(physics)

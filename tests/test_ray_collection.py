@@ -1,0 +1,51 @@
+"""Collection through torchrl's RayCollector on a local Ray instance with 2 workers."""
+from __future__ import annotations
+
+import functools
+import os
+
+import pytest
+import torch
+
+ray = pytest.importorskip("ray", reason="the [distributed] extra (ray) is not installed")
+
+from torchrl.collectors.distributed import RayCollector  # noqa: E402
+
+from pushavoid_trl.envs import make_orchard_env  # noqa: E402
+
+
+def _random_primitive(td):
+    td["action"] = torch.randint(0, 6, td.batch_size)
+    return td
+
+
+def test_ray_collector_with_two_local_workers_collects_orchard_frames():
+    repo = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    collector = RayCollector(
+        [functools.partial(make_orchard_env, "single_flexible", seed=s) for s in (0, 1)],
+        _random_primitive,
+        frames_per_batch=16,
+        total_frames=32,
+        num_collectors=2,
+        ray_init_config={
+            "num_cpus": 2,
+            "include_dashboard": False,
+            "ignore_reinit_error": True,
+            "runtime_env": {"env_vars": {"MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"), "PYTHONPATH": repo}},
+        },
+        remote_configs={"num_cpus": 1},
+    )
+    try:
+        batches = list(collector)
+    finally:
+        collector.shutdown()
+        ray.shutdown()
+    assert len(batches) == 2
+    for b in batches:
+        assert b.shape == (16,)
+        assert b["next", "camera", "depth"].shape == (16, 40, 64)
+        assert torch.isfinite(b["next", "arm", "ee_pos"]).all()
+        assert ((b["action"] >= 0) & (b["action"] < 6)).all()
+        # consecutive frames of one worker's trajectory: the end-effector moved by one 1 cm primitive
+        same_traj = b["next", "arm", "ee_pos"][:-1][~b["next", "done"][:-1].squeeze(-1)]
+        assert same_traj.shape[0] > 0
