@@ -12,18 +12,14 @@ ray = pytest.importorskip("ray", reason="the [distributed] extra (ray) is not in
 from torchrl.collectors.distributed import RayCollector  # noqa: E402
 
 from pushavoid_trl.envs import make_orchard_env  # noqa: E402
-
-
-def _random_primitive(td):
-    td["action"] = torch.randint(0, 6, td.batch_size)
-    return td
+from pushavoid_trl.modules.random_policy import RandomPolicy  # noqa: E402
 
 
 def test_ray_collector_with_two_local_workers_collects_orchard_frames():
     repo = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     collector = RayCollector(
         [functools.partial(make_orchard_env, "single_flexible", seed=s) for s in (0, 1)],
-        _random_primitive,
+        RandomPolicy("index", n=6, seed=0),
         frames_per_batch=16,
         total_frames=32,
         num_collectors=2,
@@ -36,7 +32,8 @@ def test_ray_collector_with_two_local_workers_collects_orchard_frames():
         remote_configs={"num_cpus": 1},
     )
     try:
-        batches = list(collector)
+        # iterate rather than list(): RayCollector.__len__ reads an attribute it never sets (torchrl 0.15)
+        batches = [b for b in collector]
     finally:
         collector.shutdown()
         ray.shutdown()
