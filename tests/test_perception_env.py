@@ -78,6 +78,7 @@ def test_partial_reset_in_a_batched_env_keeps_the_other_maps():
     env = TransformedEnv(SerialEnv(2, lambda: SceneCameraEnv(Scene(), max_steps=50)))
     for t in make_perception_transforms(Scene().geom_classes, SMALL):
         env.append_transform(t)
+    check_env_specs(env, seed=0)  # specs hold with a batch of 2 envs and perception batched in the parent
     td = env.reset()
     for _ in range(2):
         td = env.step(td.set("action", torch.zeros(2, 3)))["next"]
