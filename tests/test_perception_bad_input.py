@@ -99,3 +99,15 @@ def test_non_rigid_camera_pose_raises_naming_it(scene_td, bad):
     gmap = next(t for t in chain if isinstance(t, GaussianMap))
     with pytest.raises(ValueError, match="camera/pose is not a rigid transform"):
         gmap(td)
+
+
+def test_a_tensordict_of_another_batch_size_is_an_error_not_a_silent_reset(scene_td):
+    scene, good = scene_td
+    good = make_perception_transforms(scene.geom_classes)[0](good.clone())  # SemanticProbabilities
+    gmap = GaussianMap(GaussianMapConfig(capacity=256))
+    gmap(good.clone())
+    with pytest.raises(ValueError, match="batch size"):
+        gmap(torch.stack([good.clone(), good.clone()]))
+    gmap.reset_map((2,))
+    out = gmap(torch.stack([good.clone(), good.clone()]))
+    assert out["gaussians", "valid"].shape == (2, 256)

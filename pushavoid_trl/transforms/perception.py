@@ -183,8 +183,13 @@ class GaussianMap(Transform):
 
     def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
         bs = next_tensordict.batch_size
-        if self.map is None or self.map.batch_size != bs:
+        if self.map is None:
             self.map = empty_map(bs, self.cfg.capacity, device=next_tensordict.device)
+        elif self.map.batch_size != bs:
+            raise ValueError(
+                f"GaussianMap holds a map of batch size {tuple(self.map.batch_size)} but got a tensordict of "
+                f"batch size {tuple(bs)}; reset the env or call reset_map({tuple(bs)}) first"
+            )
         self.map = self._update(next_tensordict, self.map)
         next_tensordict.set(self.map_key, self.map)
         return next_tensordict
