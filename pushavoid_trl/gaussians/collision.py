@@ -1,0 +1,252 @@
+"""Capsule versus Gaussian k-sigma envelope: batched, closed-form geometry for the action shield.
+
+A Gaussian ``N(mu, Sigma)`` is treated as the solid ellipsoid ``E_k = {x : (x-mu)^T Sigma^-1 (x-mu) <= k^2}``
+(its k-sigma envelope, k = 2 by default). A capsule is a segment ``[a, b]`` swept by a ball of radius ``r``.
+The capsule touches the envelope exactly when the segment meets the Minkowski sum ``E_k (+) B(r)``.
+
+That sum is not an ellipsoid, so the test replaces it by an ellipsoid of the same centre and computes the
+segment-to-ellipsoid test *exactly* for that ellipsoid: the minimum over the segment of the quadratic form
+
+    q(t) = (p(t) - mu)^T S^-1 (p(t) - mu),    p(t) = a + t (b - a),  t in [0, 1],
+
+is a 1-D convex quadratic in ``t`` whose minimiser is ``t* = clamp(-u^T S^-1 d / u^T S^-1 u, 0, 1)`` with
+``d = a - mu`` and ``u = b - a``. The capsule is said to hit the Gaussian when ``sqrt(q(t*)) < k``.
+Two choices of ``S`` are offered (``inflation=``):
+
+``"additive"`` (default, the issue's formula): ``S = Sigma + r^2 I``.
+    Its support function is ``k sqrt(s + r^2)`` against the true ``k sqrt(s) + r``, with ``s = u^T Sigma u``
+    for a unit direction ``u``. Comparing the two: the inflated ellipsoid **contains** the true
+    ``E_k (+) B(r)`` (the test is conservative, it never misses a contact) **iff**
+    ``sigma_max <= (k^2 - 1) / (2k) * r`` (0.75 r at k = 2), where ``sigma_max`` is the largest principal
+    standard deviation. For a longer Gaussian it falls short along its long axis, by at most
+    ``k sigma_max + r - k sqrt(sigma_max^2 + r^2) < r``. For small Gaussians it is generous: a point-like
+    Gaussian (sigma -> 0) is kept at ``k r`` rather than ``r``.
+``"outer"``: ``S = (1 + 1/p) Sigma + (1 + p) (r/k)^2 I`` with the trace-minimising ``p = sqrt(k^2 tr Sigma / 3 r^2)``.
+    The classical outer bound of the sum of two ellipsoids: it always contains ``E_k (+) B(r)``, for any shape,
+    so the test is conservative without any condition, and tighter than ``"additive"`` for small Gaussians.
+
+Why containment matters twice: if the test at radius ``r + m`` contains ``E_k (+) B(r + m)``, then a pose found
+clear at radius ``r + m`` is truly clear at radius ``r`` for every pose within ``m`` of it. The shield's cache uses
+this (``ActionShield(cache_margin=m)``) so a mask reused after the end-effector moved by up to ``m`` stays safe.
+
+Everything is one tensor expression over leading batch dims x segments x Gaussians: no Python loop over Gaussians.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Literal
+
+import torch
+
+__all__ = [
+    "inflated_precision",
+    "segment_min_quadratic",
+    "capsule_gaussian_margin",
+    "select_local_gaussians",
+]
+
+Inflation = Literal["additive", "outer"]
+
+
+def _check_last(name: str, x: torch.Tensor, shape: tuple[int, ...]) -> None:
+    if x.ndim < len(shape) or tuple(x.shape[x.ndim - len(shape):]) != shape:
+        raise ValueError(f"{name} must have shape (..., {', '.join(map(str, shape))}), got {tuple(x.shape)}")
+
+
+def _inv3(m: torch.Tensor) -> torch.Tensor:
+    """Closed-form inverse of a batch of 3x3 matrices (adjugate / determinant).
+
+    Why: ``torch.linalg.inv`` pays a LAPACK call overhead that dominates for the few thousand 3x3 systems the
+    shield solves per step; the adjugate is a handful of fused element-wise ops.
+    """
+    a, b, c = m[..., 0, 0], m[..., 0, 1], m[..., 0, 2]
+    d, e, f = m[..., 1, 0], m[..., 1, 1], m[..., 1, 2]
+    g, h, i = m[..., 2, 0], m[..., 2, 1], m[..., 2, 2]
+    c00 = e * i - f * h
+    c01 = -(d * i - f * g)
+    c02 = d * h - e * g
+    c10 = -(b * i - c * h)
+    c11 = a * i - c * g
+    c12 = -(a * h - b * g)
+    c20 = b * f - c * e
+    c21 = -(a * f - c * d)
+    c22 = a * e - b * d
+    det = a * c00 + b * c01 + c * c02
+    adj = torch.stack(
+        [torch.stack([c00, c10, c20], -1), torch.stack([c01, c11, c21], -1), torch.stack([c02, c12, c22], -1)],
+        -2,
+    )
+    return adj / det[..., None, None]
+
+
+def inflated_precision(
+    cov: torch.Tensor,
+    radius: torch.Tensor | float,
+    k: float = 2.0,
+    inflation: Inflation = "additive",
+    eps: float = 1e-12,
+) -> torch.Tensor:
+    """Inverse of the covariance inflated by a capsule radius, for every (radius, Gaussian) pair.
+
+    Args:
+        cov: ``(..., G, 3, 3)`` Gaussian covariances (symmetric positive semi-definite).
+        radius: ``(R,)`` capsule radii (or a float, then ``R`` is dropped).
+        k: the envelope's sigma multiple (used by ``"outer"`` only).
+        inflation: ``"additive"`` or ``"outer"``, see the module docstring.
+        eps: isotropic floor added to the inflated matrix, so a degenerate (flat) Gaussian hit by a zero-radius
+            capsule stays invertible.
+
+    Returns:
+        ``(..., R, G, 3, 3)`` precision matrices (``(..., G, 3, 3)`` for a float radius).
+    """
+    _check_last("cov", cov, (3, 3))
+    scalar = not torch.is_tensor(radius)
+    r = torch.as_tensor(radius, dtype=cov.dtype, device=cov.device).reshape(-1)
+    if (r < 0).any():
+        raise ValueError(f"capsule radius must be >= 0, got {r.tolist()}")
+    eye = torch.eye(3, dtype=cov.dtype, device=cov.device)
+    sig = cov.unsqueeze(-4)  # (..., 1, G, 3, 3)
+    rr = r.view(-1, 1, 1, 1)  # (R, 1, 1, 1)
+    if inflation == "additive":
+        s = sig + (rr**2 + eps) * eye
+    elif inflation == "outer":
+        tr = torch.diagonal(cov, dim1=-2, dim2=-1).sum(-1).clamp_min(eps).unsqueeze(-2)[..., None, None]
+        rk = rr / k
+        # (1 + 1/p) Sigma + (1 + p) (r/k)^2 I with p = sqrt(tr Sigma / 3) / (r/k), written without 1/r.
+        s = sig + (rk**2 + eps) * eye + rk * (math.sqrt(3.0) / tr.sqrt() * sig + (tr.sqrt() / math.sqrt(3.0)) * eye)
+    else:
+        raise ValueError(f"inflation must be 'additive' or 'outer', got {inflation!r}")
+    prec = _inv3(s)
+    return prec.squeeze(-4) if scalar else prec
+
+
+def segment_min_quadratic(
+    a: torch.Tensor,
+    b: torch.Tensor,
+    mean: torch.Tensor,
+    precision: torch.Tensor,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Exact minimum over each segment of each Gaussian's quadratic form, with its minimiser.
+
+    Args:
+        a, b: ``(..., S, 3)`` segment endpoints.
+        mean: ``(..., G, 3)`` Gaussian means.
+        precision: ``(..., S, G, 3, 3)`` the (inflated) inverse covariance for every segment/Gaussian pair.
+        All leading dims broadcast together.
+
+    Returns:
+        ``(q_min, t_star)``, each ``(..., S, G)``: the squared Mahalanobis distance from the segment to the mean,
+        and the segment parameter in [0, 1] where it is reached.
+    """
+    _check_last("a", a, (3,))
+    _check_last("b", b, (3,))
+    _check_last("mean", mean, (3,))
+    _check_last("precision", precision, (3, 3))
+    d = a.unsqueeze(-2) - mean.unsqueeze(-3)  # (..., S, G, 3)
+    u = (b - a).unsqueeze(-2)  # (..., S, 1, 3)
+    pd = (precision @ d.unsqueeze(-1)).squeeze(-1)  # (..., S, G, 3)
+    pu = (precision @ u.unsqueeze(-1)).squeeze(-1)
+    dpd = (d * pd).sum(-1)
+    upd = (u * pd).sum(-1)
+    upu = (u * pu).sum(-1)
+    degenerate = upu <= 1e-20
+    t = torch.where(degenerate, torch.zeros_like(upd), -upd / upu.clamp_min(1e-20)).clamp(0.0, 1.0)
+    q = (dpd + 2.0 * t * upd + t * t * upu).clamp_min(0.0)
+    return q, t
+
+
+def capsule_gaussian_margin(
+    a: torch.Tensor,
+    b: torch.Tensor,
+    radius: torch.Tensor | float,
+    mean: torch.Tensor,
+    cov: torch.Tensor,
+    k: float = 2.0,
+    valid: torch.Tensor | None = None,
+    inflation: Inflation = "additive",
+) -> torch.Tensor:
+    """Mahalanobis margin ``sqrt(min_t q(t)) - k`` of every capsule against every Gaussian.
+
+    Positive means clear of the k-sigma envelope, negative means the capsule enters it. Callers reduce with
+    ``amin`` over capsules/Gaussians and take the largest margin for the least-risk choice.
+
+    Args:
+        a, b: ``(..., C, 3)`` capsule segment endpoints.
+        radius: ``(C,)`` capsule radii, or one float for all.
+        mean: ``(..., G, 3)``; cov: ``(..., G, 3, 3)``; broadcast against ``a``'s leading dims.
+        valid: optional ``(..., G)`` bool; invalid Gaussians get a margin of ``+inf``.
+
+    Returns:
+        ``(..., C, G)`` margins.
+    """
+    _check_last("a", a, (3,))
+    if a.shape != b.shape:
+        raise ValueError(f"capsule endpoints a {tuple(a.shape)} and b {tuple(b.shape)} must have the same shape")
+    r = torch.as_tensor(radius, dtype=cov.dtype, device=cov.device).reshape(-1)
+    if r.numel() == 1:
+        r = r.expand(a.shape[-2])
+    if r.numel() != a.shape[-2]:
+        raise ValueError(f"radius has {r.numel()} entries for {a.shape[-2]} capsules")
+    prec = inflated_precision(cov, r, k=k, inflation=inflation)  # (..., C, G, 3, 3)
+    q, _ = segment_min_quadratic(a, b, mean, prec)
+    margin = q.sqrt() - k
+    if valid is not None:
+        margin = margin.masked_fill(~valid.unsqueeze(-2), float("inf"))
+    return margin
+
+
+def select_local_gaussians(
+    mean: torch.Tensor,
+    cov: torch.Tensor,
+    sem: torch.Tensor,
+    valid: torch.Tensor,
+    center: torch.Tensor,
+    *,
+    radius: float,
+    max_count: int,
+    class_index: int = 3,
+    threshold: float = 0.5,
+    opacity: torch.Tensor | None = None,
+    min_opacity: float = 0.0,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The ``max_count`` nearest Gaussians of one class around ``center``, as a fixed-size masked tensor.
+
+    Why fixed-size: the map holds up to tens of thousands of padded slots; the shield must cost the same every
+    step, so it gathers a constant ``K = min(max_count, N)`` candidates with ``topk`` and masks the ones that fail
+    (invalid, class probability ``<= threshold``, opacity below ``min_opacity``, or farther than ``radius``).
+
+    Args:
+        mean ``(..., N, 3)``, cov ``(..., N, 3, 3)``, sem ``(..., N, C)`` soft class probabilities,
+        valid ``(..., N)`` bool, center ``(..., 3)``, opacity ``(..., N)`` optional.
+
+    Returns:
+        ``(mean_k (..., K, 3), cov_k (..., K, 3, 3), mask_k (..., K) bool, n_found (...,) int64)`` where
+        ``n_found`` counts every qualifying Gaussian before truncation to ``K`` (``n_found > K`` means the
+        farthest qualifying ones were not tested: raise ``max_count``).
+    """
+    _check_last("gaussians mean", mean, (3,))
+    _check_last("gaussians cov", cov, (3, 3))
+    _check_last("center", center, (3,))
+    n = mean.shape[-2]
+    if sem.shape[-2] != n or valid.shape[-1] != n or cov.shape[-3] != n:
+        raise ValueError(
+            f"gaussians fields disagree on N: mean {tuple(mean.shape)}, cov {tuple(cov.shape)}, "
+            f"sem {tuple(sem.shape)}, valid {tuple(valid.shape)}"
+        )
+    if not 0 <= class_index < sem.shape[-1]:
+        raise ValueError(f"class_index {class_index} out of range for sem with {sem.shape[-1]} classes")
+    if valid.dtype != torch.bool:
+        raise TypeError(f"gaussians valid must be bool, got {valid.dtype}")
+    d2 = (mean - center.unsqueeze(-2)).pow(2).sum(-1)  # (..., N)
+    ok = valid & (sem[..., class_index] > threshold) & (d2 <= radius * radius)
+    if opacity is not None:
+        ok = ok & (opacity >= min_opacity)
+    n_found = ok.sum(-1)
+    kk = min(int(max_count), n)
+    key = d2.masked_fill(~ok, float("inf"))
+    _, idx = torch.topk(key, kk, dim=-1, largest=False, sorted=False)
+    mean_k = mean.gather(-2, idx.unsqueeze(-1).expand(*idx.shape, 3))
+    cov_k = cov.gather(-3, idx[..., None, None].expand(*idx.shape, 3, 3))
+    mask_k = ok.gather(-1, idx)
+    return mean_k, cov_k, mask_k, n_found
