@@ -1,0 +1,438 @@
+"""ActionShield: look-ahead masking of rigid collisions, masked argmax and its cache, as a TorchRL transform.
+
+Paper section 2.5 (Figure 5). The transform is generic: it knows nothing of the robot or the scene. It is given
+
+* a **predictor** ``td -> configs (..., A, H, dof)``: the configuration after each of the ``A`` primitives at each
+  of ``H`` look-ahead steps (for the orchard: the env's own differential IK, H = 3 steps of 0.01 m);
+* a **capsule model** ``configs (..., dof) -> (a (..., C, 3), b (..., C, 3), radius (C,))``: the robot's bounding
+  capsules at a configuration (for the orchard: FK of fingers, palm, wrist, forearm);
+* the keys of a semantic Gaussian map (``gaussians/mean, cov, sem, valid`` and optionally ``opacity``).
+
+Forward (reset and every step) it writes ``action_mask`` (A,) bool (True = feasible) and the per-primitive
+Mahalanobis margin ``shield/margin`` (A,) (``sqrt(q_min) - k`` over the swept capsules and the local rigid
+Gaussians, ``+inf`` when nothing is near). Inverse, the policy's preference vector (``Bounded(-1, 1, (A,))``, the
+outer action) becomes the primitive index (the inner ``Categorical(A)`` action) by a masked argmax; the step's
+reward gets ``penalty`` when the raw argmax was masked. See ``docs/readme/shield.md``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from typing import Literal
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.utils import NestedKey
+from torchrl.data import Binary, Bounded, Categorical, Composite, Unbounded
+from torchrl.envs.transforms import Transform
+
+from pushavoid_trl.gaussians.collision import Inflation, inflated_precision, segment_min_quadratic, select_local_gaussians
+
+__all__ = ["ActionShield", "DEFAULT_MAP_KEYS"]
+
+Predictor = Callable[[TensorDictBase], torch.Tensor]
+CapsuleModel = Callable[[torch.Tensor], tuple[torch.Tensor, torch.Tensor, torch.Tensor]]
+
+DEFAULT_MAP_KEYS: dict[str, NestedKey | None] = {
+    "mean": ("gaussians", "mean"),
+    "cov": ("gaussians", "cov"),
+    "sem": ("gaussians", "sem"),
+    "valid": ("gaussians", "valid"),
+    "opacity": ("gaussians", "opacity"),
+}
+
+# private entries handed from the inverse pass to ``_step`` through the (shallow-cloned) input tensordict
+_INV_OVERRIDDEN = "_shield_overridden"
+_INV_ALL_MASKED = "_shield_all_masked"
+_INV_INDEX = "_shield_index"
+
+
+def _quat_angle(q1: torch.Tensor, q2: torch.Tensor) -> torch.Tensor:
+    """Rotation angle (rad) between unit quaternions (any component order, sign-invariant)."""
+    dot = (q1 * q2).sum(-1).abs() / (q1.norm(dim=-1) * q2.norm(dim=-1)).clamp_min(1e-12)
+    return 2.0 * torch.acos(dot.clamp(max=1.0))
+
+
+class ActionShield(Transform):
+    """Mask the primitives whose look-ahead hits a rigid Gaussian; turn preferences into a safe primitive index.
+
+    Args:
+        predictor: ``td -> (..., A, H, dof)`` predicted configurations of every primitive over the horizon.
+        capsule_model: ``configs -> (a, b, radius)``, endpoints ``(..., C, 3)`` and radii ``(C,)``.
+        num_actions: ``A`` (8 in the paper: +x, -x, +y, -y, +z, -z, open, close).
+        action_key, reward_key, mask_key: where the action, the reward and the mask live.
+        ee_pos_key, ee_quat_key, phase_key: inputs of the cache criteria; ``ee_pos_key`` is also the centre
+            of the local-Gaussian selection. ``ee_quat_key``/``phase_key`` may be ``None`` (criterion skipped).
+        map_keys: the Gaussian map entries (``mean``, ``cov``, ``sem``, ``valid``, optional ``opacity``).
+        k_sigma: the envelope's sigma multiple (paper and issue: 2).
+        rigid_threshold, rigid_class: a Gaussian is an obstacle when ``sem[rigid_class] > rigid_threshold``.
+        local_radius, max_obstacles: only the ``max_obstacles`` nearest rigid Gaussians within ``local_radius``
+            of the end-effector are tested (constant cost; ``shield/n_local`` reports how many qualified).
+            ``local_radius`` must cover the look-ahead reach of every capsule.
+        min_opacity: Gaussians below it are ignored (needs ``map_keys["opacity"]``).
+        inflation: ``"additive"`` (Sigma + r^2 I, the issue's) or ``"outer"`` (always conservative), see
+            ``pushavoid_trl.gaussians.collision``.
+        sweep: also test the segments joining each capsule endpoint between consecutive look-ahead steps, so the
+            path between steps is covered (exactly, for a translating point robot).
+        penalty: added to the step's reward when the raw argmax was masked (paper: a mild negative reward).
+        cache: reuse the last mask while the paper's criteria hold: ``|dx_ee| <= cache_max_dx`` (m),
+            orientation change ``<= cache_max_dtheta_deg``, steps since compute ``<= cache_max_steps`` and
+            phase unchanged.
+        cache_margin: capsule radius inflation (m) while the cache is on. ``None`` = ``cache_max_dx``, which keeps
+            a reused mask safe for any end-effector displacement the cache allows (translation; see the
+            collision module). ``0.0`` is the paper's literal behaviour.
+        enabled: ``False`` turns the shield off (unshielded baselines): all-True mask, plain argmax, no penalty.
+        action_mode: ``"preference"`` (TD3: outer action is the preference vector) or ``"index"`` (DQN: the
+            action stays ``Categorical(A)``; feed ``action_mask`` to torchrl's ``ActionMask``; a masked index is
+            still replaced by the feasible primitive of largest margin, so the hard constraint holds).
+    """
+
+    def __init__(
+        self,
+        predictor: Predictor,
+        capsule_model: CapsuleModel,
+        *,
+        num_actions: int = 8,
+        action_key: NestedKey = "action",
+        reward_key: NestedKey = "reward",
+        mask_key: NestedKey = "action_mask",
+        ee_pos_key: NestedKey = ("arm", "ee_pos"),
+        ee_quat_key: NestedKey | None = ("arm", "ee_quat"),
+        phase_key: NestedKey | None = ("task", "phase"),
+        map_keys: dict[str, NestedKey | None] | None = None,
+        k_sigma: float = 2.0,
+        rigid_threshold: float = 0.5,
+        rigid_class: int = 3,
+        local_radius: float = 0.5,
+        max_obstacles: int = 256,
+        min_opacity: float = 0.0,
+        inflation: Inflation = "additive",
+        sweep: bool = True,
+        penalty: float = -0.1,
+        cache: bool = True,
+        cache_max_dx: float = 0.02,
+        cache_max_dtheta_deg: float = 5.0,
+        cache_max_steps: int = 10,
+        cache_margin: float | None = None,
+        enabled: bool = True,
+        action_mode: Literal["preference", "index"] = "preference",
+    ) -> None:
+        keys = dict(DEFAULT_MAP_KEYS)
+        if map_keys is not None:
+            unknown = set(map_keys) - set(keys)
+            if unknown:
+                raise ValueError(f"unknown map_keys {sorted(unknown)}; expected a subset of {sorted(keys)}")
+            keys.update(map_keys)
+        for name in ("mean", "cov", "sem", "valid"):
+            if keys[name] is None:
+                raise ValueError(f"map_keys[{name!r}] is required")
+        if action_mode not in ("preference", "index"):
+            raise ValueError(f"action_mode must be 'preference' or 'index', got {action_mode!r}")
+        if inflation not in ("additive", "outer"):
+            raise ValueError(f"inflation must be 'additive' or 'outer', got {inflation!r}")
+        if k_sigma <= 0 or num_actions < 1 or max_obstacles < 0 or cache_max_steps < 0:
+            raise ValueError(
+                f"bad shield parameter: k_sigma={k_sigma}, num_actions={num_actions}, "
+                f"max_obstacles={max_obstacles}, cache_max_steps={cache_max_steps}"
+            )
+        self.predictor, self.capsule_model = predictor, capsule_model
+        self.num_actions = int(num_actions)
+        self.action_key, self.reward_key, self.mask_key = action_key, reward_key, mask_key
+        self.ee_pos_key, self.ee_quat_key, self.phase_key = ee_pos_key, ee_quat_key, phase_key
+        self.map_keys = keys
+        self.k_sigma, self.rigid_threshold, self.rigid_class = float(k_sigma), float(rigid_threshold), int(rigid_class)
+        self.local_radius, self.max_obstacles, self.min_opacity = float(local_radius), int(max_obstacles), min_opacity
+        self.inflation, self.sweep, self.penalty = inflation, bool(sweep), float(penalty)
+        self.cache = bool(cache)
+        self.cache_max_dx, self.cache_max_steps = float(cache_max_dx), int(cache_max_steps)
+        self.cache_max_dtheta = math.radians(cache_max_dtheta_deg)
+        self.cache_margin = (float(cache_max_dx) if cache_margin is None else float(cache_margin)) if cache else 0.0
+        self.enabled = bool(enabled)
+        self.action_mode = action_mode
+        self.margin_key = ("shield", "margin")
+        self.overridden_key = ("shield", "overridden")
+        self.all_masked_key = ("shield", "all_masked")
+        self.recomputed_key = ("shield", "recomputed")
+        self.count_key = ("shield", "recompute_count")
+        self.n_local_key = ("shield", "n_local")
+        self.index_key = ("shield", "action_index")
+        self.cache_keys = {
+            "pos": ("shield", "cache", "ee_pos"),
+            "quat": ("shield", "cache", "ee_quat"),
+            "phase": ("shield", "cache", "phase"),
+            "age": ("shield", "cache", "age"),
+        }
+        out_keys = [
+            mask_key, self.margin_key, self.overridden_key, self.all_masked_key, self.recomputed_key,
+            self.count_key, self.n_local_key, self.index_key, self.cache_keys["pos"], self.cache_keys["age"],
+        ]
+        if ee_quat_key is not None:
+            out_keys.append(self.cache_keys["quat"])
+        if phase_key is not None:
+            out_keys.append(self.cache_keys["phase"])
+        in_keys = [ee_pos_key] + [k for k in (ee_quat_key, phase_key) if k is not None]
+        in_keys += [v for v in keys.values() if v is not None]
+        super().__init__(in_keys=in_keys, out_keys=out_keys, in_keys_inv=[action_key], out_keys_inv=[action_key])
+        self._inner_action_spec = None
+        #: total masks computed by this instance (all envs of the batch), for benchmarks
+        self.total_recomputes = 0
+
+    # ------------------------------------------------------------------------------------------------ geometry
+    @torch.no_grad()
+    def compute_mask(self, td: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Look-ahead of every primitive against the local rigid Gaussians, ignoring the cache.
+
+        Returns ``(mask (..., A) bool, margin (..., A) float, n_local (..., 1) int64)``.
+        """
+        A, k = self.num_actions, self.k_sigma
+        configs = self.predictor(td)
+        if configs.ndim < 3 or configs.shape[-3] != A:
+            raise ValueError(f"predictor must return (..., {A}, H, dof) configurations, got {tuple(configs.shape)}")
+        a, b, radius = self.capsule_model(configs)
+        if a.shape != b.shape or a.shape[:-2] != configs.shape[:-1] or a.shape[-1] != 3:
+            raise ValueError(
+                f"capsule_model must return a, b of shape {(*configs.shape[:-1], 'C', 3)}; got a {tuple(a.shape)}, "
+                f"b {tuple(b.shape)}"
+            )
+        C = a.shape[-2]
+        radius = torch.as_tensor(radius, dtype=a.dtype, device=a.device).reshape(-1)
+        if radius.numel() != C:
+            raise ValueError(f"capsule_model returned {radius.numel()} radii for {C} capsules")
+        H = a.shape[-3]
+        cap = torch.arange(C, device=a.device)
+        seg_a, seg_b, seg_c = [a.flatten(-3, -2)], [b.flatten(-3, -2)], [cap.repeat(H)]
+        if self.sweep and H > 1:
+            point_like = bool(torch.equal(a, b))
+            ends = [a] if point_like else [a, b]
+            for e in ends:  # each endpoint's path from step h to h + 1
+                seg_a.append(e[..., :-1, :, :].flatten(-3, -2))
+                seg_b.append(e[..., 1:, :, :].flatten(-3, -2))
+                seg_c.append(cap.repeat(H - 1))
+        seg_a, seg_b, seg_c = torch.cat(seg_a, -2), torch.cat(seg_b, -2), torch.cat(seg_c)  # (..., A, S, 3), (S,)
+
+        mk = self.map_keys
+        mean, cov, sem, valid = (td.get(mk[n]) for n in ("mean", "cov", "sem", "valid"))
+        opacity = td.get(mk["opacity"]) if mk["opacity"] is not None and self.min_opacity > 0 else None
+        center = td.get(self.ee_pos_key)
+        mean_k, cov_k, ok_k, n_found = select_local_gaussians(
+            mean, cov, sem, valid, center,
+            radius=self.local_radius, max_count=self.max_obstacles, class_index=self.rigid_class,
+            threshold=self.rigid_threshold, opacity=opacity, min_opacity=self.min_opacity,
+        )
+        batch = configs.shape[:-3]
+        if mean_k.shape[-2] == 0:
+            margin = torch.full((*batch, A), float("inf"), dtype=a.dtype, device=a.device)
+        else:
+            prec = inflated_precision(cov_k.to(a.dtype), radius + self.cache_margin, k=k, inflation=self.inflation)
+            prec = prec.index_select(-4, seg_c).unsqueeze(-5)  # (..., 1, S, K, 3, 3)
+            q, _ = segment_min_quadratic(seg_a, seg_b, mean_k.to(a.dtype).unsqueeze(-3), prec)  # (..., A, S, K)
+            m = (q.sqrt() - k).masked_fill(~ok_k[..., None, None, :], float("inf"))
+            margin = m.flatten(-2).amin(-1)
+        return margin >= 0, margin, n_found.unsqueeze(-1)
+
+    # ------------------------------------------------------------------------------------------------ forward
+    def _fresh(self, td: TensorDictBase) -> dict[NestedKey, torch.Tensor]:
+        batch = td.batch_size
+        if self.enabled:
+            mask, margin, n_local = self.compute_mask(td)
+        else:
+            dev = td.get(self.ee_pos_key).device
+            mask = torch.ones(*batch, self.num_actions, dtype=torch.bool, device=dev)
+            margin = torch.full((*batch, self.num_actions), float("inf"), device=dev)
+            n_local = torch.zeros(*batch, 1, dtype=torch.int64, device=dev)
+        out = {self.mask_key: mask, self.margin_key: margin.float(), self.n_local_key: n_local}
+        out[self.cache_keys["pos"]] = td.get(self.ee_pos_key).clone()
+        if self.ee_quat_key is not None:
+            out[self.cache_keys["quat"]] = td.get(self.ee_quat_key).clone()
+        if self.phase_key is not None:
+            out[self.cache_keys["phase"]] = td.get(self.phase_key).clone()
+        out[self.cache_keys["age"]] = torch.zeros(*batch, 1, dtype=torch.int64, device=mask.device)
+        return out
+
+    def _write(self, td: TensorDictBase, values: dict[NestedKey, torch.Tensor]) -> TensorDictBase:
+        for key, val in values.items():
+            td.set(key, val)
+        return td
+
+    def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
+        """Stateless forward (e.g. on stored data): always recomputes the mask."""
+        values = self._fresh(next_tensordict)
+        batch, dev = next_tensordict.batch_size, values[self.mask_key].device
+        false = torch.zeros(*batch, 1, dtype=torch.bool, device=dev)
+        values.update({
+            self.recomputed_key: ~false, self.count_key: torch.ones(*batch, 1, dtype=torch.int64, device=dev),
+            self.overridden_key: false, self.all_masked_key: false.clone(),
+            self.index_key: torch.full((*batch, 1), -1, dtype=torch.int64, device=dev),
+        })
+        self.total_recomputes += int(next_tensordict.batch_size.numel()) if self.enabled else 0
+        return self._write(next_tensordict, values)
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        return self._call(tensordict_reset)
+
+    def cache_valid(self, prev: TensorDictBase, nxt: TensorDictBase) -> torch.Tensor | None:
+        """``(..., 1)`` bool: may the mask computed at ``prev``'s cache point be served at ``nxt``? ``None`` if the
+        cache state is missing (then everything is recomputed)."""
+        ck = self.cache_keys
+        needed = [self.mask_key, self.margin_key, self.n_local_key, self.count_key, ck["pos"], ck["age"]]
+        if self.ee_quat_key is not None:
+            needed.append(ck["quat"])
+        if self.phase_key is not None:
+            needed.append(ck["phase"])
+        if any(prev.get(key, None) is None for key in needed):
+            return None
+        ok = (nxt.get(self.ee_pos_key) - prev.get(ck["pos"])).norm(dim=-1, keepdim=True) <= self.cache_max_dx
+        ok = ok & (prev.get(ck["age"]) + 1 <= self.cache_max_steps)
+        if self.ee_quat_key is not None:
+            ang = _quat_angle(nxt.get(self.ee_quat_key), prev.get(ck["quat"])).unsqueeze(-1)
+            ok = ok & (ang <= self.cache_max_dtheta + 1e-6)
+        if self.phase_key is not None:
+            same = nxt.get(self.phase_key) == prev.get(ck["phase"])
+            ok = ok & same.reshape(*same.shape[: nxt.batch_dims], -1).all(-1, keepdim=True)
+        return ok
+
+    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
+        batch = next_tensordict.batch_size
+        valid = self.cache_valid(tensordict, next_tensordict) if (self.cache and self.enabled) else None
+        if valid is None or not bool(valid.any()):
+            values = self._fresh(next_tensordict)
+            need = torch.ones(*batch, 1, dtype=torch.bool, device=values[self.mask_key].device)
+        else:
+            need = ~valid
+            ck = self.cache_keys
+            served_keys = [self.mask_key, self.margin_key, self.n_local_key, *[ck[n] for n in ck]]
+            values = {key: tensordict.get(key).clone() for key in served_keys if tensordict.get(key, None) is not None}
+            values[ck["age"]] = values[ck["age"]] + 1
+            if bool(need.any()):  # recompute only the envs whose cache expired
+                idx = need.reshape(batch)
+                fresh = self._fresh(next_tensordict[idx]) if len(batch) else self._fresh(next_tensordict)
+                for key, val in fresh.items():
+                    if len(batch):
+                        values[key][idx] = val
+                    else:
+                        values[key] = val
+        self.total_recomputes += int(need.sum()) if self.enabled else 0
+        prev_count = tensordict.get(self.count_key, None)
+        prev_count = torch.zeros_like(need, dtype=torch.int64) if prev_count is None else prev_count
+        values[self.recomputed_key] = need
+        values[self.count_key] = prev_count + need.long()
+
+        dev = need.device
+        false = torch.zeros(*batch, 1, dtype=torch.bool, device=dev)
+        overridden = tensordict.pop(_INV_OVERRIDDEN, false)
+        values[self.overridden_key] = overridden
+        values[self.all_masked_key] = tensordict.pop(_INV_ALL_MASKED, false)
+        values[self.index_key] = tensordict.pop(
+            _INV_INDEX, torch.full((*batch, 1), -1, dtype=torch.int64, device=dev)
+        )
+        self._write(next_tensordict, values)
+        if self.penalty != 0.0:
+            reward = next_tensordict.get(self.reward_key, None)
+            if reward is None:
+                raise KeyError(f"ActionShield: reward key {self.reward_key!r} missing from the step output")
+            pen = overridden.reshape(*batch, *([1] * (reward.ndim - len(batch)))).to(reward.dtype) * self.penalty
+            next_tensordict.set(self.reward_key, reward + pen)
+        return next_tensordict
+
+    # ------------------------------------------------------------------------------------------------ inverse
+    def _inner_spec(self):
+        if self._inner_action_spec is None:
+            if self.parent is None:
+                raise RuntimeError("ActionShield's inverse needs a parent env (use it inside a TransformedEnv)")
+            _ = self.parent.full_action_spec  # triggers transform_action_spec
+        return self._inner_action_spec
+
+    def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
+        action = tensordict.get(self.action_key, None)
+        if action is None:
+            if self.missing_tolerance:
+                return tensordict
+            raise KeyError(f"ActionShield: action key {self.action_key!r} not found in the input tensordict")
+        batch, A = tensordict.batch_size, self.num_actions
+        inner = self._inner_spec()
+        mask = tensordict.get(self.mask_key, None) if self.enabled else None
+        if mask is None:
+            if self.enabled:
+                raise KeyError(
+                    f"ActionShield: {self.mask_key!r} missing from the input tensordict; reset the env first"
+                )
+            mask = torch.ones(*batch, A, dtype=torch.bool, device=action.device)
+        if mask.shape[-1] != A:
+            raise ValueError(f"ActionShield: {self.mask_key!r} must have last dim {A}, got {tuple(mask.shape)}")
+        margin = tensordict.get(self.margin_key, None)
+        if margin is None:
+            margin = torch.zeros(*batch, A, device=action.device)
+        all_masked = ~mask.any(-1)
+        least_risk = margin.argmax(-1)
+        if self.action_mode == "preference":
+            if action.shape[-1] != A:
+                raise ValueError(f"ActionShield: preference {self.action_key!r} must have last dim {A}, "
+                                 f"got {tuple(action.shape)}")
+            low = torch.finfo(torch.float32).min
+            pref = torch.nan_to_num(action.float(), nan=low, posinf=torch.finfo(torch.float32).max, neginf=low)
+            raw = pref.argmax(-1)
+            chosen = pref.masked_fill(~mask, float("-inf")).argmax(-1)
+        else:
+            raw = action.reshape(batch).long().clamp(0, A - 1)
+            safest_feasible = margin.masked_fill(~mask, float("-inf")).argmax(-1)
+            raw_ok = mask.gather(-1, raw.unsqueeze(-1)).squeeze(-1)
+            chosen = torch.where(raw_ok, raw, safest_feasible)
+        chosen = torch.where(all_masked, least_risk, chosen)
+        overridden = ~mask.gather(-1, raw.unsqueeze(-1))
+        tensordict.set(self.action_key, chosen.to(inner.dtype).reshape(inner.shape))
+        tensordict.set(_INV_OVERRIDDEN, overridden)
+        tensordict.set(_INV_ALL_MASKED, all_masked.unsqueeze(-1))
+        tensordict.set(_INV_INDEX, chosen.unsqueeze(-1))
+        return tensordict
+
+    # ------------------------------------------------------------------------------------------------ specs
+    def transform_action_spec(self, action_spec: Composite) -> Composite:
+        """Outer ``Bounded(-1, 1, (A,))`` preference vector over the inner ``Categorical(A)`` index."""
+        inner = action_spec[self.action_key]
+        if not isinstance(inner, Categorical) or inner.space.n != self.num_actions:
+            raise TypeError(
+                f"ActionShield needs the env's {self.action_key!r} spec to be Categorical({self.num_actions}), "
+                f"got {inner}"
+            )
+        self._inner_action_spec = inner.clone()
+        if self.action_mode == "index":
+            return action_spec
+        action_spec = action_spec.clone()
+        action_spec[self.action_key] = Bounded(
+            -1.0, 1.0, (*action_spec.shape, self.num_actions), dtype=torch.float32, device=inner.device
+        )
+        return action_spec
+
+    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        bs, A = observation_spec.shape, self.num_actions
+        for key in [self.ee_pos_key, *[v for v in self.map_keys.values() if v is not None]]:
+            if key not in observation_spec.keys(True):
+                raise KeyError(f"ActionShield: {key!r} is not in the env's observation spec")
+        dev = observation_spec[self.ee_pos_key].device
+
+        def flag():
+            return Binary(1, shape=(*bs, 1), dtype=torch.bool, device=dev)
+
+        observation_spec[self.mask_key] = Binary(A, shape=(*bs, A), dtype=torch.bool, device=dev)
+        observation_spec[self.margin_key] = Unbounded((*bs, A), dtype=torch.float32, device=dev)
+        observation_spec[self.overridden_key] = flag()
+        observation_spec[self.all_masked_key] = flag()
+        observation_spec[self.recomputed_key] = flag()
+        observation_spec[self.count_key] = Unbounded((*bs, 1), dtype=torch.int64, device=dev)
+        observation_spec[self.n_local_key] = Unbounded((*bs, 1), dtype=torch.int64, device=dev)
+        observation_spec[self.index_key] = Bounded(-1, A - 1, (*bs, 1), dtype=torch.int64, device=dev)
+        observation_spec[self.cache_keys["pos"]] = observation_spec[self.ee_pos_key].clone()
+        observation_spec[self.cache_keys["age"]] = Unbounded((*bs, 1), dtype=torch.int64, device=dev)
+        for name, key in (("quat", self.ee_quat_key), ("phase", self.phase_key)):
+            if key is not None:
+                if key not in observation_spec.keys(True):
+                    raise KeyError(f"ActionShield: {key!r} is not in the env's observation spec")
+                observation_spec[self.cache_keys[name]] = observation_spec[key].clone()
+        return observation_spec
+
+    def __repr__(self) -> str:
+        return (
+            f"{type(self).__name__}(enabled={self.enabled}, mode={self.action_mode}, k_sigma={self.k_sigma}, "
+            f"cache={self.cache}, cache_margin={self.cache_margin}, penalty={self.penalty})"
+        )
