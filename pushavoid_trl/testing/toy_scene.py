@@ -76,8 +76,8 @@ class PointRobotGaussianEnv(EnvBase):
             ``clearance`` from the origin (the start).
         sigma_range: principal standard deviations of the obstacles (m).
         robot_radius, k: the ball radius and the envelope's sigma multiple used for ground-truth contact.
-        yaw_per_step_deg: the end-effector orientation turns about z by this much every step (to exercise the
-            shield's orientation cache criterion).
+        yaw_per_step_deg: every +z/-z move also turns the end-effector about z by this much (a wrist that
+            twists as it lifts, to exercise the shield's orientation cache criterion independently of the others).
         start_jitter: the start is uniform in ``[-start_jitter, start_jitter]^3`` (seeded by ``set_seed``).
         map_seed: seeds the map.
         batch_size: leading batch dims (all envs share the map).
@@ -231,7 +231,7 @@ class PointRobotGaussianEnv(EnvBase):
         self._pos = (self._pos + MOVES[a] * self.step_size).clamp(-self.box, self.box)
         g = self._grip
         self._grip = torch.where((a == OPEN).unsqueeze(-1), 0.0, torch.where((a == CLOSE).unsqueeze(-1), 1.0, g))
-        self._yaw = self._yaw + self.yaw_step
+        self._yaw = self._yaw + self.yaw_step * ((a == 4) | (a == 5)).unsqueeze(-1).float()
         out = self._obs()
         out.set("reward", -(self._pos - self.goal).norm(dim=-1, keepdim=True))
         out.set("done", torch.zeros(*self.batch_size, 1, dtype=torch.bool))

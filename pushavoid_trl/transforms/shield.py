@@ -336,12 +336,23 @@ class ActionShield(Transform):
         return next_tensordict
 
     # ------------------------------------------------------------------------------------------------ inverse
-    def _inner_spec(self):
+    def _inner_spec(self) -> tuple[torch.dtype, torch.Size]:
+        """dtype and per-env shape of the env's own (inner) index action."""
         if self._inner_action_spec is None:
             if self.parent is None:
                 raise RuntimeError("ActionShield's inverse needs a parent env (use it inside a TransformedEnv)")
-            _ = self.parent.full_action_spec  # triggers transform_action_spec
+            # ``parent`` is the env *below* this transform: its action spec is the inner one
+            full = self.parent.full_action_spec
+            self._set_inner(full[self.action_key], full.shape)
         return self._inner_action_spec
+
+    def _set_inner(self, inner, batch_shape: torch.Size) -> None:
+        if not isinstance(inner, Categorical) or inner.space.n != self.num_actions:
+            raise TypeError(
+                f"ActionShield needs the env's {self.action_key!r} spec to be Categorical({self.num_actions}), "
+                f"got {inner}"
+            )
+        self._inner_action_spec = (inner.dtype, inner.shape[len(batch_shape):])
 
     def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
         action = tensordict.get(self.action_key, None)
@@ -350,7 +361,7 @@ class ActionShield(Transform):
                 return tensordict
             raise KeyError(f"ActionShield: action key {self.action_key!r} not found in the input tensordict")
         batch, A = tensordict.batch_size, self.num_actions
-        inner = self._inner_spec()
+        inner_dtype, inner_shape = self._inner_spec()
         mask = tensordict.get(self.mask_key, None) if self.enabled else None
         if mask is None:
             if self.enabled:
@@ -380,7 +391,7 @@ class ActionShield(Transform):
             chosen = torch.where(raw_ok, raw, safest_feasible)
         chosen = torch.where(all_masked, least_risk, chosen)
         overridden = ~mask.gather(-1, raw.unsqueeze(-1))
-        tensordict.set(self.action_key, chosen.to(inner.dtype).reshape(inner.shape))
+        tensordict.set(self.action_key, chosen.to(inner_dtype).reshape(torch.Size(batch) + torch.Size(inner_shape)))
         tensordict.set(_INV_OVERRIDDEN, overridden)
         tensordict.set(_INV_ALL_MASKED, all_masked.unsqueeze(-1))
         tensordict.set(_INV_INDEX, chosen.unsqueeze(-1))
@@ -390,12 +401,7 @@ class ActionShield(Transform):
     def transform_action_spec(self, action_spec: Composite) -> Composite:
         """Outer ``Bounded(-1, 1, (A,))`` preference vector over the inner ``Categorical(A)`` index."""
         inner = action_spec[self.action_key]
-        if not isinstance(inner, Categorical) or inner.space.n != self.num_actions:
-            raise TypeError(
-                f"ActionShield needs the env's {self.action_key!r} spec to be Categorical({self.num_actions}), "
-                f"got {inner}"
-            )
-        self._inner_action_spec = inner.clone()
+        self._set_inner(inner, action_spec.shape)
         if self.action_mode == "index":
             return action_spec
         action_spec = action_spec.clone()
