@@ -55,18 +55,21 @@ def rollout(env, steps, seed, policy_seed):
 
 
 # -------------------------------------------------------------------------------------------------- safety
-@pytest.mark.parametrize("cache", [True, False])
-def test_shield_keeps_random_policy_out_of_rigid_gaussians(cache):
-    steps, hits_on, hits_off = 300, 0, 0
-    for seed in (0, 1):
-        on = rollout(make_env({"cache": cache}, map_seed=seed), steps, seed, 10 + seed)
+def test_shield_keeps_random_policy_out_of_rigid_gaussians():
+    """Zero rigid contacts with the shield (no cache; paper's cache; cache with its safety margin), some without."""
+    variants = {"no cache": {"cache": False}, "paper cache": {}, "cache + margin": {"cache_margin": 0.02}}
+    steps, seeds = 300, (0, 1)
+    hits_off = 0
+    for seed in seeds:
         off = rollout(make_env({"enabled": False}, map_seed=seed), steps, seed, 10 + seed)
-        hits_on += int(on["next", "info", "rigid_contact"].sum())
         hits_off += int(off["next", "info", "rigid_contact"].sum())
         assert not off["next", "shield", "overridden"].any()  # the unshielded run is really unshielded
-        assert on["next", "shield", "overridden"].any()  # and the shielded one did intervene
-    assert hits_on == 0
     assert hits_off > 0, "the unshielded policy never met a rigid Gaussian: the safety test could not fail"
+    for name, kw in variants.items():
+        for seed in seeds:
+            on = rollout(make_env(kw, map_seed=seed), steps, seed, 10 + seed)
+            assert int(on["next", "info", "rigid_contact"].sum()) == 0, (name, seed)
+            assert on["next", "shield", "overridden"].any()  # the shield did intervene
 
 
 def test_shield_works_on_batched_env():
@@ -162,7 +165,7 @@ def test_stale_cache_expires_after_max_steps():
 # -------------------------------------------------------------------------------------------------- inverse
 def _boxed_in_env():
     # a rigid Gaussian right on the start: every primitive (and standing still) is inside its envelope
-    return make_env({}, rigid_centers=[[0.015, 0.0, 0.0]], start_jitter=0.0, sigma_range=(0.012, 0.015), map_seed=7)
+    return make_env({}, rigid_centers=[[0.01, 0.0, 0.0]], start_jitter=0.0, sigma_range=(0.014, 0.015), map_seed=7)
 
 
 def test_all_masked_falls_back_to_least_risk_primitive():

@@ -145,11 +145,10 @@ def segment_min_quadratic(
     _check_last("precision", precision, (3, 3))
     d = a.unsqueeze(-2) - mean.unsqueeze(-3)  # (..., S, G, 3)
     u = (b - a).unsqueeze(-2)  # (..., S, 1, 3)
-    pd = (precision @ d.unsqueeze(-1)).squeeze(-1)  # (..., S, G, 3)
-    pu = (precision @ u.unsqueeze(-1)).squeeze(-1)
+    pd = torch.einsum("...ij,...j->...i", precision, d)  # (..., S, G, 3); einsum beats batched 3x3 matmul
     dpd = (d * pd).sum(-1)
     upd = (u * pd).sum(-1)
-    upu = (u * pu).sum(-1)
+    upu = torch.einsum("...i,...ij,...j->...", u, precision, u)
     degenerate = upu <= 1e-20
     t = torch.where(degenerate, torch.zeros_like(upd), -upd / upu.clamp_min(1e-20)).clamp(0.0, 1.0)
     q = (dpd + 2.0 * t * upd + t * t * upu).clamp_min(0.0)

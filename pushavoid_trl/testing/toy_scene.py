@@ -13,7 +13,7 @@ equation), not the shield's inflated-covariance test.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -81,6 +81,8 @@ class PointRobotGaussianEnv(EnvBase):
         start_jitter: the start is uniform in ``[-start_jitter, start_jitter]^3`` (seeded by ``set_seed``).
         map_seed: seeds the map.
         batch_size: leading batch dims (all envs share the map).
+        rigid_centers: optional ``(n, 3)`` means that replace the first rigid Gaussians (hand-placed obstacles).
+        exclude: optional ``(M, 3) -> (M,) bool``; rigid and flexible means where it is True are redrawn.
     """
 
     def __init__(
@@ -101,6 +103,7 @@ class PointRobotGaussianEnv(EnvBase):
         map_seed: int = 0,
         batch_size: Sequence[int] | torch.Size = (),
         rigid_centers: torch.Tensor | None = None,
+        exclude: Callable[[torch.Tensor], torch.Tensor] | None = None,
     ) -> None:
         super().__init__(batch_size=torch.Size(batch_size), device="cpu")
         self.box, self.robot_radius, self.k, self.step_size = box, robot_radius, k, step
@@ -112,7 +115,10 @@ class PointRobotGaussianEnv(EnvBase):
             out = torch.empty(0, 3, dtype=torch.float64)
             while out.shape[0] < n:  # rejection in blocks, not per Gaussian
                 cand = (torch.rand(4 * n + 8, 3, generator=gen, dtype=torch.float64) * 2 - 1) * half
-                out = torch.cat([out, cand[cand.norm(dim=-1) >= clearance]])
+                keep = cand.norm(dim=-1) >= clearance
+                if exclude is not None:
+                    keep = keep & ~exclude(cand)
+                out = torch.cat([out, cand[keep]])
             return out[:n]
 
         n_obs = num_rigid + num_flexible
@@ -144,8 +150,9 @@ class PointRobotGaussianEnv(EnvBase):
             "valid": torch.cat([torch.ones(n, dtype=torch.bool), torch.zeros(pad, dtype=torch.bool)]),
         }
         self.labels = torch.cat([labels, torch.full((pad,), -1)])
-        ev, evec = torch.linalg.eigh(cov)
-        self._eig = (mean, ev, evec, labels)
+        obstacle = labels != BACKGROUND  # ground truth only needs the rigid and flexible ones
+        ev, evec = torch.linalg.eigh(cov[obstacle])
+        self._eig = (mean[obstacle], ev, evec, labels[obstacle])
         self.capacity = n + pad
 
         bs = self.batch_size

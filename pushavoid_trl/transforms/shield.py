@@ -79,9 +79,11 @@ class ActionShield(Transform):
         cache: reuse the last mask while the paper's criteria hold: ``|dx_ee| <= cache_max_dx`` (m),
             orientation change ``<= cache_max_dtheta_deg``, steps since compute ``<= cache_max_steps`` and
             phase unchanged.
-        cache_margin: capsule radius inflation (m) while the cache is on. ``None`` = ``cache_max_dx``, which keeps
-            a reused mask safe for any end-effector displacement the cache allows (translation; see the
-            collision module). ``0.0`` is the paper's literal behaviour.
+        cache_margin: capsule radius inflation (m) while the cache is on. ``0.0`` (default) is the paper's literal
+            behaviour: a reused mask was computed up to ``cache_max_dx`` away, so it is not a guarantee.
+            ``cache_margin=cache_max_dx`` makes it one (for translations, whenever the inflation contains the
+            true envelope, see the collision module) at the price of a more conservative mask: in the dense
+            benchmark map it boxed the robot in with ``inflation="additive"``.
         enabled: ``False`` turns the shield off (unshielded baselines): all-True mask, plain argmax, no penalty.
         action_mode: ``"preference"`` (TD3: outer action is the preference vector) or ``"index"`` (DQN: the
             action stays ``Categorical(A)``; feed ``action_mask`` to torchrl's ``ActionMask``; a masked index is
@@ -114,7 +116,7 @@ class ActionShield(Transform):
         cache_max_dx: float = 0.02,
         cache_max_dtheta_deg: float = 5.0,
         cache_max_steps: int = 10,
-        cache_margin: float | None = None,
+        cache_margin: float = 0.0,
         enabled: bool = True,
         action_mode: Literal["preference", "index"] = "preference",
     ) -> None:
@@ -147,7 +149,9 @@ class ActionShield(Transform):
         self.cache = bool(cache)
         self.cache_max_dx, self.cache_max_steps = float(cache_max_dx), int(cache_max_steps)
         self.cache_max_dtheta = math.radians(cache_max_dtheta_deg)
-        self.cache_margin = (float(cache_max_dx) if cache_margin is None else float(cache_margin)) if cache else 0.0
+        if cache_margin < 0:
+            raise ValueError(f"cache_margin must be >= 0, got {cache_margin}")
+        self.cache_margin = float(cache_margin) if cache else 0.0
         self.enabled = bool(enabled)
         self.action_mode = action_mode
         self.margin_key = ("shield", "margin")
@@ -261,7 +265,8 @@ class ActionShield(Transform):
         batch, dev = next_tensordict.batch_size, values[self.mask_key].device
         false = torch.zeros(*batch, 1, dtype=torch.bool, device=dev)
         values.update({
-            self.recomputed_key: ~false, self.count_key: torch.ones(*batch, 1, dtype=torch.int64, device=dev),
+            self.recomputed_key: false | self.enabled,
+            self.count_key: torch.full((*batch, 1), int(self.enabled), dtype=torch.int64, device=dev),
             self.overridden_key: false, self.all_masked_key: false.clone(),
             self.index_key: torch.full((*batch, 1), -1, dtype=torch.int64, device=dev),
         })
@@ -312,9 +317,10 @@ class ActionShield(Transform):
                         values[key][idx] = val
                     else:
                         values[key] = val
-        self.total_recomputes += int(need.sum()) if self.enabled else 0
         prev_count = tensordict.get(self.count_key, None)
         prev_count = torch.zeros_like(need, dtype=torch.int64) if prev_count is None else prev_count
+        need = need & self.enabled  # a disabled shield computes nothing
+        self.total_recomputes += int(need.sum())
         values[self.recomputed_key] = need
         values[self.count_key] = prev_count + need.long()
 
