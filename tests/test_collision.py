@@ -181,3 +181,36 @@ def test_toy_ground_truth_distance_matches_sampled_ellipsoid_surface():
         ref = torch.where(inside, torch.zeros_like(ref), ref)
         assert torch.allclose(d[:, g], ref, atol=5e-4), (d[:, g], ref)
     assert math.isfinite(float(d.max()))
+
+
+def test_swept_selection_is_lossless_for_the_capsule_test():
+    """Everything the capsule test would flag against the whole map is kept by select_near_capsules."""
+    from pushavoid_trl.gaussians.collision import select_near_capsules
+
+    for seed in range(20):
+        gen = torch.Generator().manual_seed(100 + seed)
+        N, A, H, C, k = 400, 8, 3, 3, 2.0
+        inflation = "additive" if seed % 2 else "outer"
+        mean = torch.rand(N, 3, generator=gen, dtype=torch.float64) - 0.5
+        cov = _random_cov(gen, N, 0.002, 0.03)
+        sem = torch.softmax(torch.randn(N, 4, generator=gen, dtype=torch.float64) * 3, -1)
+        valid = torch.rand(N, generator=gen) > 0.1
+        base_a = (torch.rand(C, 3, generator=gen, dtype=torch.float64) - 0.5) * 0.6
+        base_b = base_a + torch.randn(C, 3, generator=gen, dtype=torch.float64) * 0.2  # long links too
+        jitter = torch.randn(A, H, 1, 3, generator=gen, dtype=torch.float64) * 0.03
+        a, b = base_a + jitter, base_b + jitter  # (A, H, C, 3): candidates x steps move the whole robot
+        r = torch.tensor([0.01, 0.03, 0.06], dtype=torch.float64)
+        rigid = valid & (sem[:, 3] > 0.5)
+        full = capsule_gaussian_margin(a, b, r, mean, cov, k=k, valid=rigid, inflation=inflation)
+        a_bar, b_bar = a.mean(dim=(0, 1)), b.mean(dim=(0, 1))
+        spread = torch.maximum((a - a_bar).norm(dim=-1), (b - b_bar).norm(dim=-1)).amax(dim=(0, 1))
+        m_k, c_k, ok_k, n_found = select_near_capsules(
+            mean, cov, sem, valid, a_bar, b_bar, r, spread, max_count=N, k=k, inflation=inflation
+        )
+        sel = capsule_gaussian_margin(a, b, r, m_k, c_k, k=k, valid=ok_k, inflation=inflation)
+        flagged_full = full.amin(-1) < 0
+        assert flagged_full.any()  # the scene is not vacuous
+        assert torch.equal(flagged_full, sel.amin(-1) < 0)
+        hit = flagged_full
+        assert torch.allclose(full.amin(-1)[hit], sel.amin(-1)[hit])
+        assert int(n_found) < int(rigid.sum())  # and it did filter

@@ -57,7 +57,12 @@ def rollout(env, steps, seed, policy_seed):
 # -------------------------------------------------------------------------------------------------- safety
 def test_shield_keeps_random_policy_out_of_rigid_gaussians():
     """Zero rigid contacts with the shield (no cache; paper's cache; cache with its safety margin), some without."""
-    variants = {"no cache": {"cache": False}, "paper cache": {}, "cache + margin": {"cache_margin": 0.02}}
+    variants = {
+        "no cache": {"cache": False},
+        "paper cache": {},
+        "cache + margin": {"cache_margin": 0.02},
+        "swept selection": {"selection": "swept", "max_obstacles": 16},
+    }
     steps, seeds = 300, (0, 1)
     hits_off = 0
     for seed in seeds:

@@ -44,6 +44,8 @@ __all__ = [
     "segment_min_quadratic",
     "capsule_gaussian_margin",
     "select_local_gaussians",
+    "select_near_capsules",
+    "envelope_reach",
 ]
 
 Inflation = Literal["additive", "outer"]
@@ -249,3 +251,84 @@ def select_local_gaussians(
     cov_k = cov.gather(-3, idx[..., None, None].expand(*idx.shape, 3, 3))
     mask_k = ok.gather(-1, idx)
     return mean_k, cov_k, mask_k, n_found
+
+
+def envelope_reach(
+    cov: torch.Tensor, radius: torch.Tensor, k: float = 2.0, inflation: Inflation = "additive", eps: float = 1e-12
+) -> torch.Tensor:
+    """Upper bound ``k sqrt(tr S)`` on how far from its mean the inflated test can flag a point (``(..., R, G)``).
+
+    Every flagged point satisfies ``(x-mu)^T S^-1 (x-mu) < k^2``, so ``|x - mu| < k sqrt(lambda_max(S)) <=
+    k sqrt(tr S)``; the trace needs no inverse, so this bound is cheap for the whole map.
+    """
+    r = torch.as_tensor(radius, dtype=cov.dtype, device=cov.device).reshape(-1)
+    tr = torch.diagonal(cov, dim1=-2, dim2=-1).sum(-1).clamp_min(0.0).unsqueeze(-2)  # (..., 1, G)
+    rr = r.view(-1, 1)
+    if inflation == "additive":
+        trs = tr + 3.0 * (rr**2 + eps)
+    elif inflation == "outer":
+        rk = rr / k
+        trc = tr.clamp_min(eps)
+        trs = tr + 3.0 * (rk**2 + eps) + rk * (math.sqrt(3.0) * trc.sqrt() + math.sqrt(3.0) * trc.sqrt())
+    else:
+        raise ValueError(f"inflation must be 'additive' or 'outer', got {inflation!r}")
+    return k * trs.sqrt()
+
+
+def select_near_capsules(
+    mean: torch.Tensor,
+    cov: torch.Tensor,
+    sem: torch.Tensor,
+    valid: torch.Tensor,
+    a: torch.Tensor,
+    b: torch.Tensor,
+    radius: torch.Tensor,
+    spread: torch.Tensor,
+    *,
+    max_count: int,
+    k: float = 2.0,
+    inflation: Inflation = "additive",
+    class_index: int = 3,
+    threshold: float = 0.5,
+    opacity: torch.Tensor | None = None,
+    min_opacity: float = 0.0,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Lossless prefilter: the ``max_count`` class Gaussians that the capsule test could possibly flag.
+
+    Each capsule ``c`` is summarised by one bounding segment ``[a_c, b_c]`` and a ``spread_c`` such that every
+    segment the shield will test for that capsule lies within ``spread_c`` of it (e.g. the mean segment over
+    candidates and look-ahead steps, and the largest endpoint deviation from it). A Gaussian can only be
+    flagged by capsule ``c`` when ``dist(mu, [a_c, b_c]) - spread_c <= envelope_reach`` (see
+    :func:`envelope_reach`), so keeping the ``max_count`` smallest slacks loses nothing unless more than
+    ``max_count`` qualify (``n_found`` says so). Unlike a fixed radius around the end-effector, this covers a
+    long forearm capsule as well as the fingers, and needs no radius to tune.
+
+    Args:
+        mean ``(..., N, 3)``, cov ``(..., N, 3, 3)``, sem ``(..., N, C)``, valid ``(..., N)``;
+        a, b ``(..., Cap, 3)`` bounding segments; radius ``(Cap,)`` capsule radii (any cache margin included);
+        spread ``(..., Cap)``.
+
+    Returns:
+        as :func:`select_local_gaussians`.
+    """
+    _check_last("gaussians mean", mean, (3,))
+    n = mean.shape[-2]
+    if valid.dtype != torch.bool:
+        raise TypeError(f"gaussians valid must be bool, got {valid.dtype}")
+    u = b - a  # (..., Cap, 3)
+    w = mean.unsqueeze(-3) - a.unsqueeze(-2)  # (..., Cap, N, 3)
+    uu = (u * u).sum(-1, keepdim=True).clamp_min(1e-20)  # (..., Cap, 1)
+    t = ((w * u.unsqueeze(-2)).sum(-1) / uu).clamp(0.0, 1.0)  # (..., Cap, N)
+    dist = (w - t.unsqueeze(-1) * u.unsqueeze(-2)).norm(dim=-1)
+    reach = envelope_reach(cov, radius, k=k, inflation=inflation)  # (..., Cap, N)
+    slack = (dist - spread.unsqueeze(-1) - reach).amin(-2)  # (..., N)
+    ok = valid & (sem[..., class_index] > threshold) & (slack <= 0)
+    if opacity is not None:
+        ok = ok & (opacity >= min_opacity)
+    n_found = ok.sum(-1)
+    kk = min(int(max_count), n)
+    key = slack.masked_fill(~ok, float("inf"))
+    _, idx = torch.topk(key, kk, dim=-1, largest=False, sorted=False)
+    mean_k = mean.gather(-2, idx.unsqueeze(-1).expand(*idx.shape, 3))
+    cov_k = cov.gather(-3, idx[..., None, None].expand(*idx.shape, 3, 3))
+    return mean_k, cov_k, ok.gather(-1, idx), n_found

@@ -27,7 +27,13 @@ from tensordict.utils import NestedKey
 from torchrl.data import Binary, Bounded, Categorical, Composite, Unbounded
 from torchrl.envs.transforms import Transform
 
-from pushavoid_trl.gaussians.collision import Inflation, inflated_precision, segment_min_quadratic, select_local_gaussians
+from pushavoid_trl.gaussians.collision import (
+    Inflation,
+    inflated_precision,
+    segment_min_quadratic,
+    select_local_gaussians,
+    select_near_capsules,
+)
 
 __all__ = ["ActionShield", "DEFAULT_MAP_KEYS"]
 
@@ -67,9 +73,11 @@ class ActionShield(Transform):
         map_keys: the Gaussian map entries (``mean``, ``cov``, ``sem``, ``valid``, optional ``opacity``).
         k_sigma: the envelope's sigma multiple (paper and issue: 2).
         rigid_threshold, rigid_class: a Gaussian is an obstacle when ``sem[rigid_class] > rigid_threshold``.
-        local_radius, max_obstacles: only the ``max_obstacles`` nearest rigid Gaussians within ``local_radius``
-            of the end-effector are tested (constant cost; ``shield/n_local`` reports how many qualified).
-            ``local_radius`` must cover the look-ahead reach of every capsule.
+        selection: how the fixed-size set of ``max_obstacles`` rigid Gaussians is chosen (constant cost;
+            ``shield/n_local`` reports how many qualified before truncation). ``"ee"``: the nearest within
+            ``local_radius`` of the end-effector (``local_radius`` must cover the look-ahead reach of every
+            capsule). ``"swept"``: the lossless prefilter of ``select_near_capsules`` around the predicted
+            capsules themselves (no radius to tune; right for long links such as a forearm).
         min_opacity: Gaussians below it are ignored (needs ``map_keys["opacity"]``).
         inflation: ``"additive"`` (Sigma + r^2 I, the issue's) or ``"outer"`` (always conservative), see
             ``pushavoid_trl.gaussians.collision``.
@@ -106,6 +114,7 @@ class ActionShield(Transform):
         k_sigma: float = 2.0,
         rigid_threshold: float = 0.5,
         rigid_class: int = 3,
+        selection: Literal["ee", "swept"] = "ee",
         local_radius: float = 0.5,
         max_obstacles: int = 256,
         min_opacity: float = 0.0,
@@ -131,6 +140,8 @@ class ActionShield(Transform):
                 raise ValueError(f"map_keys[{name!r}] is required")
         if action_mode not in ("preference", "index"):
             raise ValueError(f"action_mode must be 'preference' or 'index', got {action_mode!r}")
+        if selection not in ("ee", "swept"):
+            raise ValueError(f"selection must be 'ee' or 'swept', got {selection!r}")
         if inflation not in ("additive", "outer"):
             raise ValueError(f"inflation must be 'additive' or 'outer', got {inflation!r}")
         if k_sigma <= 0 or num_actions < 1 or max_obstacles < 0 or cache_max_steps < 0:
@@ -146,6 +157,7 @@ class ActionShield(Transform):
         self.k_sigma, self.rigid_threshold, self.rigid_class = float(k_sigma), float(rigid_threshold), int(rigid_class)
         self.local_radius, self.max_obstacles, self.min_opacity = float(local_radius), int(max_obstacles), min_opacity
         self.inflation, self.sweep, self.penalty = inflation, bool(sweep), float(penalty)
+        self.selection = selection
         self.cache = bool(cache)
         self.cache_max_dx, self.cache_max_steps = float(cache_max_dx), int(cache_max_steps)
         self.cache_max_dtheta = math.radians(cache_max_dtheta_deg)
@@ -218,17 +230,26 @@ class ActionShield(Transform):
         mk = self.map_keys
         mean, cov, sem, valid = (td.get(mk[n]) for n in ("mean", "cov", "sem", "valid"))
         opacity = td.get(mk["opacity"]) if mk["opacity"] is not None and self.min_opacity > 0 else None
-        center = td.get(self.ee_pos_key)
-        mean_k, cov_k, ok_k, n_found = select_local_gaussians(
-            mean, cov, sem, valid, center,
-            radius=self.local_radius, max_count=self.max_obstacles, class_index=self.rigid_class,
-            threshold=self.rigid_threshold, opacity=opacity, min_opacity=self.min_opacity,
-        )
+        r_eff = radius + self.cache_margin
+        common = dict(max_count=self.max_obstacles, class_index=self.rigid_class, threshold=self.rigid_threshold,
+                      opacity=opacity, min_opacity=self.min_opacity)
+        if self.selection == "ee":
+            mean_k, cov_k, ok_k, n_found = select_local_gaussians(
+                mean, cov, sem, valid, td.get(self.ee_pos_key), radius=self.local_radius, **common
+            )
+        else:  # bounding segment of every capsule over candidates x steps, and the largest deviation from it
+            a_bar, b_bar = a.mean(dim=(-4, -3)), b.mean(dim=(-4, -3))  # (..., C, 3)
+            dev = torch.maximum((a - a_bar[..., None, None, :, :]).norm(dim=-1),
+                                (b - b_bar[..., None, None, :, :]).norm(dim=-1))
+            spread = dev.amax(dim=(-3, -2))  # (..., C)
+            mean_k, cov_k, ok_k, n_found = select_near_capsules(
+                mean, cov, sem, valid, a_bar, b_bar, r_eff, spread, k=k, inflation=self.inflation, **common
+            )
         batch = configs.shape[:-3]
         if mean_k.shape[-2] == 0:
             margin = torch.full((*batch, A), float("inf"), dtype=a.dtype, device=a.device)
         else:
-            prec = inflated_precision(cov_k.to(a.dtype), radius + self.cache_margin, k=k, inflation=self.inflation)
+            prec = inflated_precision(cov_k.to(a.dtype), r_eff, k=k, inflation=self.inflation)
             prec = prec.index_select(-4, seg_c).unsqueeze(-5)  # (..., 1, S, K, 3, 3)
             q, _ = segment_min_quadratic(seg_a, seg_b, mean_k.to(a.dtype).unsqueeze(-3), prec)  # (..., A, S, K)
             m = (q.sqrt() - k).masked_fill(~ok_k[..., None, None, :], float("inf"))
