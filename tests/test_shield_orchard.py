@@ -1,0 +1,72 @@
+"""The ActionShield on the orchard arm: IK look-ahead, FK capsules, ground-truth Gaussian map, perception off."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.envs import Compose, TransformedEnv, check_env_specs
+
+from pushavoid_trl.envs import make_orchard_env
+from pushavoid_trl.kinematics import PRIMITIVE_DIRECTIONS, STEP, ArmKinematics
+from pushavoid_trl.testing.orchard_gt_map import GroundTruthGaussianMap
+from pushavoid_trl.transforms.orchard_shield import ArmCapsuleModel, ArmPrimitivePredictor, make_orchard_shield
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    """Small tensors: single-threaded torch avoids intra-op stalls on the shared 2-core machine."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+class FruitSeekingRandomPreferences:
+    """Seeded uniform preferences in [-1, 1]^8, biased by +-bias towards the fruit on each axis: a random policy
+    that actually reaches into the canopy (pure noise rarely leaves the observation pose)."""
+
+    def __init__(self, seed: int, bias: float = 0.5) -> None:
+        self.gen, self.bias = torch.Generator().manual_seed(seed), bias
+
+    def __call__(self, td):
+        p = torch.rand(8, generator=self.gen) * 2 - 1
+        d = td["info", "fruit_pos"] - td["arm", "ee_pos"]
+        p[:6] += self.bias * torch.stack([d[0], -d[0], d[1], -d[1], d[2], -d[2]]).sign()
+        td["action"] = p.clamp(-1, 1)
+        return td
+
+
+def test_predictor_and_capsules_match_the_env_kinematics():
+    kin = ArmKinematics()
+    pred, caps = ArmPrimitivePredictor(kin, horizon=3), ArmCapsuleModel(kin)
+    q = torch.tensor([[0.1, 1.2, 0.2, 0.0], [-0.2, 1.0, 0.1, 0.3]])
+    td = TensorDict({"arm": {"joint_pos": q}, "gripper": {"state": torch.tensor([[0.3], [0.0]])}}, [2])
+    cfg = pred(td)
+    assert cfg.shape == (2, 8, 3, 5)
+    step1 = kin.ik_step(q.unsqueeze(1).expand(2, 8, 4), (PRIMITIVE_DIRECTIONS * STEP).expand(2, 8, 3))
+    assert torch.allclose(cfg[..., 0, :4], step1, atol=1e-6)
+    assert (cfg[:, 6, :, 4] == 0).all() and (cfg[:, 7, :, 4] == 1).all() and (cfg[0, :6, :, 4] == 0.3).all()
+    a, b, r = caps(cfg)
+    assert a.shape == (2, 8, 3, 5, 3) and r.shape == (5,)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("scenario", ["rigid", "hybrid"])
+def test_orchard_random_policy_zero_rigid_contact_with_shield_some_without(scenario):
+    shield = make_orchard_shield()
+    env = TransformedEnv(make_orchard_env(scenario, seed=0, render_camera=False),
+                         Compose(GroundTruthGaussianMap(), shield))
+    if scenario == "rigid":
+        check_env_specs(env, seed=0)
+    hits = {}
+    for enabled in (False, True):  # the same env and seeds, shield off then on
+        shield.enabled = enabled
+        env.set_seed(0)
+        r = env.rollout(200, FruitSeekingRandomPreferences(1), break_when_any_done=False)
+        hits[enabled] = int(r["next", "info", "rigid_contact"].sum())
+        if enabled:
+            assert r["next", "shield", "overridden"].any()
+            assert int(r["next", "shield", "n_local"].max()) <= shield.max_obstacles  # nothing truncated
+    assert hits[False] > 0, "the unshielded run never touched a rigid branch: the test could not fail"
+    assert hits[True] == 0
