@@ -125,6 +125,9 @@ def main() -> None:
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--inflation", choices=["additive", "outer"], default="additive")
+    p.add_argument("--no-orchard", action="store_true", help="skip the orchard env part")
+    p.add_argument("--scenario", default="hybrid")
+    p.add_argument("--orchard-steps", type=int, default=200)
     args = p.parse_args()
     torch.manual_seed(args.seed)
     torch.set_num_threads(args.threads)
@@ -163,8 +166,66 @@ def main() -> None:
         print(f"{name}: mask speed-up {nc['shield_ms'] / max(c['shield_ms'], 1e-9):.2f}x over no cache "
               f"({c['recomputed']:.1%} of steps recomputed)")
     toy_env_ms = off["rollout_ms"]
-    print(f"toy env rollout step without shield: {toy_env_ms:.3f} ms (reference only; the issue's target, "
-          f"shield < 20% of one env step, is for the orchard env: ratio not measured here)")
+    print(f"toy env rollout step without shield: {toy_env_ms:.3f} ms (reference only: the ratio below is on "
+          f"the orchard env)")
+    if not args.no_orchard:
+        orchard(args)
+
+
+class FruitSeeker:
+    """Orchard expert-like policy: prefers the primitive heading to the fruit, seeded 10 % random preferences."""
+
+    def __init__(self, seed: int, eps: float = 0.1) -> None:
+        self.gen, self.eps = torch.Generator().manual_seed(seed), eps
+
+    def __call__(self, td):
+        d = td["info", "fruit_pos"] - td["arm", "ee_pos"]
+        pref = torch.stack([d[0], -d[0], d[1], -d[1], d[2], -d[2]])
+        pref = torch.cat([pref / pref.abs().max().clamp_min(1e-9), -torch.ones(2)])
+        if float(torch.rand((), generator=self.gen)) < self.eps:
+            pref = torch.rand(8, generator=self.gen) * 2 - 1
+        td["action"] = pref
+        return td
+
+
+def orchard(args) -> None:
+    """The same figures on the orchard env (camera on), with the ground-truth Gaussian map, and the ratio."""
+    try:
+        from pushavoid_trl.envs import make_orchard_env
+        from pushavoid_trl.testing.orchard_gt_map import GroundTruthGaussianMap
+        from pushavoid_trl.transforms.orchard_shield import make_orchard_shield
+    except ImportError as e:  # the orchard env is another stage of the project
+        print(f"orchard env not available ({e}): ratio to the env step not measured")
+        return
+    from torchrl.envs import Compose
+
+    shield = make_orchard_shield(cls=TimedShield)
+    env = TransformedEnv(make_orchard_env(args.scenario, seed=args.seed), Compose(GroundTruthGaussianMap(), shield))
+    rows = {}
+    for name, kw in (("cache", dict(enabled=True, cache=True)), ("no cache", dict(enabled=True, cache=False)),
+                     ("shield off", dict(enabled=False, cache=True))):
+        for attr, val in kw.items():
+            setattr(shield, attr, val)
+        ms, env_ms = [], []
+        for _ in range(args.repeats):
+            env.set_seed(args.seed)
+            shield.elapsed, shield.calls = 0.0, 0
+            t0 = time.perf_counter()
+            r = env.rollout(args.orchard_steps, FruitSeeker(args.seed), break_when_any_done=False)
+            env_ms.append(1e3 * (time.perf_counter() - t0) / r.shape[0])
+            ms.append(1e3 * shield.elapsed / max(shield.calls, 1))
+        rows[name] = (statistics.median(ms), statistics.median(env_ms), r)
+    base = rows["shield off"][1] - rows["shield off"][0]
+    print(f"orchard '{args.scenario}', camera on, ground-truth map ({int(r['gaussians', 'valid'][0].sum())} "
+          f"Gaussians), {args.orchard_steps} steps, FruitSeeker policy")
+    print(f"{'variant':12s} {'shield ms/step':>14s} {'env+shield ms/step':>18s} {'recomputed':>10s} "
+          f"{'rigid hits':>10s} {'shield / env step':>17s}")
+    for name, (ms, env_ms, r) in rows.items():
+        rec = float(r["next", "shield", "recomputed"].float().mean())
+        hits = int(r["next", "info", "rigid_contact"].sum())
+        print(f"{name:12s} {ms:14.3f} {env_ms:18.3f} {rec:10.3f} {hits:10d} {ms / base:17.1%}")
+    print(f"env step without the shield's time: {base:.3f} ms; the issue's goal is an amortised shield cost "
+          f"under 20% of it")
 
 
 if __name__ == "__main__":

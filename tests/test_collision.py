@@ -214,3 +214,18 @@ def test_swept_selection_is_lossless_for_the_capsule_test():
         hit = flagged_full
         assert torch.allclose(full.amin(-1)[hit], sel.amin(-1)[hit])
         assert int(n_found) < int(rigid.sum())  # and it did filter
+
+
+def test_adaptive_slots_keep_every_qualifying_gaussian():
+    gen = torch.Generator().manual_seed(6)
+    N = 300
+    mean = torch.rand(N, 3, generator=gen) * 2 - 1
+    cov = torch.eye(3).expand(N, 3, 3) * 1e-4
+    sem = torch.softmax(torch.randn(N, 4, generator=gen) * 3, -1)
+    valid = torch.ones(N, dtype=torch.bool)
+    center = torch.zeros(3)
+    full = select_local_gaussians(mean, cov, sem, valid, center, radius=0.5, max_count=256)
+    small = select_local_gaussians(mean, cov, sem, valid, center, radius=0.5, max_count=256, adaptive=True)
+    n = int(full[3])
+    assert 8 <= small[0].shape[0] < full[0].shape[0] and small[0].shape[0] >= n
+    assert int(small[2].sum()) == int(full[2].sum()) == n

@@ -82,6 +82,17 @@ def _inv3(m: torch.Tensor) -> torch.Tensor:
     return adj / det[..., None, None]
 
 
+def _slots(n_found: torch.Tensor, max_count: int, n: int, adaptive: bool) -> int:
+    """Number of slots to gather: ``min(max_count, N)``, or with ``adaptive`` the next power of two (>= 8) above
+    the largest qualifying count of the batch, capped the same way. A handful of distinct shapes, bounded cost,
+    and no more work than the neighbourhood needs (one host sync for the size)."""
+    cap = min(int(max_count), n)
+    if not adaptive or cap == 0:
+        return cap
+    most = int(n_found.max()) if n_found.numel() else 0
+    return min(cap, max(8, 1 << max(most - 1, 0).bit_length()))
+
+
 def inflated_precision(
     cov: torch.Tensor,
     radius: torch.Tensor | float,
@@ -210,6 +221,7 @@ def select_local_gaussians(
     threshold: float = 0.5,
     opacity: torch.Tensor | None = None,
     min_opacity: float = 0.0,
+    adaptive: bool = False,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """The ``max_count`` nearest Gaussians of one class around ``center``, as a fixed-size masked tensor.
 
@@ -224,7 +236,8 @@ def select_local_gaussians(
     Returns:
         ``(mean_k (..., K, 3), cov_k (..., K, 3, 3), mask_k (..., K) bool, n_found (...,) int64)`` where
         ``n_found`` counts every qualifying Gaussian before truncation to ``K`` (``n_found > K`` means the
-        farthest qualifying ones were not tested: raise ``max_count``).
+        farthest qualifying ones were not tested: raise ``max_count``). With ``adaptive`` the number of slots
+        ``K`` shrinks to the next power of two above the batch's largest ``n_found`` (never dropping one).
     """
     _check_last("gaussians mean", mean, (3,))
     _check_last("gaussians cov", cov, (3, 3))
@@ -244,7 +257,7 @@ def select_local_gaussians(
     if opacity is not None:
         ok = ok & (opacity >= min_opacity)
     n_found = ok.sum(-1)
-    kk = min(int(max_count), n)
+    kk = _slots(n_found, max_count, n, adaptive)
     key = d2.masked_fill(~ok, float("inf"))
     _, idx = torch.topk(key, kk, dim=-1, largest=False, sorted=False)
     mean_k = mean.gather(-2, idx.unsqueeze(-1).expand(*idx.shape, 3))
@@ -292,6 +305,7 @@ def select_near_capsules(
     threshold: float = 0.5,
     opacity: torch.Tensor | None = None,
     min_opacity: float = 0.0,
+    adaptive: bool = False,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """Lossless prefilter: the ``max_count`` class Gaussians that the capsule test could possibly flag.
 
@@ -326,7 +340,7 @@ def select_near_capsules(
     if opacity is not None:
         ok = ok & (opacity >= min_opacity)
     n_found = ok.sum(-1)
-    kk = min(int(max_count), n)
+    kk = _slots(n_found, max_count, n, adaptive)
     key = slack.masked_fill(~ok, float("inf"))
     _, idx = torch.topk(key, kk, dim=-1, largest=False, sorted=False)
     mean_k = mean.gather(-2, idx.unsqueeze(-1).expand(*idx.shape, 3))

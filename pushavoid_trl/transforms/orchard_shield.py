@@ -62,7 +62,9 @@ class ArmCapsuleModel:
         return self.kin.capsules(configs[..., :4], configs[..., 4])
 
 
-def make_orchard_shield(kin: ArmKinematics | None = None, horizon: int = 3, **kwargs) -> ActionShield:
+def make_orchard_shield(
+    kin: ArmKinematics | None = None, horizon: int = 3, cls: type[ActionShield] = ActionShield, **kwargs
+) -> ActionShield:
     """An ``ActionShield`` for the orchard env (keys of docs/interfaces.md). ``kwargs`` go to ``ActionShield``.
 
     Defaults differ from the generic ones in one place: ``selection="swept"``, because the forearm capsule
@@ -77,4 +79,4 @@ def make_orchard_shield(kin: ArmKinematics | None = None, horizon: int = 3, **kw
         max_obstacles=256,
     )
     opts.update(kwargs)
-    return ActionShield(ArmPrimitivePredictor(kin, horizon=horizon), ArmCapsuleModel(kin), **opts)
+    return cls(ArmPrimitivePredictor(kin, horizon=horizon), ArmCapsuleModel(kin), **opts)

@@ -78,6 +78,8 @@ class ActionShield(Transform):
             ``local_radius`` of the end-effector (``local_radius`` must cover the look-ahead reach of every
             capsule). ``"swept"``: the lossless prefilter of ``select_near_capsules`` around the predicted
             capsules themselves (no radius to tune; right for long links such as a forearm).
+        adaptive_slots: gather only the next power of two (>= 8, <= ``max_obstacles``) above the largest
+            qualifying count instead of always ``max_obstacles``: same result, cost follows the neighbourhood.
         min_opacity: Gaussians below it are ignored (needs ``map_keys["opacity"]``).
         inflation: ``"additive"`` (Sigma + r^2 I, the issue's) or ``"outer"`` (always conservative), see
             ``pushavoid_trl.gaussians.collision``.
@@ -118,6 +120,7 @@ class ActionShield(Transform):
         local_radius: float = 0.5,
         max_obstacles: int = 256,
         min_opacity: float = 0.0,
+        adaptive_slots: bool = True,
         inflation: Inflation = "additive",
         sweep: bool = True,
         penalty: float = -0.1,
@@ -157,7 +160,7 @@ class ActionShield(Transform):
         self.k_sigma, self.rigid_threshold, self.rigid_class = float(k_sigma), float(rigid_threshold), int(rigid_class)
         self.local_radius, self.max_obstacles, self.min_opacity = float(local_radius), int(max_obstacles), min_opacity
         self.inflation, self.sweep, self.penalty = inflation, bool(sweep), float(penalty)
-        self.selection = selection
+        self.selection, self.adaptive_slots = selection, bool(adaptive_slots)
         self.cache = bool(cache)
         self.cache_max_dx, self.cache_max_steps = float(cache_max_dx), int(cache_max_steps)
         self.cache_max_dtheta = math.radians(cache_max_dtheta_deg)
@@ -232,7 +235,7 @@ class ActionShield(Transform):
         opacity = td.get(mk["opacity"]) if mk["opacity"] is not None and self.min_opacity > 0 else None
         r_eff = radius + self.cache_margin
         common = dict(max_count=self.max_obstacles, class_index=self.rigid_class, threshold=self.rigid_threshold,
-                      opacity=opacity, min_opacity=self.min_opacity)
+                      opacity=opacity, min_opacity=self.min_opacity, adaptive=self.adaptive_slots)
         if self.selection == "ee":
             mean_k, cov_k, ok_k, n_found = select_local_gaussians(
                 mean, cov, sem, valid, td.get(self.ee_pos_key), radius=self.local_radius, **common
