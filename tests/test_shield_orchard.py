@@ -70,3 +70,46 @@ def test_orchard_random_policy_zero_rigid_contact_with_shield_some_without(scena
             assert int(r["next", "shield", "n_local"].max()) <= shield.max_obstacles  # nothing truncated
     assert hits[False] > 0, "the unshielded run never touched a rigid branch: the test could not fail"
     assert hits[True] == 0
+
+
+@pytest.mark.slow
+def test_gaussian_mask_never_allows_what_the_physics_lookahead_finds_in_rigid_contact():
+    """200 seeded states (100 rigid, 100 hybrid), perception off: the Gaussian mask vs MuJoCo's own collision
+    detection on the predicted configurations. Zero unsafe disagreements; the agreement rate is reported.
+    The states come from an unshielded fruit-seeking walk, so many lie within a look-ahead of rigid contact."""
+    from torchrl.envs.utils import step_mdp
+
+    from pushavoid_trl.transforms.orchard_shield import PhysicsLookahead
+
+    unsafe, agree, total, blocked = 0, 0, 0, 0
+    for scenario in ("rigid", "hybrid"):
+        shield = make_orchard_shield()
+        env = TransformedEnv(make_orchard_env(scenario, seed=2, render_camera=False),
+                             Compose(GroundTruthGaussianMap(), shield))
+        physics = PhysicsLookahead(env, shield.predictor)
+        shield.enabled = False  # walk unshielded; the masks are computed explicitly below
+        env.set_seed(2)
+        td = env.reset()
+        policy = FruitSeekingRandomPreferences(3, bias=0.7)
+        for _ in range(100):
+            gauss, _, _ = shield.compute_mask(td)
+            truth, _, _ = physics(td)
+            unsafe += int((gauss & ~truth).sum())
+            agree += int((gauss == truth).sum())
+            total += gauss.numel()
+            blocked += int((~truth).sum())
+            td = step_mdp(env.step(policy(td)))
+    print(f"agreement {agree / total:.1%} over {total} primitive checks, physics-blocked {blocked}, unsafe {unsafe}")
+    assert blocked > 100, "few states had a rigid contact within the look-ahead: the comparison could not fail"
+    assert blocked > 0, "no state had a rigid contact within the look-ahead: the comparison could not fail"
+    assert unsafe == 0
+
+
+def test_physics_lookahead_mode_runs_as_the_shield():
+    env = make_orchard_env("rigid", seed=4, render_camera=False)
+    shield = make_orchard_shield(physics_lookahead=env)
+    tenv = TransformedEnv(env, Compose(GroundTruthGaussianMap(), shield))
+    tenv.set_seed(4)
+    r = tenv.rollout(60, FruitSeekingRandomPreferences(5, bias=0.7), break_when_any_done=False)
+    assert int(r["next", "info", "rigid_contact"].sum()) == 0
+    assert r["next", "shield", "recomputed"].any() and r["action_mask"].dtype == torch.bool

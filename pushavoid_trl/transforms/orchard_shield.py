@@ -63,12 +63,18 @@ class ArmCapsuleModel:
 
 
 def make_orchard_shield(
-    kin: ArmKinematics | None = None, horizon: int = 3, cls: type[ActionShield] = ActionShield, **kwargs
+    kin: ArmKinematics | None = None,
+    horizon: int = 3,
+    cls: type[ActionShield] = ActionShield,
+    physics_lookahead=None,
+    **kwargs,
 ) -> ActionShield:
     """An ``ActionShield`` for the orchard env (keys of docs/interfaces.md). ``kwargs`` go to ``ActionShield``.
 
     Defaults differ from the generic ones in one place: ``selection="swept"``, because the forearm capsule
     reaches 0.55 m behind the wrist, beyond any sensible radius around the end-effector.
+    ``physics_lookahead=env`` (the unbatched orchard env the shield is appended to) replaces the Gaussian test
+    by :class:`PhysicsLookahead` on that env's physics: the ground-truth mode, for tests and audits.
     """
     kin = kin or ArmKinematics()
     opts = dict(
@@ -79,4 +85,69 @@ def make_orchard_shield(
         max_obstacles=256,
     )
     opts.update(kwargs)
-    return cls(ArmPrimitivePredictor(kin, horizon=horizon), ArmCapsuleModel(kin), **opts)
+    predictor = ArmPrimitivePredictor(kin, horizon=horizon)
+    if physics_lookahead is not None:
+        opts["mask_fn"] = PhysicsLookahead(physics_lookahead, predictor)
+    return cls(predictor, ArmCapsuleModel(kin), **opts)
+
+
+class PhysicsLookahead:
+    """Ground-truth mask for audits: the predicted configurations posed on a copy of the MuJoCo state.
+
+    For every primitive and look-ahead step, the arm joints and finger slides of a private ``MjData`` copy are
+    set to the predicted configuration (closure x finger travel), ``mj_forward`` runs MuJoCo's own collision
+    detection on the real geoms, and a robot-rigid contact (the env's own ``info/rigid_contact`` pair masks)
+    marks the primitive infeasible. Kinematic, not dynamic: branches are not deflected and the controller is not
+    simulated, which is what the Gaussian mask predicts too. Slow-ish (8 x H ``mj_forward``); for tests and
+    audits, not training.
+
+    Args:
+        env: the raw ``OrchardEnv`` (or a ``TransformedEnv`` around it) whose physics to copy.
+        predictor: the same look-ahead the shield uses.
+    """
+
+    def __init__(self, env, predictor: ArmPrimitivePredictor) -> None:
+        import mujoco
+
+        self._mujoco = mujoco
+        self.env = getattr(env, "base_env", env)
+        self.predictor = predictor
+        task, physics = self.env.task, self.env.physics
+        model = physics.model
+        self.arm_qadr = model.jnt_qposadr[physics.bind(task.arm.joints).element_id].copy()
+        self.finger_qadr = model.jnt_qposadr[physics.bind(task.gripper.finger_joints).element_id].copy()
+        self.travel = float(task.gripper.TRAVEL)
+        self.robot_mask, self.rigid_mask = task._robot_mask.copy(), task._rigid_mask.copy()
+
+    def __call__(self, td: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``(mask (8,) bool, margin (8,), n (1,))`` for one unbatched env state, the shape of
+        ``ActionShield.compute_mask``: True = no robot-rigid contact at any look-ahead step; the margin is
+        ``h - H`` with ``h`` the clear steps before the first contact (0 when feasible, so the all-masked
+        fallback picks the primitive whose contact comes latest); ``n`` counts the rigid contacts found."""
+        if td.batch_dims:
+            raise ValueError(f"PhysicsLookahead reads one physics: unbatched td expected, got {td.batch_size}")
+        mj = self._mujoco
+        physics = self.env.physics
+        model = physics.model.ptr
+        data = mj.MjData(model)
+        src = physics.data.ptr
+        data.qpos[:], data.qvel[:] = src.qpos, src.qvel
+        if model.nmocap:
+            data.mocap_pos[:], data.mocap_quat[:] = src.mocap_pos, src.mocap_quat
+        cfg = self.predictor(td).double().numpy()  # (8, H, 5)
+        A, H = cfg.shape[0], cfg.shape[1]
+        clear = torch.full((A,), H, dtype=torch.float32)
+        hits = 0
+        for i in range(A):  # 8 primitives x H poses: a few dozen mj_forward calls
+            for h in range(H):
+                data.qpos[self.arm_qadr] = cfg[i, h, :4]
+                data.qpos[self.finger_qadr] = cfg[i, h, 4] * self.travel
+                mj.mj_forward(model, data)
+                g = data.contact.geom[: data.ncon]
+                if len(g) and bool(((self.robot_mask[g[:, 0]] & self.rigid_mask[g[:, 1]])
+                                    | (self.robot_mask[g[:, 1]] & self.rigid_mask[g[:, 0]])).any()):
+                    clear[i] = h
+                    hits += 1
+                    break
+        margin = clear - H
+        return margin >= 0, margin, torch.tensor([hits], dtype=torch.int64)

@@ -95,6 +95,9 @@ class ActionShield(Transform):
             true envelope, see the collision module) at the price of a more conservative mask: in the dense
             benchmark map it boxed the robot in with ``inflation="additive"``.
         enabled: ``False`` turns the shield off (unshielded baselines): all-True mask, plain argmax, no penalty.
+        mask_fn: optional ``td -> (mask (..., A) bool, margin (..., A), n (..., 1))`` that replaces the Gaussian
+            test (e.g. a physics ground truth); the cache, inverse and penalty work unchanged. ``n`` is written
+            to ``shield/n_local``.
         action_mode: ``"preference"`` (TD3: outer action is the preference vector) or ``"index"`` (DQN: the
             action stays ``Categorical(A)``; feed ``action_mask`` to torchrl's ``ActionMask``; a masked index is
             still replaced by the feasible primitive of largest margin, so the hard constraint holds).
@@ -130,6 +133,7 @@ class ActionShield(Transform):
         cache_max_steps: int = 10,
         cache_margin: float = 0.0,
         enabled: bool = True,
+        mask_fn: Callable[[TensorDictBase], tuple[torch.Tensor, torch.Tensor, torch.Tensor]] | None = None,
         action_mode: Literal["preference", "index"] = "preference",
     ) -> None:
         keys = dict(DEFAULT_MAP_KEYS)
@@ -168,6 +172,7 @@ class ActionShield(Transform):
             raise ValueError(f"cache_margin must be >= 0, got {cache_margin}")
         self.cache_margin = float(cache_margin) if cache else 0.0
         self.enabled = bool(enabled)
+        self.mask_fn = mask_fn
         self.action_mode = action_mode
         self.margin_key = ("shield", "margin")
         self.overridden_key = ("shield", "overridden")
@@ -263,7 +268,7 @@ class ActionShield(Transform):
     def _fresh(self, td: TensorDictBase) -> dict[NestedKey, torch.Tensor]:
         batch = td.batch_size
         if self.enabled:
-            mask, margin, n_local = self.compute_mask(td)
+            mask, margin, n_local = (self.mask_fn or self.compute_mask)(td)
         else:
             dev = td.get(self.ee_pos_key).device
             mask = torch.ones(*batch, self.num_actions, dtype=torch.bool, device=dev)
