@@ -33,12 +33,12 @@ OPEN, CLOSE = 6, 7
 
 
 def ball_ellipsoid_distance(
-    p: torch.Tensor, mean: torch.Tensor, eigval: torch.Tensor, eigvec: torch.Tensor, k: float, iters: int = 60
+    p: torch.Tensor, mean: torch.Tensor, eigval: torch.Tensor, eigvec: torch.Tensor, k: float, iters: int = 40
 ) -> torch.Tensor:
     """Euclidean distance from points to the solid ellipsoids ``{x : (x-mu)^T Sigma^-1 (x-mu) <= k^2}`` (0 inside).
 
     Args: p ``(..., 3)``; mean ``(N, 3)``; eigval ``(N, 3)`` and eigvec ``(N, 3, 3)`` of Sigma (columns).
-    Returns ``(..., N)``. Float64 bisection on the secular equation of the closest-point problem.
+    Returns ``(..., N)``. Float64 bisection (40 halvings: below 1e-12 m) on the secular equation of the closest-point problem.
     """
     p = p.double()
     e = (k * eigval.double().clamp_min(0).sqrt()).clamp_min(1e-12)  # semi-axes (N, 3)
