@@ -151,15 +151,18 @@ def main() -> None:
               f"{v['path_m']:10.3f}")
     env = make(args, cache=False)
     td = env.reset()
-    for batch in (1, 8):
-        tdb = td.expand(batch).clone() if batch > 1 else td
-        times = []
-        for _ in range(30):
-            t0 = time.perf_counter()
-            env.transform.compute_mask(tdb)
-            times.append(time.perf_counter() - t0)
-        print(f"one mask computation, batch of {batch} env(s): {1e3 * statistics.median(times):.3f} ms "
-              f"(median of 30)")
+    for adaptive in (True, False):
+        env.transform.adaptive_slots = adaptive
+        for batch in (1, 8):
+            tdb = td.expand(batch).clone() if batch > 1 else td
+            times = []
+            for _ in range(30):
+                t0 = time.perf_counter()
+                env.transform.compute_mask(tdb)
+                times.append(time.perf_counter() - t0)
+            slots = "adaptive slots" if adaptive else f"all {args.max_obstacles} slots"
+            print(f"one mask computation, {slots}, batch of {batch} env(s): "
+                  f"{1e3 * statistics.median(times):.3f} ms (median of 30)")
     nc, off = res["no cache"], res["shield off"]
     for name in ("cache, margin 0.02", "cache, margin 0"):
         c = res[name]
