@@ -285,3 +285,15 @@ def test_index_mode_still_replaces_a_masked_index():
     assert int(r["next", "info", "rigid_contact"].sum()) == 0
     raw_masked = ~r["action_mask"].gather(-1, r["action"][:, None]).squeeze(-1)
     assert torch.equal(r["next", "shield", "overridden"].squeeze(-1), raw_masked) and raw_masked.any()
+
+
+def test_forward_outside_an_env_recomputes_every_state():
+    env = make_env({}, map_seed=2)
+    r = rollout(env, 30, 2, 12)
+    shield = make_shield()  # a fresh, unattached shield reads stored states
+    states = r["next"].exclude("shield", "action_mask")
+    out = shield(states.clone())
+    assert out["action_mask"].shape == (30, 8)
+    for t in (0, 7, 29):
+        mask, _, _ = env.transform.compute_mask(states[t])
+        assert torch.equal(out["action_mask"][t], mask)

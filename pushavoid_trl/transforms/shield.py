@@ -302,6 +302,10 @@ class ActionShield(Transform):
         self.total_recomputes += int(next_tensordict.batch_size.numel()) if self.enabled else 0
         return self._write(next_tensordict, values)
 
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """Outside an env (stored data, a replay buffer): the mask of every state, computed afresh."""
+        return self._call(tensordict)
+
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
         return self._call(tensordict_reset)
 
