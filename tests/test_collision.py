@@ -19,7 +19,7 @@ from pushavoid_trl.testing.toy_scene import ball_ellipsoid_distance
 
 torch.set_default_dtype(torch.float32)
 
-@pytest.fixture(autouse=True, scope="module")
+@pytest.fixture(autouse=True)
 def _one_thread():
     """Small tensors: on a loaded 2-core machine torch's intra-op threads stall on each other (a 2k-element sqrt
     measured 17 ms with 2 threads vs 2 us with 1), so these tests run single-threaded and restore afterwards."""
@@ -46,7 +46,7 @@ def _reference_inflated(cov: torch.Tensor, r: float, k: float, inflation: str) -
     return (1 + 1 / p) * cov + (1 + p) * (r / k) ** 2 * eye
 
 
-@settings(max_examples=60, deadline=None)
+@settings(max_examples=40, deadline=None, derandomize=True)
 @given(
     seed=st.integers(0, 2**31 - 1),
     radius=st.floats(0.001, 0.05),

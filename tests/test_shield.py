@@ -17,7 +17,7 @@ from pushavoid_trl.transforms.shield import ActionShield
 
 KEYS = dict(ee_pos_key=("robot", "ee_pos"), ee_quat_key=("robot", "ee_quat"), phase_key=("task", "phase"))
 
-@pytest.fixture(autouse=True, scope="module")
+@pytest.fixture(autouse=True)
 def _one_thread():
     """Small tensors: on a loaded 2-core machine torch's intra-op threads stall on each other (a 2k-element sqrt
     measured 17 ms with 2 threads vs 2 us with 1), so these tests run single-threaded and restore afterwards."""
@@ -238,6 +238,8 @@ def test_check_env_specs_on_serial_env_batches():
     check_env_specs(inner, seed=0)
     outer = TransformedEnv(SerialEnv(2, lambda: PointRobotGaussianEnv(map_seed=1)), make_shield())
     check_env_specs(outer, seed=0)  # shield on the batch
+    for e in (inner, outer):
+        e.close()  # torchrl's batched env raises torch's thread count on close; the fixture resets it
 
 
 def test_bad_configuration_names_the_key():

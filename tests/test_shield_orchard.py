@@ -13,7 +13,7 @@ from pushavoid_trl.testing.orchard_gt_map import GroundTruthGaussianMap
 from pushavoid_trl.transforms.orchard_shield import ArmCapsuleModel, ArmPrimitivePredictor, make_orchard_shield
 
 
-@pytest.fixture(autouse=True, scope="module")
+@pytest.fixture(autouse=True)
 def _one_thread():
     """Small tensors: single-threaded torch avoids intra-op stalls on the shared 2-core machine."""
     n = torch.get_num_threads()
@@ -63,7 +63,7 @@ def test_orchard_random_policy_zero_rigid_contact_with_shield_some_without(scena
     for enabled in (False, True):  # the same env and seeds, shield off then on
         shield.enabled = enabled
         env.set_seed(0)
-        r = env.rollout(200, FruitSeekingRandomPreferences(1), break_when_any_done=False)
+        r = env.rollout(300, FruitSeekingRandomPreferences(1), break_when_any_done=False)
         hits[enabled] = int(r["next", "info", "rigid_contact"].sum())
         if enabled:
             assert r["next", "shield", "overridden"].any()
