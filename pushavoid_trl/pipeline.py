@@ -1,13 +1,16 @@
-"""``make_env``: the orchard env with the perception chain, observation (425,)."""
+"""``make_env``: the whole pipeline of DESIGN.md, the orchard env plus perception, map, render and shield."""
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, Literal
 
-from torchrl.envs import TransformedEnv
+from torchrl.envs import ActionMask, InitTracker, RewardSum, StepCounter, TransformedEnv
 
 from pushavoid_trl.gaussians import GaussianMapConfig, RenderConfig
 from pushavoid_trl.perception.segmenter import SegmenterNoise
 from pushavoid_trl.transforms import make_perception_transforms
+
+# Keys that replay buffers never store: raw frames, the map, the shield's cache, privileged info.
+HEAVY_KEYS = ("camera", "gaussians", "gaussian_obs", ("shield", "cache"))
 
 
 def make_env(
@@ -17,20 +20,37 @@ def make_env(
     noise: SegmenterNoise | None = None,
     map_cfg: GaussianMapConfig = GaussianMapConfig(),
     render_cfg: RenderConfig = RenderConfig(),
+    shield: bool = True,
+    action: Literal["preference", "index"] = "preference",
+    shield_options: dict | None = None,
+    max_steps: int = 600,
     **overrides: Any,
 ) -> TransformedEnv:
     """Raw orchard env (``make_orchard_env(scenario, seed, **overrides)``) + SemanticProbabilities,
-    GaussianMap, GaussianRender, ProprioState and the 425-d ``observation``.
+    GaussianMap, GaussianRender, ProprioState, the 425-d ``observation``, the ActionShield, and
+    StepCounter / RewardSum / InitTracker.
 
-    ``noise`` / ``map_cfg`` / ``render_cfg`` configure perception (``SegmenterNoise.off()`` for exact
-    classes); every other keyword goes to the env and an unknown one raises there. The segmenter
-    and the map are seeded from ``seed``. The action shield and the bookkeeping transforms
-    (StepCounter, RewardSum, ...) are appended by the caller.
+    ``action="preference"`` (TD3, DDPG, SAC, AE-TD3): the outer action is the preference vector
+    ``Bounded(-1, 1, (8,))`` and the shield's masked argmax picks the primitive. ``action="index"`` (DQN):
+    the action stays a primitive index and, with the shield on, torchrl's ``ActionMask`` reads
+    ``action_mask``. ``shield=False`` keeps the conversion (plain argmax) but masks nothing, for the
+    unshielded baselines. ``noise`` / ``map_cfg`` / ``render_cfg`` configure perception
+    (``SegmenterNoise.off()`` for exact classes); every other keyword goes to the env and an unknown one
+    raises there. The segmenter and the map are seeded from ``seed``.
     """
     from pushavoid_trl.envs.torchrl_env import make_orchard_env  # the env stack is heavy; import late
+    from pushavoid_trl.transforms.orchard_shield import make_orchard_shield
 
-    base = make_orchard_env(scenario=scenario, seed=seed, **overrides)
+    if action not in ("preference", "index"):
+        raise ValueError(f"action must be 'preference' or 'index', got {action!r}")
+    base = make_orchard_env(scenario=scenario, seed=seed, max_steps=max_steps, **overrides)
     env = TransformedEnv(base)
     for t in make_perception_transforms(base.geom_classes, map_cfg, render_cfg, noise=noise, seed=seed):
         env.append_transform(t)
+    env.append_transform(make_orchard_shield(enabled=shield, action_mode=action, **(shield_options or {})))
+    if action == "index" and shield:
+        env.append_transform(ActionMask())
+    env.append_transform(StepCounter(max_steps))
+    env.append_transform(RewardSum())
+    env.append_transform(InitTracker())
     return env
