@@ -154,6 +154,12 @@ def test_scenario_invariants_hold_over_50_seeds(name):
             assert 2 <= len(scene.flexible) <= 4
         if name in ("rigid", "hybrid"):
             assert len(scene.rigid) == 1
+        # nothing rigid touches the arm at the observation pose (4 cm clearance to its bounding capsules)
+        a, b, r = kin.capsules(torch.tensor(q, dtype=torch.float32))
+        for rb in scene.rigid:
+            gap = min(sc._segment_distance(rb.start, rb.end, a[i].double().numpy(), b[i].double().numpy())
+                      - float(r[i]) - rb.radius for i in range(len(r)))
+            assert gap > 0.04, (name, seed, gap)
         if name == "random":
             assert [abs(n[1] - scene.trunk[1]) for n in scene.neighbours] == pytest.approx([sc.TREE_SPACING] * 2)
             assert len(scene.rigid) + len(scene.neighbours) <= 5  # the tree has 5 rigid slots

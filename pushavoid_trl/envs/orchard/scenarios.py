@@ -113,8 +113,50 @@ def _rigid_near_path(rng: np.random.RandomState, trunk: np.ndarray, fruit: np.nd
     offset = rng.uniform(0.075, 0.095)
     mid = fruit - horiz * rng.uniform(0.12, 0.2) + np.array([0.0, 0.0, sgn * offset])
     start = trunk_point(trunk, mid[2] + sgn * rng.uniform(0.0, 0.06), mid)
-    end = start + _unit(mid - start) * (np.linalg.norm(mid - start) + rng.uniform(0.15, 0.3))
+    # it ends a little past the approach line: long enough to block a straight approach, short enough to stay
+    # clear of the arm at the observation pose (and in the camera's view, so the map can know it)
+    end = start + _unit(mid - start) * (np.linalg.norm(mid - start) + rng.uniform(0.03, 0.08))
     return RigidBranch(start=start, end=end, radius=rng.uniform(0.02, 0.03))
+
+
+class _ObservationCamera:
+    """The camera at a scene's observation pose (the arm's own FK and hand-eye), to keep rigid obstacles in view."""
+
+    _kin = None
+
+    def __init__(self, fruit: np.ndarray, width: int = 64, height: int = 40, margin_px: float = 2.0):
+        import torch
+
+        from pushavoid_trl.kinematics import ArmKinematics
+        from pushavoid_trl.perception.camera import intrinsics_from_fovy
+
+        if _ObservationCamera._kin is None:
+            _ObservationCamera._kin = ArmKinematics(dtype=torch.float64)
+        kin = _ObservationCamera._kin
+        q = kin.observation_configuration(fruit, standoff=OBSERVATION_STANDOFF)
+        self.pose = kin.camera_pose(torch.tensor(q, dtype=torch.float64)).numpy()
+        self.K = intrinsics_from_fovy(56.0, width, height)
+        self.size, self.margin = (width, height), margin_px
+
+    def sees(self, p: np.ndarray) -> bool:
+        c = self.pose[:3, :3].T @ (p - self.pose[:3, 3])
+        if c[2] < 0.05:
+            return False
+        u = self.K[0, 0] * c[0] / c[2] + self.K[0, 2]
+        v = self.K[1, 1] * c[1] / c[2] + self.K[1, 2]
+        m = self.margin
+        return m <= u <= self.size[0] - m and m <= v <= self.size[1] - m
+
+
+def _visible_rigid_near_path(rng: np.random.RandomState, trunk: np.ndarray, fruit: np.ndarray, fruit_r: float,
+                             camera: _ObservationCamera, tries: int = 100) -> RigidBranch:
+    """A rigid branch near the approach whose part in front of the fruit is in the camera's view at the
+    observation pose (what the robot can never see, its map cannot hold and its shield cannot avoid)."""
+    for _ in range(tries):
+        rb = _rigid_near_path(rng, trunk, fruit, fruit_r)
+        if all(camera.sees(rb.start + t * (rb.end - rb.start)) for t in (0.5, 0.75, 1.0)):
+            return rb
+    raise RuntimeError(f"no visible rigid branch found in {tries} draws for fruit at {fruit}")
 
 
 def sample_scene(name: str, rng: np.random.RandomState) -> Scene:
@@ -131,11 +173,11 @@ def sample_scene(name: str, rng: np.random.RandomState) -> Scene:
         scene.flexible = [_occluding_branch(rng, trunk, fruit, fruit_r, eye, spread=0.6)
                           for _ in range(rng.randint(2, 5))]
     elif name == "rigid":
-        scene.rigid = [_rigid_near_path(rng, trunk, fruit, fruit_r)]
+        scene.rigid = [_visible_rigid_near_path(rng, trunk, fruit, fruit_r, _ObservationCamera(fruit))]
     elif name == "hybrid":
         scene.flexible = [_occluding_branch(rng, trunk, fruit, fruit_r, eye, spread=0.5)
                           for _ in range(rng.randint(1, 3))]
-        scene.rigid = [_rigid_near_path(rng, trunk, fruit, fruit_r)]
+        scene.rigid = [_visible_rigid_near_path(rng, trunk, fruit, fruit_r, _ObservationCamera(fruit))]
     else:  # random: spindle canopy, scaffolds shorten with height, fruit behind 1-4 flexible branches
         scene.flexible = [_occluding_branch(rng, trunk, fruit, fruit_r, eye, spread=0.6)
                           for _ in range(rng.randint(1, 5))]

@@ -101,6 +101,12 @@ class HarvestTask(composer.Task):
         root.option.integrator = "implicitfast"
         root.option.cone = "elliptic"
         root.visual.quality.shadowsize = 0  # shadows cost 20x in RGB renders and carry no information here
+        # MuJoCo's clip planes scale with the model extent, which the parked tree slots (z = -20) inflate to
+        # ~40 m: the default znear (1% of it) would clip everything within 0.4 m of the camera
+        root.statistic.extent = 3.0
+        root.statistic.center = (0.6, 0.0, 1.0)
+        root.visual.map.znear = 0.01  # x extent = 3 cm
+        root.visual.map.zfar = 2.0  # x extent = 6 m
         root.worldbody.add("light", pos=(0.3, 0, 3.0), dir=(0.2, 0, -1), directional=True)
         self.overview = root.worldbody.add("camera", name="overview", pos=(-0.25, 1.45, 1.95),
                                            xyaxes=_look_at_xyaxes((-0.25, 1.45, 1.95), (0.7, 0.0, 1.05)))
