@@ -1,0 +1,20 @@
+# AE-TD3: TD3 + decaying BC on expert demos, with the action shield (paper section 2.6).
+name: ae_td3
+shield: true
+action_space: continuous
+loss_function: l2
+policy_noise: 0.2       # target smoothing (Table 1)
+noise_clip: 0.5
+actor_delay: 2
+exploration:
+  kind: gaussian
+  sigma_init: 0.1
+  sigma_end: 0.1
+  annealing_frames: 1
+bc:
+  expert_path: data/expert/${scenario.name}   # a ReplayBuffer.dumps() folder
+  lambda_0: 1.0
+  decay: 1.0e-4         # k in lambda_t = lambda_0 exp(-k t), t = actor updates
+  pretrain_steps: 2000
+  pretrain_lr: 1.0e-3
+  batch_size: ${optim.batch_size}

@@ -1,0 +1,210 @@
+"""Train one agent (ae_td3 | td3 | ddpg | sac | dqn) on the orchard pipeline.
+
+    python -m recipes.train algo=ae_td3 preset=cpu scenario=random seed=0
+    python -m recipes.train algo=td3 preset=paper collector=multi
+    python -m recipes.train ... resume=true          # continue the same run_dir after a kill
+
+Reads top to bottom like torchrl's sota-implementations/td3: build everything from config,
+optionally resume, BC pre-training (ae_td3), then collect -> store -> update -> evaluate ->
+checkpoint until the frame or episode budget is spent.
+"""
+
+from __future__ import annotations
+
+import sys
+from collections import deque
+from pathlib import Path
+
+if __package__ in (None, ""):  # `python recipes/train.py`: make `recipes` importable
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import hydra
+import numpy as np
+import torch
+import tqdm
+from omegaconf import DictConfig, OmegaConf
+
+from recipes import utils
+
+
+def train(cfg: DictConfig) -> dict:
+    """Run (or resume) one training run; returns the final counters and evaluation."""
+    utils.validate_config(cfg)
+    run_dir = Path(str(cfg.run_dir))
+    ckpt_root = run_dir / "checkpoints"
+    algo = cfg.algo.name
+    utils.seed_everything(int(cfg.seed))
+
+    # ---- env (a probe env gives the specs; it is also the held-out evaluation env) -----------
+    eval_env = utils.make_env(utils.env_config(cfg, int(cfg.seed) + int(cfg.eval.seed_offset)))
+
+    # ---- agent, loss, optimisers, schedulers, buffers -----------------------------------------
+    agent = utils.make_agent(cfg, eval_env)
+    loss_module, target_updater = utils.make_loss(cfg, agent, eval_env)
+    optimizers = utils.make_optimizer(cfg, loss_module)
+    schedulers = utils.make_scheduler(cfg, optimizers)
+    update = utils.make_update(cfg, loss_module, optimizers, target_updater)
+    replay_buffer = utils.make_replay_buffer(cfg)
+    expert_buffer = utils.load_expert_buffer(cfg) if algo == "ae_td3" else None
+
+    counters = {
+        "frames": 0, "updates": 0, "episodes": 0, "iterations": 0, "bc_pretrain_steps": 0,
+        "last_eval_frames": 0, "last_ckpt_frames": 0, "process_start_frames": 0,
+    }
+    history = {"best_success": float("-inf"), "last_eval": {}}
+
+    def state() -> dict:
+        return {
+            "counters": dict(counters),
+            "history": dict(history),
+            "loss_module": loss_module.state_dict(),
+            "exploration_policy": agent.exploration_policy.state_dict(),
+            "optimizers": {k: o.state_dict() for k, o in optimizers.items()},
+            "schedulers": {k: s.state_dict() for k, s in schedulers.items()},
+            "rng": utils.rng_state(),
+            "config": OmegaConf.to_container(cfg, resolve=True),
+        }
+
+    # ---- resume ---------------------------------------------------------------------------------
+    if cfg.resume and (ckpt := utils.latest_checkpoint(ckpt_root)) is not None:
+        saved = utils.load_checkpoint(ckpt, replay_buffer)
+        loss_module.load_state_dict(saved["loss_module"])
+        agent.exploration_policy.load_state_dict(saved["exploration_policy"])
+        for k, o in optimizers.items():
+            o.load_state_dict(saved["optimizers"][k])
+        for k, s in schedulers.items():
+            s.load_state_dict(saved["schedulers"][k])
+        counters.update(saved["counters"])
+        history.update(saved["history"])
+        utils.set_rng_state(saved["rng"])
+        print(f"resumed from {ckpt}: frames={counters['frames']} updates={counters['updates']} "
+              f"episodes={counters['episodes']} buffer={len(replay_buffer)}", flush=True)
+    counters["process_start_frames"] = counters["frames"]
+
+    logger = utils.make_logger(cfg, run_dir)
+
+    def log(values: dict, step: int) -> None:
+        if logger is not None:
+            for k, v in values.items():
+                if np.isfinite(v):
+                    logger.log_scalar(k, float(v), step=step)
+
+    def checkpoint() -> None:
+        counters["last_ckpt_frames"] = counters["frames"]
+        utils.save_checkpoint(ckpt_root, state(), replay_buffer, keep=int(cfg.checkpoint.keep))
+
+    # ---- BC pre-training of the actor on the expert buffer (ae_td3) ------------------------------
+    if algo == "ae_td3" and counters["bc_pretrain_steps"] < int(cfg.algo.bc.pretrain_steps):
+        bc_optim = torch.optim.Adam(utils._params(loss_module.actor_network_params), lr=cfg.algo.bc.pretrain_lr)
+        steps = range(counters["bc_pretrain_steps"], int(cfg.algo.bc.pretrain_steps))
+        for step in tqdm.tqdm(steps, desc="BC pre-training", disable=not cfg.progress):
+            bc_loss = loss_module.bc.bc_error(expert_buffer.sample(int(cfg.algo.bc.batch_size)))
+            bc_optim.zero_grad(set_to_none=True)
+            bc_loss.backward()
+            bc_optim.step()
+            counters["bc_pretrain_steps"] = step + 1
+            if step % 100 == 0:
+                log({"pretrain/bc_error": bc_loss.item()}, step)
+        utils.hard_sync_target_actor(loss_module)
+        checkpoint()
+
+    # ---- online phase ---------------------------------------------------------------------------
+    total_frames = int(cfg.train.total_frames)
+    total_episodes = int(cfg.train.total_episodes)
+    remaining = total_frames - counters["frames"]
+    recent = {k: deque(maxlen=20) for k in ("return", "success", "collision")}
+    pbar = tqdm.tqdm(total=total_frames, initial=counters["frames"], desc=algo, disable=not cfg.progress)
+    timer = utils.Timer()
+
+    def finished() -> bool:
+        return counters["frames"] >= total_frames or (0 < total_episodes <= counters["episodes"])
+
+    if remaining > 0 and not finished():
+        collector = utils.make_collector(
+            cfg,
+            agent.exploration_policy,
+            seed=int(cfg.seed) + counters["frames"],  # a resumed run sees new episodes, reproducibly
+            total_frames=remaining,
+            init_random_frames=max(0, int(cfg.train.init_random_frames) - counters["frames"]),
+        )
+        for batch in collector:
+            batch = batch.reshape(-1)
+            n = batch.numel()
+            stats = utils.episode_stats(batch, cfg)
+            replay_buffer.extend(batch)  # camera/*, gaussians/*, info/* are dropped on the way in
+            counters["frames"] += n
+            counters["iterations"] += 1
+            succ = stats["success"] or [float("nan")] * len(stats["return"])
+            for i, (ret, ok) in enumerate(zip(stats["return"], succ)):  # per episode: Figure 9's x axis
+                log({"episode/return": ret, "episode/success": ok}, counters["episodes"] + i + 1)
+            counters["episodes"] += len(stats["return"])
+            if agent.exploration is not None:
+                agent.exploration.step(n)
+            for k in recent:
+                recent[k].extend(stats[k])
+
+            # gradient updates, once the random warm-up is over
+            metrics: dict = {}
+            if counters["frames"] >= int(cfg.train.init_random_frames) and len(replay_buffer) >= cfg.optim.batch_size:
+                for _ in range(max(1, int(round(n * float(cfg.train.utd_ratio))))):
+                    sample = replay_buffer.sample(int(cfg.optim.batch_size))
+                    expert = expert_buffer.sample(int(cfg.algo.bc.batch_size)) if expert_buffer is not None else None
+                    counters["updates"] += 1
+                    metrics = update(sample, expert, counters["updates"])
+                collector.update_policy_weights_()
+
+            # logs and the progress bar
+            fps = (counters["frames"] - counters["process_start_frames"]) / max(timer(), 1e-9)
+            train_log = {f"train/{k}": v for k, v in metrics.items()}
+            train_log.update({f"train/episode_{k}": float(np.mean(v)) for k, v in stats.items() if v})
+            train_log.update({"train/episodes": counters["episodes"], "train/updates": counters["updates"],
+                              "train/fps": fps})
+            log(train_log, counters["frames"])
+            pbar.update(n)
+            pbar.set_postfix(
+                ret=f"{np.mean(recent['return']):.2f}" if recent["return"] else "-",
+                succ=f"{np.mean(recent['success']):.2f}" if recent["success"] else "-",
+                ep=counters["episodes"],
+            )
+
+            # periodic deterministic evaluation on held-out seeds; LR plateau on its success
+            if counters["frames"] - counters["last_eval_frames"] >= int(cfg.eval.interval_frames) > 0:
+                counters["last_eval_frames"] = counters["frames"]
+                ev = utils.evaluate(cfg, eval_env, agent.eval_policy)
+                history["last_eval"] = ev
+                history["best_success"] = max(history["best_success"], ev["success"])
+                if np.isfinite(ev["success"]):
+                    for s in schedulers.values():
+                        s.step(ev["success"])
+                log({f"eval/{k}": v for k, v in ev.items()}, counters["frames"])
+                log({f"lr/{k}": o.param_groups[0]["lr"] for k, o in optimizers.items()}, counters["frames"])
+
+            if counters["frames"] - counters["last_ckpt_frames"] >= int(cfg.checkpoint.interval_frames):
+                checkpoint()
+            if finished():
+                break
+        collector.shutdown()
+    pbar.close()
+
+    # ---- final evaluation, checkpoint and the actor on its own -------------------------------
+    final = utils.evaluate(cfg, eval_env, agent.eval_policy) if int(cfg.eval.episodes) > 0 else {}
+    history["last_eval"] = final
+    log({f"eval/final_{k}": v for k, v in final.items()}, counters["frames"])
+    checkpoint()
+    torch.save(
+        {"actor": agent.actor.state_dict(), "algo": algo, "config": OmegaConf.to_container(cfg, resolve=True),
+         "git_revision": utils.git_revision(), "counters": dict(counters), "final_eval": final},
+        run_dir / "actor.pt",
+    )
+    eval_env.close()
+    return {"counters": dict(counters), "final_eval": final}
+
+
+@hydra.main(version_base="1.3", config_path="conf", config_name="config")
+def main(cfg: DictConfig) -> None:
+    out = train(cfg)
+    print(OmegaConf.to_yaml(OmegaConf.create(out)))
+
+
+if __name__ == "__main__":
+    main()
