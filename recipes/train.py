@@ -34,6 +34,8 @@ def train(cfg: DictConfig) -> dict:
     ckpt_root = run_dir / "checkpoints"
     algo = cfg.algo.name
     utils.seed_everything(int(cfg.seed))
+    if int(cfg.num_threads) > 0:
+        torch.set_num_threads(int(cfg.num_threads))
 
     # ---- env (a probe env gives the specs; it is also the held-out evaluation env) -----------
     eval_env = utils.make_env(utils.env_config(cfg, int(cfg.seed) + int(cfg.eval.seed_offset)))

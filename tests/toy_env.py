@@ -163,3 +163,31 @@ def write_expert_buffer(path: str | Path, n_frames: int = 256, seed: int = 0, ob
     path = Path(path)
     rb.dumps(path)
     return path
+
+
+CONF_DIR = Path(__file__).resolve().parents[1] / "recipes" / "conf"
+
+
+def toy_overrides(algo: str, run_dir: str | Path, expert_path: str | Path | None = None) -> list[str]:
+    """Hydra overrides that point ``recipes/train.py`` at this toy env with the smoke preset."""
+    out = [
+        f"algo={algo}",
+        "preset=smoke",
+        "env.factory=tests.toy_env.make_toy_env",
+        "env.max_steps=8",
+        f"run_dir={run_dir}",
+        "progress=false",
+        "num_threads=1",  # tiny nets on a shared 2-core box: threads only contend
+    ]
+    if algo == "ae_td3":
+        out += [f"algo.bc.expert_path={expert_path}", "algo.bc.pretrain_steps=20"]
+    return out
+
+
+def compose(overrides: list[str]):
+    """Compose the recipe config in-process (what ``@hydra.main`` would build from the CLI)."""
+    from hydra import compose as _compose
+    from hydra import initialize_config_dir
+
+    with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
+        return _compose("config", overrides=overrides)

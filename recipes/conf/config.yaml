@@ -10,6 +10,7 @@ defaults:
 
 seed: 0                 # every random choice derives from it (torch, numpy, python, envs, buffers)
 device: cpu
+num_threads: 0          # torch intra-op threads (0: torch's default)
 resume: false           # continue from <run_dir>/checkpoints/latest
 run_dir: runs/${algo.name}_${scenario.name}_s${seed}
 progress: true          # tqdm bar

@@ -1,0 +1,74 @@
+"""Every algo trains end to end on the toy env through recipes/train.py (seconds each)."""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+
+import pytest
+import torch
+
+from recipes.train import train
+from recipes.utils import latest_checkpoint
+from tests.toy_env import compose, toy_overrides, write_expert_buffer
+
+
+@pytest.fixture(scope="module")
+def expert_path(tmp_path_factory) -> Path:
+    return write_expert_buffer(tmp_path_factory.mktemp("expert") / "buffer", n_frames=256)
+
+
+def _last(csv_path: Path) -> float:
+    rows = list(csv.reader(open(csv_path)))
+    return float(rows[-1][1])
+
+
+@pytest.mark.parametrize("algo", ["ae_td3", "td3", "ddpg", "sac", "dqn"])
+def test_smoke_training_run(algo: str, tmp_path: Path, expert_path: Path):
+    run_dir = tmp_path / algo
+    cfg = compose(toy_overrides(algo, run_dir, expert_path))
+    out = train(cfg)
+    c = out["counters"]
+    assert c["frames"] == 200
+    assert c["episodes"] > 0
+    # updates start with the batch that completes the 50 random frames: 4 batches x 50 x utd 0.5
+    assert c["updates"] == 100
+    assert set(out["final_eval"]) == {"return", "success", "collision", "length"}
+    assert 0.0 <= out["final_eval"]["success"] <= 1.0
+
+    ckpt = latest_checkpoint(run_dir / "checkpoints")
+    state = torch.load(ckpt / "state.pt", weights_only=False)
+    assert state["counters"]["frames"] == 200
+    stored = {"/".join(k) if isinstance(k, tuple) else k for k in _stored_keys(ckpt / "replay_buffer" / "storage")}
+    assert "observation" in stored and "next/reward" in stored
+    assert not any(k.split("/")[0] in ("info", "camera", "gaussians") or k.startswith("next/info") for k in stored)
+
+    saved = torch.load(run_dir / "actor.pt", weights_only=False)
+    assert saved["algo"] == algo and saved["counters"]["frames"] == 200
+    scalars = run_dir / "logs" / algo / "scalars"
+    assert (scalars / "eval" / "success.csv").exists()
+    assert (scalars / "episode" / "return.csv").exists()
+    if algo == "ae_td3":
+        assert c["bc_pretrain_steps"] == 20
+        assert state["loss_module"]["bc.step_count"].item() == c["updates"] // 2  # one per actor update
+        lam = _last(scalars / "train" / "lambda_bc.csv")
+        assert 0 < lam <= cfg.algo.bc.lambda_0
+
+
+def _stored_keys(storage_dir: Path) -> list[str]:
+    return [str(p.relative_to(storage_dir).with_suffix("")) for p in storage_dir.rglob("*.memmap")]
+
+
+def test_bc_pretraining_alone_copies_the_expert(tmp_path: Path, expert_path: Path):
+    """BC pre-training on the toy expert (then no online updates) solves every held-out episode."""
+    overrides = toy_overrides("ae_td3", tmp_path / "bc", expert_path) + [
+        "algo.bc.pretrain_steps=300",
+        "train.init_random_frames=1000",  # never leaves the random warm-up: no RL updates
+        "train.total_frames=100",
+        "eval.episodes=5",
+        "buffer.size=1000",
+    ]
+    out = train(compose(overrides))
+    assert out["counters"]["updates"] == 0
+    assert out["final_eval"]["success"] == 1.0
+    assert out["final_eval"]["collision"] == 0.0
