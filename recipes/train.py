@@ -50,7 +50,7 @@ def train(cfg: DictConfig) -> dict:
     expert_buffer = utils.load_expert_buffer(cfg) if algo == "ae_td3" else None
 
     counters = {
-        "frames": 0, "updates": 0, "episodes": 0, "iterations": 0, "bc_pretrain_steps": 0,
+        "frames": 0, "train_frames": 0, "updates": 0, "episodes": 0, "iterations": 0, "bc_pretrain_steps": 0,
         "last_eval_frames": 0, "last_ckpt_frames": 0, "process_start_frames": 0,
     }
     history = {"best_success": float("-inf"), "last_eval": {}}
@@ -148,7 +148,10 @@ def train(cfg: DictConfig) -> dict:
             # gradient updates, once the random warm-up is over
             metrics: dict = {}
             if counters["frames"] >= int(cfg.train.init_random_frames) and len(replay_buffer) >= cfg.optim.batch_size:
-                for _ in range(max(1, int(round(n * float(cfg.train.utd_ratio))))):
+                # floor(frames trained on x utd) updates in total, so a fractional ratio never drifts
+                counters["train_frames"] += n
+                due = int(counters["train_frames"] * float(cfg.train.utd_ratio)) - counters["updates"]
+                for _ in range(due):
                     sample = replay_buffer.sample(int(cfg.optim.batch_size))
                     expert = expert_buffer.sample(int(cfg.algo.bc.batch_size)) if expert_buffer is not None else None
                     counters["updates"] += 1

@@ -1,0 +1,72 @@
+"""Wrong config fails at start with a message naming the key."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from hydra.errors import ConfigCompositionException, MissingConfigException
+
+from recipes.train import train
+from recipes.utils import ConfigError, validate_config
+from tests.toy_env import compose, toy_overrides
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _cfg(tmp_path: Path, *extra: str, algo: str = "td3"):
+    return compose(toy_overrides(algo, tmp_path / "run", tmp_path / "expert") + list(extra))
+
+
+def test_unknown_algo_group_is_named(tmp_path: Path):
+    with pytest.raises(MissingConfigException, match="algo/ppo"):
+        compose(["algo=ppo"])
+
+
+def test_unknown_algo_name_is_named(tmp_path: Path):
+    with pytest.raises(ConfigError, match="algo.name='ppo'"):
+        validate_config(_cfg(tmp_path, "algo.name=ppo"))
+
+
+def test_negative_batch_size_is_named(tmp_path: Path):
+    with pytest.raises(ConfigError, match=r"optim\.batch_size.*-8"):
+        train(_cfg(tmp_path, "optim.batch_size=-8"))
+    assert not (tmp_path / "run").exists()  # failed before anything was built or written
+
+
+def test_missing_expert_buffer_for_ae_td3_is_named(tmp_path: Path):
+    with pytest.raises(ConfigError, match=r"algo\.bc\.expert_path=.*does not exist"):
+        train(_cfg(tmp_path, algo="ae_td3"))
+
+
+def test_unknown_key_is_named(tmp_path: Path):
+    with pytest.raises(ConfigCompositionException, match="optim.bach_size"):
+        _cfg(tmp_path, "optim.bach_size=32")
+
+
+@pytest.mark.parametrize(
+    ("override", "key"),
+    [
+        ("buffer.size=0", "buffer.size"),
+        ("optim.gamma=1.5", "optim.gamma"),
+        ("collector.type=ray", "collector.type"),
+        ("logger.backend=wandb", "logger.backend"),
+        ("env.factory=no.such.module.make", "env.factory"),
+        ("train.frames_per_batch=0", "train.frames_per_batch"),
+        ("optim.lr=-1e-3", "optim.lr"),
+    ],
+)
+def test_bad_values_are_named(tmp_path: Path, override: str, key: str):
+    with pytest.raises(ConfigError, match=key.replace(".", r"\.")):
+        validate_config(_cfg(tmp_path, override))
+
+
+def test_cli_reports_the_bad_key_and_exits_nonzero(tmp_path: Path):
+    cmd = [sys.executable, "-m", "recipes.train", *toy_overrides("td3", tmp_path / "run"), "optim.batch_size=-1"]
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "HYDRA_FULL_ERROR": "1"}
+    proc = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=120)
+    assert proc.returncode != 0
+    assert "optim.batch_size must be" in proc.stderr
