@@ -50,6 +50,7 @@ from torchrl.envs import (
 )
 from torchrl.objectives import DDPGLoss, DQNLoss, LossModule, SACLoss, SoftUpdate, TD3Loss
 from torchrl.record.loggers import Logger, get_logger
+from torchrl.weight_update import SharedMemWeightSyncScheme
 
 from pushavoid_trl.modules.models import (
     make_dqn_actor,
@@ -400,7 +401,9 @@ def make_collector(
     if cfg.collector.type == "single":
         return Collector(make_env_fn(cfg, seed), policy, **common)
     fns = [make_env_fn(cfg, seed + 1000 * i) for i in range(int(cfg.collector.num_workers))]
-    return MultiSyncCollector(fns, policy, **common)
+    # atomic: workers act on a private copy refreshed by update_policy_weights_() (torchrl 0.16 default)
+    schemes = {"policy": SharedMemWeightSyncScheme(atomic=True)}
+    return MultiSyncCollector(fns, policy, weight_sync_schemes=schemes, **common)
 
 
 def make_logger(cfg: DictConfig, run_dir: Path) -> Logger | None:

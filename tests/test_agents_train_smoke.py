@@ -72,3 +72,37 @@ def test_bc_pretraining_alone_copies_the_expert(tmp_path: Path, expert_path: Pat
     assert out["counters"]["updates"] == 0
     assert out["final_eval"]["success"] == 1.0
     assert out["final_eval"]["collision"] == 0.0
+
+
+def test_smoke_multisync_collector_over_parallel_env(tmp_path: Path):
+    """collector=multi: a MultiSyncCollector worker process stepping a 2-env ParallelEnv."""
+    overrides = ["collector=multi", "collector.num_workers=1", "collector.envs_per_worker=2"]
+    out = train(compose(toy_overrides("td3", tmp_path / "run") + overrides))
+    assert out["counters"]["frames"] == 200
+    assert out["counters"]["updates"] == 100
+    assert out["counters"]["episodes"] > 0
+
+
+@pytest.mark.parametrize("algo", ["td3", "sac", "dqn"])
+def test_saved_actor_reloads_as_the_same_policy(algo: str, tmp_path: Path):
+    """``load_policy`` (the evaluator's hook) rebuilds the trained actor from ``actor.pt``."""
+    from torchrl.envs import ExplorationType, set_exploration_type
+
+    from pushavoid_trl.modules.policy import load_policy
+    from recipes.utils import env_config, make_agent, make_env
+
+    cfg = compose(toy_overrides(algo, tmp_path / "run"))
+    train(cfg)
+    env = make_env(env_config(cfg, seed=123))
+    policy = load_policy(algo, env=env, checkpoint=tmp_path / "run" / "actor.pt")
+    saved = torch.load(tmp_path / "run" / "actor.pt", weights_only=False)
+    reference = make_agent(cfg, env).eval_policy
+    reference.load_state_dict(saved["actor"])
+    td = env.reset()
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        a = policy(td.clone())["action"]
+        b = reference(td.clone())["action"]
+    torch.testing.assert_close(a, b)
+    assert env.action_spec.is_in(a.to(env.action_spec.dtype))  # QValueActor writes a long one-hot
+    with pytest.raises(ValueError, match="not 'ddpg'"):
+        load_policy("ddpg", env=env, checkpoint=tmp_path / "run" / "actor.pt")

@@ -1,1 +1,2 @@
+# passed to the env factory as `scenario` (pushavoid_trl.envs.orchard.scenarios.SCENARIOS)
 name: hybrid
