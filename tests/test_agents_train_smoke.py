@@ -106,3 +106,27 @@ def test_saved_actor_reloads_as_the_same_policy(algo: str, tmp_path: Path):
     assert env.action_spec.is_in(a.to(env.action_spec.dtype))  # QValueActor writes a long one-hot
     with pytest.raises(ValueError, match="not 'ddpg'"):
         load_policy("ddpg", env=env, checkpoint=tmp_path / "run" / "actor.pt")
+
+
+def test_dqn_with_action_mask_never_picks_a_masked_primitive(tmp_path: Path):
+    """algo.shield=true gives DQN's greedy and random picks the env's action_mask."""
+    cfg = compose(toy_overrides("dqn", tmp_path / "run") + ["algo.shield=true", "train.init_random_frames=0"])
+    assert cfg.algo.use_action_mask is True
+    out = train(cfg)
+    assert out["final_eval"]["collision"] == 0.0  # the toy env flags a masked primitive as a rigid contact
+    rows = (tmp_path / "run" / "logs" / "dqn" / "scalars" / "train" / "episode_collision.csv").read_text().splitlines()
+    assert rows and all(float(r.split(",")[1]) == 0.0 for r in rows)
+
+
+def test_lr_plateau_is_stepped_on_success_as_a_maximum(tmp_path: Path):
+    """ReduceLROnPlateau watches eval success in mode 'max': rising success keeps the rate."""
+    from recipes.utils import make_scheduler
+
+    cfg = compose(toy_overrides("td3", tmp_path / "run") + ["optim.scheduler.patience=0", "optim.scheduler.factor=0.5"])
+    opt = torch.optim.Adam([torch.nn.Parameter(torch.zeros(1))], lr=1e-3)
+    sched = make_scheduler(cfg, {"actor": opt})["actor"]
+    sched.step(0.5)
+    sched.step(0.9)  # better: no change (mode 'min' would have halved it here)
+    assert opt.param_groups[0]["lr"] == pytest.approx(1e-3)
+    sched.step(0.9)  # plateau, patience 0: halve
+    assert opt.param_groups[0]["lr"] == pytest.approx(5e-4)
