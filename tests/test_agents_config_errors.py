@@ -70,3 +70,24 @@ def test_cli_reports_the_bad_key_and_exits_nonzero(tmp_path: Path):
     proc = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=120)
     assert proc.returncode != 0
     assert "optim.batch_size must be" in proc.stderr
+
+
+def test_paper_preset_is_table_1():
+    cfg = compose(["algo=td3", "preset=paper"])
+    assert cfg.optim.batch_size == 1024
+    assert cfg.buffer.size == 1_000_000
+    assert cfg.optim.lr == 1e-3
+    assert cfg.optim.gamma == 0.99
+    assert cfg.train.total_episodes == 1500
+    assert cfg.env.max_steps == 600
+    assert (cfg.algo.policy_noise, cfg.algo.noise_clip, cfg.algo.actor_delay) == (0.2, 0.5, 2)
+    assert list(cfg.model.num_cells) == [512, 512] and cfg.model.activation == "relu"
+    assert cfg.train.utd_ratio == 1.0
+
+
+@pytest.mark.parametrize("algo", ["ae_td3", "td3", "ddpg", "sac", "dqn"])
+@pytest.mark.parametrize("preset", ["paper", "cpu", "smoke"])
+def test_every_algo_and_preset_composes(algo: str, preset: str):
+    cfg = compose([f"algo={algo}", f"preset={preset}"])
+    assert cfg.algo.name == algo
+    assert cfg.optim.batch_size > 0
