@@ -72,6 +72,15 @@ def test_bc_pretraining_alone_copies_the_expert(tmp_path: Path, expert_path: Pat
     assert out["counters"]["updates"] == 0
     assert out["final_eval"]["success"] == 1.0
     assert out["final_eval"]["collision"] == 0.0
+    # the target actor starts from the pre-trained actor, not from its random init
+    state = torch.load(latest_checkpoint(tmp_path / "bc" / "checkpoints") / "state.pt", weights_only=False)
+    sd = state["loss_module"]
+    online = {k[len("actor_network_params."):]: v for k, v in sd.items() if k.startswith("actor_network_params.")}
+    target = {k[len("target_actor_network_params."):]: v for k, v in sd.items()
+              if k.startswith("target_actor_network_params.")}
+    assert online.keys() == target.keys() and online
+    for k in online:
+        torch.testing.assert_close(online[k], target[k])
 
 
 def test_smoke_multisync_collector_over_parallel_env(tmp_path: Path):
