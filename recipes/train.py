@@ -32,6 +32,10 @@ def train(cfg: DictConfig) -> dict:
     utils.validate_config(cfg)
     run_dir = Path(str(cfg.run_dir))
     ckpt_root = run_dir / "checkpoints"
+    ckpt = utils.latest_checkpoint(ckpt_root)
+    if ckpt is not None and not cfg.resume:
+        raise utils.ConfigError(f"run_dir={str(run_dir)!r} already holds checkpoints: pass resume=true to "
+                                "continue it, or choose another run_dir")
     algo = cfg.algo.name
     utils.seed_everything(int(cfg.seed))
     if int(cfg.num_threads) > 0:
@@ -68,7 +72,9 @@ def train(cfg: DictConfig) -> dict:
         }
 
     # ---- resume ---------------------------------------------------------------------------------
-    if cfg.resume and (ckpt := utils.latest_checkpoint(ckpt_root)) is not None:
+    if cfg.resume and ckpt is None:
+        print(f"resume=true but {ckpt_root} holds no checkpoint: starting a new run", flush=True)
+    if cfg.resume and ckpt is not None:
         saved = utils.load_checkpoint(ckpt, replay_buffer)
         loss_module.load_state_dict(saved["loss_module"])
         agent.exploration_policy.load_state_dict(saved["exploration_policy"])

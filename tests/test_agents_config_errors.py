@@ -91,3 +91,9 @@ def test_every_algo_and_preset_composes(algo: str, preset: str):
     cfg = compose([f"algo={algo}", f"preset={preset}"])
     assert cfg.algo.name == algo
     assert cfg.optim.batch_size > 0
+
+
+def test_fresh_run_into_a_used_run_dir_is_refused(tmp_path: Path):
+    train(_cfg(tmp_path))
+    with pytest.raises(ConfigError, match="resume=true"):
+        train(_cfg(tmp_path))
