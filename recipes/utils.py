@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import functools
 import importlib
+import importlib.util
 import json
 import os
 import random
@@ -112,6 +113,8 @@ def validate_config(cfg: DictConfig) -> None:
     _positive(cfg, "collector.envs_per_worker")
     if cfg.logger.backend not in LOGGERS:
         raise ConfigError(f"logger.backend={cfg.logger.backend!r} is not one of {LOGGERS}")
+    if cfg.logger.backend == "tensorboard" and importlib.util.find_spec("tensorboard") is None:
+        raise ConfigError("logger.backend='tensorboard' needs the tensorboard package (not installed); use csv")
     if cfg.algo.name == "ae_td3":
         _positive(cfg, "algo.bc.pretrain_steps", allow_zero=True)
         _positive(cfg, "algo.bc.batch_size")

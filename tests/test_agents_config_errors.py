@@ -93,6 +93,15 @@ def test_every_algo_and_preset_composes(algo: str, preset: str):
     assert cfg.optim.batch_size > 0
 
 
+def test_tensorboard_without_the_package_is_named(tmp_path: Path):
+    import importlib.util
+
+    if importlib.util.find_spec("tensorboard") is not None:
+        pytest.skip("tensorboard is installed here")
+    with pytest.raises(ConfigError, match="logger.backend='tensorboard'"):
+        validate_config(_cfg(tmp_path, "logger.backend=tensorboard"))
+
+
 def test_fresh_run_into_a_used_run_dir_is_refused(tmp_path: Path):
     train(_cfg(tmp_path))
     with pytest.raises(ConfigError, match="resume=true"):
