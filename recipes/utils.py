@@ -402,11 +402,15 @@ def make_collector(
         exploration_type=ExplorationType.RANDOM,
     )
     if cfg.collector.type == "single":
-        return Collector(make_env_fn(cfg, seed), policy, **common)
-    fns = [make_env_fn(cfg, seed + 1000 * i) for i in range(int(cfg.collector.num_workers))]
-    # atomic: workers act on a private copy refreshed by update_policy_weights_() (torchrl 0.16 default)
-    schemes = {"policy": SharedMemWeightSyncScheme(atomic=True)}
-    return MultiSyncCollector(fns, policy, weight_sync_schemes=schemes, **common)
+        collector = Collector(make_env_fn(cfg, seed), policy, **common)
+    else:
+        fns = [make_env_fn(cfg, seed + 1000 * i) for i in range(int(cfg.collector.num_workers))]
+        # atomic: workers act on a private copy refreshed by update_policy_weights_() (torchrl 0.16 default)
+        schemes = {"policy": SharedMemWeightSyncScheme(atomic=True)}
+        collector = MultiSyncCollector(fns, policy, weight_sync_schemes=schemes, **common)
+    # seeds the envs and, in worker processes, torch/numpy (random warm-up and exploration noise)
+    collector.set_seed(seed)
+    return collector
 
 
 def make_logger(cfg: DictConfig, run_dir: Path) -> Logger | None:

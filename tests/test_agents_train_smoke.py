@@ -139,3 +139,15 @@ def test_lr_plateau_is_stepped_on_success_as_a_maximum(tmp_path: Path):
     assert opt.param_groups[0]["lr"] == pytest.approx(1e-3)
     sched.step(0.9)  # plateau, patience 0: halve
     assert opt.param_groups[0]["lr"] == pytest.approx(5e-4)
+
+
+def test_same_seed_same_run_bit_for_bit(tmp_path: Path):
+    """Every random choice comes from the config seed: two runs with one seed train the same actor."""
+
+    def actor(run: str, seed: int) -> dict:
+        train(compose(toy_overrides("td3", tmp_path / run) + [f"seed={seed}"]))
+        return torch.load(tmp_path / run / "actor.pt", weights_only=False)["actor"]
+
+    a, b, c = actor("a", 3), actor("b", 3), actor("c", 4)
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    assert not all(torch.equal(a[k], c[k]) for k in a)
