@@ -1,0 +1,153 @@
+"""Every algo trains end to end on the toy env through recipes/train.py (seconds each)."""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+
+import pytest
+import torch
+
+from recipes.train import train
+from recipes.utils import latest_checkpoint
+from tests.toy_env import compose, toy_overrides, write_expert_buffer
+
+
+@pytest.fixture(scope="module")
+def expert_path(tmp_path_factory) -> Path:
+    return write_expert_buffer(tmp_path_factory.mktemp("expert") / "buffer", n_frames=256)
+
+
+def _last(csv_path: Path) -> float:
+    rows = list(csv.reader(open(csv_path)))
+    return float(rows[-1][1])
+
+
+@pytest.mark.parametrize("algo", ["ae_td3", "td3", "ddpg", "sac", "dqn"])
+def test_smoke_training_run(algo: str, tmp_path: Path, expert_path: Path):
+    run_dir = tmp_path / algo
+    cfg = compose(toy_overrides(algo, run_dir, expert_path))
+    out = train(cfg)
+    c = out["counters"]
+    assert c["frames"] == 200
+    assert c["episodes"] > 0
+    # updates start with the batch that completes the 50 random frames: 4 batches x 50 x utd 0.5
+    assert c["updates"] == 100
+    assert set(out["final_eval"]) == {"return", "success", "collision", "length"}
+    assert 0.0 <= out["final_eval"]["success"] <= 1.0
+
+    ckpt = latest_checkpoint(run_dir / "checkpoints")
+    state = torch.load(ckpt / "state.pt", weights_only=False)
+    assert state["counters"]["frames"] == 200
+    stored = {"/".join(k) if isinstance(k, tuple) else k for k in _stored_keys(ckpt / "replay_buffer" / "storage")}
+    assert "observation" in stored and "next/reward" in stored
+    assert not any(k.split("/")[0] in ("info", "camera", "gaussians") or k.startswith("next/info") for k in stored)
+
+    saved = torch.load(run_dir / "actor.pt", weights_only=False)
+    assert saved["algo"] == algo and saved["counters"]["frames"] == 200
+    scalars = run_dir / "logs" / algo / "scalars"
+    assert (scalars / "eval" / "success.csv").exists()
+    assert (scalars / "episode" / "return.csv").exists()
+    if algo == "ae_td3":
+        assert c["bc_pretrain_steps"] == 20
+        assert state["loss_module"]["bc.step_count"].item() == c["updates"] // 2  # one per actor update
+        lam = _last(scalars / "train" / "lambda_bc.csv")
+        assert 0 < lam <= cfg.algo.bc.lambda_0
+
+
+def _stored_keys(storage_dir: Path) -> list[str]:
+    return [str(p.relative_to(storage_dir).with_suffix("")) for p in storage_dir.rglob("*.memmap")]
+
+
+def test_bc_pretraining_alone_copies_the_expert(tmp_path: Path, expert_path: Path):
+    """BC pre-training on the toy expert (then no online updates) solves every held-out episode."""
+    overrides = toy_overrides("ae_td3", tmp_path / "bc", expert_path) + [
+        "algo.bc.pretrain_steps=300",
+        "train.init_random_frames=1000",  # never leaves the random warm-up: no RL updates
+        "train.total_frames=100",
+        "eval.episodes=5",
+        "buffer.size=1000",
+    ]
+    out = train(compose(overrides))
+    assert out["counters"]["updates"] == 0
+    assert out["final_eval"]["success"] == 1.0
+    assert out["final_eval"]["collision"] == 0.0
+    # the target actor starts from the pre-trained actor, not from its random init
+    state = torch.load(latest_checkpoint(tmp_path / "bc" / "checkpoints") / "state.pt", weights_only=False)
+    sd = state["loss_module"]
+    online = {k[len("actor_network_params."):]: v for k, v in sd.items() if k.startswith("actor_network_params.")}
+    target = {k[len("target_actor_network_params."):]: v for k, v in sd.items()
+              if k.startswith("target_actor_network_params.")}
+    assert online.keys() == target.keys() and online
+    for k in online:
+        torch.testing.assert_close(online[k], target[k])
+
+
+def test_smoke_multisync_collector_over_parallel_env(tmp_path: Path):
+    """collector=multi: a MultiSyncCollector worker process stepping a 2-env ParallelEnv."""
+    overrides = ["collector=multi", "collector.num_workers=1", "collector.envs_per_worker=2"]
+    out = train(compose(toy_overrides("td3", tmp_path / "run") + overrides))
+    assert out["counters"]["frames"] == 200
+    assert out["counters"]["updates"] == 100
+    assert out["counters"]["episodes"] > 0
+
+
+@pytest.mark.parametrize("algo", ["td3", "sac", "dqn"])
+def test_saved_actor_reloads_as_the_same_policy(algo: str, tmp_path: Path):
+    """``load_policy`` (the evaluator's hook) rebuilds the trained actor from ``actor.pt``."""
+    from torchrl.envs import ExplorationType, set_exploration_type
+
+    from pushavoid_trl.modules.policy import load_policy
+    from recipes.utils import env_config, make_agent, make_env
+
+    cfg = compose(toy_overrides(algo, tmp_path / "run"))
+    train(cfg)
+    env = make_env(env_config(cfg, seed=123))
+    policy = load_policy(algo, env=env, checkpoint=tmp_path / "run" / "actor.pt")
+    saved = torch.load(tmp_path / "run" / "actor.pt", weights_only=False)
+    reference = make_agent(cfg, env).eval_policy
+    reference.load_state_dict(saved["actor"])
+    td = env.reset()
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        a = policy(td.clone())["action"]
+        b = reference(td.clone())["action"]
+    torch.testing.assert_close(a, b)
+    assert env.action_spec.is_in(a.to(env.action_spec.dtype))  # QValueActor writes a long one-hot
+    with pytest.raises(ValueError, match="not 'ddpg'"):
+        load_policy("ddpg", env=env, checkpoint=tmp_path / "run" / "actor.pt")
+
+
+def test_dqn_with_action_mask_never_picks_a_masked_primitive(tmp_path: Path):
+    """algo.shield=true gives DQN's greedy and random picks the env's action_mask."""
+    cfg = compose(toy_overrides("dqn", tmp_path / "run") + ["algo.shield=true", "train.init_random_frames=0"])
+    assert cfg.algo.use_action_mask is True
+    out = train(cfg)
+    assert out["final_eval"]["collision"] == 0.0  # the toy env flags a masked primitive as a rigid contact
+    rows = (tmp_path / "run" / "logs" / "dqn" / "scalars" / "train" / "episode_collision.csv").read_text().splitlines()
+    assert rows and all(float(r.split(",")[1]) == 0.0 for r in rows)
+
+
+def test_lr_plateau_is_stepped_on_success_as_a_maximum(tmp_path: Path):
+    """ReduceLROnPlateau watches eval success in mode 'max': rising success keeps the rate."""
+    from recipes.utils import make_scheduler
+
+    cfg = compose(toy_overrides("td3", tmp_path / "run") + ["optim.scheduler.patience=0", "optim.scheduler.factor=0.5"])
+    opt = torch.optim.Adam([torch.nn.Parameter(torch.zeros(1))], lr=1e-3)
+    sched = make_scheduler(cfg, {"actor": opt})["actor"]
+    sched.step(0.5)
+    sched.step(0.9)  # better: no change (mode 'min' would have halved it here)
+    assert opt.param_groups[0]["lr"] == pytest.approx(1e-3)
+    sched.step(0.9)  # plateau, patience 0: halve
+    assert opt.param_groups[0]["lr"] == pytest.approx(5e-4)
+
+
+def test_same_seed_same_run_bit_for_bit(tmp_path: Path):
+    """Every random choice comes from the config seed: two runs with one seed train the same actor."""
+
+    def actor(run: str, seed: int) -> dict:
+        train(compose(toy_overrides("td3", tmp_path / run) + [f"seed={seed}"]))
+        return torch.load(tmp_path / run / "actor.pt", weights_only=False)["actor"]
+
+    a, b, c = actor("a", 3), actor("b", 3), actor("c", 4)
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    assert not all(torch.equal(a[k], c[k]) for k in a)
