@@ -33,8 +33,9 @@
               <!-- the gripper entity attaches here; the tool-centre point sits between the fingers -->
               <site name="gripper_mount" pos="0 0 0" size="0.005"/>
               <site name="tcp" pos="0.09 0 0" size="0.006" rgba="1 0 0 1" group="4"/>
-              <!-- eye-in-hand camera: the hand-eye transform is this site's pose in wrist_link -->
-              <site name="camera_mount" pos="-0.02 0 0.085" size="0.005" group="4"/>
+              <!-- eye-in-hand camera on a bracket above the palm, high enough that the top finger stays out of its
+                   view; the hand-eye transform is this site's pose in wrist_link -->
+              <site name="camera_mount" pos="-0.02 0 0.13" size="0.005" group="4"/>
             </body>
           </body>
         </body>

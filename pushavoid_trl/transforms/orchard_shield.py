@@ -71,8 +71,13 @@ def make_orchard_shield(
 ) -> ActionShield:
     """An ``ActionShield`` for the orchard env (keys of docs/interfaces.md). ``kwargs`` go to ``ActionShield``.
 
-    Defaults differ from the generic ones in one place: ``selection="swept"``, because the forearm capsule
-    reaches 0.55 m behind the wrist, beyond any sensible radius around the end-effector.
+    Defaults differ from the generic ones in two places: ``selection="swept"``, because the forearm capsule
+    reaches 0.55 m behind the wrist, beyond any sensible radius around the end-effector; and
+    ``cache_margin=0.02``: masks are computed with the capsules inflated by the cache's displacement bound,
+    so that a mask reused under the paper's four criteria (|dx| <= 2 cm, |dtheta| <= 5 deg, <= 10 steps,
+    same phase) still holds where the arm has moved since. With the literal cache (margin 0) a seeded
+    fruit-seeking walk in ``hybrid`` touched a rigid branch on 3 of 300 steps, right after a gripper
+    primitive; with the margin it touched none and no step was left with every primitive masked.
     ``physics_lookahead=env`` (the unbatched orchard env the shield is appended to) replaces the Gaussian test
     by :class:`PhysicsLookahead` on that env's physics: the ground-truth mode, for tests and audits.
     """
@@ -83,6 +88,7 @@ def make_orchard_shield(
         phase_key=("task", "phase"),
         selection="swept",
         max_obstacles=256,
+        cache_margin=0.02,
     )
     opts.update(kwargs)
     predictor = ArmPrimitivePredictor(kin, horizon=horizon)

@@ -100,9 +100,9 @@ def _sample_fruit(rng: np.random.RandomState, trunk: np.ndarray) -> tuple[np.nda
 
 
 def _eye(fruit: np.ndarray) -> np.ndarray:
-    """Approximate camera centre at the observation pose (camera sits 11 cm behind, 8.5 cm above the TCP)."""
+    """Approximate camera centre at the observation pose (camera sits 11 cm behind, 13 cm above the TCP)."""
     horiz = np.append(fruit[:2] / np.linalg.norm(fruit[:2]), 0.0)
-    return fruit - horiz * (OBSERVATION_STANDOFF + 0.11) + np.array([0.0, 0.0, 0.085])
+    return fruit - horiz * (OBSERVATION_STANDOFF + 0.11) + np.array([0.0, 0.0, 0.13])
 
 
 def _rigid_near_path(rng: np.random.RandomState, trunk: np.ndarray, fruit: np.ndarray, fruit_r: float) -> RigidBranch:
