@@ -54,3 +54,16 @@ def make_env(
     env.append_transform(RewardSum())
     env.append_transform(InitTracker())
     return env
+
+
+def make_env_from_config(cfg) -> TransformedEnv:
+    """The recipes' env factory (``env.factory``): one mapping with ``scenario``, ``seed``, ``shield``,
+    ``action_space`` (``continuous`` = preference vector, ``discrete`` = primitive index), ``max_steps`` and
+    ``kwargs`` (passed to :func:`make_env`)."""
+    space = str(cfg["action_space"])
+    if space not in ("continuous", "discrete"):
+        raise ValueError(f"env action_space must be 'continuous' or 'discrete', got {space!r}")
+    kwargs = dict(cfg.get("kwargs") or {})
+    return make_env(str(cfg["scenario"]), int(cfg["seed"]), shield=bool(cfg["shield"]),
+                    action="preference" if space == "continuous" else "index",
+                    max_steps=int(cfg["max_steps"]), **kwargs)
