@@ -135,7 +135,7 @@ def train(cfg: DictConfig) -> dict:
             total_frames=remaining,
             init_random_frames=max(0, int(cfg.train.init_random_frames) - counters["frames"]),
         )
-        for batch in collector:
+        for batch in _guarded(collector, checkpoint):
             batch = batch.reshape(-1)
             n = batch.numel()
             stats = utils.episode_stats(batch, cfg)
@@ -209,6 +209,31 @@ def train(cfg: DictConfig) -> dict:
     )
     eval_env.close()
     return {"counters": dict(counters), "final_eval": final}
+
+
+class CollectionWorkerDied(RuntimeError):
+    """A collection worker (a ParallelEnv or collector process, or a Ray actor) died mid-run."""
+
+
+def _guarded(collector, checkpoint):
+    """Iterate the collector; if a worker dies, save a checkpoint of what was learned and fail loudly, naming
+    the worker (torchrl reports e.g. "worker 1 (exit code -9)"), instead of hanging or losing the run."""
+    it = iter(collector)
+    while True:
+        try:
+            batch = next(it)
+        except StopIteration:
+            return
+        except (RuntimeError, EOFError, BrokenPipeError, ConnectionError) as err:
+            checkpoint()
+            try:
+                collector.shutdown()
+            except Exception:  # noqa: BLE001 - the collector is already broken; the original error matters
+                pass
+            raise CollectionWorkerDied(
+                f"a collection worker died: {err}. A checkpoint was saved; rerun with resume=true to continue."
+            ) from err
+        yield batch
 
 
 @hydra.main(version_base="1.3", config_path="conf", config_name="config")

@@ -64,7 +64,7 @@ from pushavoid_trl.modules.models import (
 from pushavoid_trl.objectives import AETD3Loss
 
 ALGOS = ("ae_td3", "td3", "ddpg", "sac", "dqn")
-COLLECTORS = ("single", "multi")
+COLLECTORS = ("single", "multi", "ray")
 LOGGERS = ("csv", "tensorboard", "none")
 STORAGES = ("memmap", "tensor")
 
@@ -403,6 +403,8 @@ def make_collector(
     )
     if cfg.collector.type == "single":
         collector = Collector(make_env_fn(cfg, seed), policy, **common)
+    elif cfg.collector.type == "ray":
+        return make_ray_collector(cfg, policy, seed=seed, **common)
     else:
         fns = [make_env_fn(cfg, seed + 1000 * i) for i in range(int(cfg.collector.num_workers))]
         # atomic: workers act on a private copy refreshed by update_policy_weights_() (torchrl 0.16 default)
@@ -411,6 +413,31 @@ def make_collector(
     # seeds the envs and, in worker processes, torch/numpy (random warm-up and exploration noise)
     collector.set_seed(seed)
     return collector
+
+
+def make_ray_collector(cfg: DictConfig, policy: nn.Module, *, seed: int, **common) -> Collector:
+    """torchrl's ``RayCollector``: ``collector.num_workers`` Ray actors, each a ``Collector`` over its env(s).
+
+    ``collector.address`` null starts a local Ray instance (sized to the workers); otherwise it joins that
+    cluster, so the same recipe runs on a laptop and on a real cluster."""
+    try:
+        import ray  # noqa: F401
+        from torchrl.collectors.distributed import RayCollector
+    except ImportError as err:
+        raise ConfigError(f"collector.type='ray' needs ray (pip install -e .[distributed]): {err}") from err
+    n = int(cfg.collector.num_workers)
+    repo = str(Path(__file__).resolve().parents[1])
+    runtime_env = {"env_vars": {"MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"), "PYTHONPATH": repo}}
+    if cfg.collector.get("address"):
+        init = {"address": str(cfg.collector.address), "runtime_env": runtime_env, "ignore_reinit_error": True}
+    else:
+        init = {"num_cpus": max(n, 1), "include_dashboard": False, "ignore_reinit_error": True,
+                "runtime_env": runtime_env}
+    fns = [make_env_fn(cfg, seed + 1000 * i) for i in range(n)]
+    common = {k: v for k, v in common.items() if k not in ("device", "storing_device")}
+    return RayCollector(fns, policy, num_collectors=n, ray_init_config=init,
+                        remote_configs={"num_cpus": float(cfg.collector.get("num_cpus_per_worker", 1))},
+                        sync=True, **common)
 
 
 def make_logger(cfg: DictConfig, run_dir: Path) -> Logger | None:

@@ -1,0 +1,69 @@
+"""Scale and faults: the recipe on RayCollector, and a collection worker killed mid-run."""
+from __future__ import annotations
+
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from recipes.utils import latest_checkpoint
+from tests.toy_env import toy_overrides
+
+ROOT = Path(__file__).resolve().parents[1]
+ENV = {**os.environ, "PYTHONPATH": str(ROOT), "HYDRA_FULL_ERROR": "1"}
+
+
+def test_train_recipe_runs_on_ray_collector_with_two_local_workers(tmp_path: Path):
+    pytest.importorskip("ray", reason="the [distributed] extra (ray) is not installed")
+    out = subprocess.run(
+        [sys.executable, "-m", "recipes.train", *toy_overrides("td3", tmp_path / "run"), "collector=ray",
+         "collector.num_workers=2", "train.total_frames=200"],
+        cwd=ROOT, env=ENV, capture_output=True, text=True, timeout=240,
+    )
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert (tmp_path / "run" / "actor.pt").is_file()
+    frames = [int(m) for m in re.findall(r"^\s*frames: (\d+)$", out.stdout, flags=re.M)]
+    assert frames and frames[0] >= 200, out.stdout[-1500:]
+
+
+def _children(pid: int) -> list[int]:
+    import psutil
+
+    return [c.pid for c in psutil.Process(pid).children(recursive=True)]
+
+
+def test_killed_parallel_env_worker_gives_a_clear_error_and_a_checkpoint(tmp_path: Path):
+    pytest.importorskip("psutil")
+    run_dir = tmp_path / "run"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "recipes.train", *toy_overrides("td3", run_dir), "collector.envs_per_worker=2",
+         "train.total_frames=1000000", "train.frames_per_batch=20", "checkpoint.interval_frames=40",
+         "eval.interval_frames=100000000", "eval.episodes=0"],
+        cwd=ROOT, env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )
+    try:
+        deadline = time.monotonic() + 120
+        while latest_checkpoint(run_dir / "checkpoints") is None:
+            assert proc.poll() is None, proc.stderr.read()[-3000:]
+            assert time.monotonic() < deadline, "no checkpoint within 120 s"
+            time.sleep(0.1)
+        before = latest_checkpoint(run_dir / "checkpoints")
+        workers = _children(proc.pid)
+        assert workers, "the ParallelEnv workers were not found"
+        time.sleep(0.5)
+        killed_at = time.time()
+        os.kill(workers[-1], signal.SIGKILL)
+        _, err = proc.communicate(timeout=60)  # it must not hang
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode != 0
+    assert "collection worker died" in err and "worker" in err and "exit code" in err, err[-2000:]
+    after = latest_checkpoint(run_dir / "checkpoints")
+    assert int(after.name.split("_")[1]) >= int(before.name.split("_")[1])
+    assert (after / "state.pt").stat().st_mtime >= killed_at, "no checkpoint was written after the worker died"
