@@ -79,6 +79,10 @@ def _reset_mask(tensordict: TensorDictBase | None, batch_size: torch.Size) -> to
     return mask
 
 
+def _as_tuple(key: NestedKey) -> tuple:
+    return (key,) if isinstance(key, str) else tuple(key)
+
+
 class SemanticProbabilities(Transform):
     """camera/depth + camera/segmentation (+ rgb) -> camera/sem_probs (…, H, W, 4) via a ``Segmenter``.
 
@@ -106,6 +110,15 @@ class SemanticProbabilities(Transform):
     def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
         depth = _get(next_tensordict, self.depth_key, type(self).__name__)
         seg = _get(next_tensordict, self.segmentation_key, type(self).__name__)
+        # a depth in integer millimetres or a boolean mask would otherwise be read as metres, silently
+        if not depth.is_floating_point():
+            raise TypeError(f"{'/'.join(_as_tuple(self.depth_key))} must be floating point depth in metres, "
+                            f"got dtype {depth.dtype}")
+        if depth.dtype != torch.float32:
+            depth = depth.float()
+        if seg.is_floating_point() or seg.dtype == torch.bool or seg.is_complex():
+            raise TypeError(f"{'/'.join(_as_tuple(self.segmentation_key))} must hold integer geom ids, "
+                            f"got dtype {seg.dtype}")
         rgb = _get(next_tensordict, self.rgb_key, type(self).__name__) if self.rgb_key is not None else None
         ids = _geom_ids(seg, depth.shape, self.segmentation_key)
         probs = self.segmenter(depth, rgb, ids)
