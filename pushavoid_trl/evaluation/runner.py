@@ -193,11 +193,11 @@ def _import(module: str, name: str, what: str):
 def orchard_episode(spec: EpisodeSpec) -> EpisodeOutcome:
     """One episode of ``spec.method`` in the orchard scenario, seeded by ``spec.seed``.
 
-    Needs ``pushavoid_trl.envs.make_orchard_env(scenario=, seed=, **episode options)`` (the env with the
-    perception, map, render and shield transforms of DESIGN.md) and
-    ``pushavoid_trl.modules.load_policy(method, env=, checkpoint=, seed=)`` (a TensorDictModule; for
-    ``rrt_connect`` it builds :class:`~pushavoid_trl.planners.rrt_connect.RRTConnectPolicy`). The episode
-    ends at the env's done, at ``max_steps``, or when the policy writes ``planner/done``.
+    The env is ``pushavoid_trl.modules.policy.make_method_env(method, scenario, seed, **episode options)``: the
+    whole pipeline, shielded or not as the method runs in the paper; the policy is
+    ``pushavoid_trl.modules.load_policy(method, env=, checkpoint=, seed=)`` (learned actors from their
+    checkpoints; RRT-Connect and the expert built for the episode). The episode ends at the env's done, at
+    ``max_steps``, or when the policy writes ``planner/done``.
     """
     import torch
     from tensordict import TensorDict
@@ -205,11 +205,11 @@ def orchard_episode(spec: EpisodeSpec) -> EpisodeOutcome:
 
     from pushavoid_trl.evaluation.figures import colorize_depth, render_gaussian_obs
 
-    make_env = _import("pushavoid_trl.envs", "make_orchard_env", "the orchard env")
+    make_env = _import("pushavoid_trl.modules.policy", "make_method_env", "the pipeline for each method")
     load_policy = _import("pushavoid_trl.modules", "load_policy", "the agents' policy loader")
     if spec.checkpoint is not None and not Path(spec.checkpoint).is_file():
         raise FileNotFoundError(f"{spec.method}: checkpoint {spec.checkpoint} does not exist")
-    env = make_env(scenario=spec.scenario, seed=spec.seed, **dict(spec.options))
+    env = make_env(spec.method, spec.scenario, spec.seed, **dict(spec.options))
     policy = load_policy(spec.method, env=env, checkpoint=spec.checkpoint, seed=spec.seed)
     steps, cams, maps = [], [], []
     try:
