@@ -1,0 +1,373 @@
+"""The paper's anthropomorphic push-and-grasp expert (section 2.4), with privileged simulator geometry.
+
+**Privileged.** Like the paper's expert, this policy reads the simulator's ground truth: it holds a reference
+to the raw :class:`~pushavoid_trl.envs.torchrl_env.OrchardEnv` and reads the scene (``env.task.scene``: fruit,
+flexible and rigid branches), the live flexible-branch skeletons (``env.physics.bind(geom).xpos/xmat``) and the
+fruit position. It is a demonstrator for behaviour cloning, never a deployable policy.
+
+The heuristic, in our world frame (arm base at the origin, robot looks along +x, approach axis ``h`` = the
+horizontal ray from the base through the fruit, ``z`` up; the paper's XOZ plane is the plane spanned by ``h``
+and ``z``):
+
+1. **Branch skeletons.** The two flexible branches nearest the approach corridor (observation pose -> fruit)
+   are selected; each branch's skeleton is its chain of 6 capsule axes, read live from the physics.
+2. **Baseline and push direction.** Each branch's key point is its skeleton point nearest the approach ray
+   in front of the fruit. Two branches: the baseline joins the two key points; one branch: the baseline is
+   the branch's own direction at its key point. The push direction ``n`` is the baseline's normal in the
+   XOZ plane, taken on the upper side (``n . z > 0``).
+3. **Guide point.** ``G = K + n * (palm radius + branch radius + margin)``, K the mean key point: the
+   position the occluding branches are pushed to, beyond the gripper radius, i.e. clear of the finger cage.
+   The gripper realises it from below with its fingers closed into a compact bundle: it passes under the
+   branches, rises into them, and sweeps them up and onto the top finger (a branch resting on the top
+   finger stays outside the cage; one left beside the gripper falls into a gap between two fingers, which
+   is the entrapment the straight-in pilot suffers). The sweep ends when the push has carried the key point
+   past ``G``'s height above the approach axis.
+4. **Pre-grasp waypoint.** The paper's offset (z - 0.45, y + 0.4) in its camera-aligned fruit frame (optical
+   z forward, optical y down) means "0.45 back along the approach axis and 0.4 below the fruit". Here it is
+   ``fruit - a * h - b * z`` with (a, b) = s * (0.45, 0.4) and s = 1/3 by default (a = 0.15 m, b = 0.133 m),
+   because our observation standoff is only 0.38 m: the paper's 0.45 m would lie behind the observation
+   pose, while s = 1/3 keeps the waypoint in front of every branch crossing (crossings lie 0.065-0.115 m
+   before the fruit centre, the fingertips 0.035 m ahead of the TCP) and far enough below the approach
+   axis that the closed bundle and the palm (radius 65 mm) pass under the occluding branches.
+5. **Grasp and place.** From the swept pose the gripper opens (the top finger lifts the branch further),
+   goes straight in to the live fruit position, closes until the task reports the grasp, pulls the fruit
+   back along its approach path (the stem breaks), flies to the bin and opens above it.
+6. **Rigid branches** (``rigid``, ``hybrid``, ``random``) are avoided by planning: every candidate path (the
+   push path above and a family of detours: approach heights and lateral offsets, passing below or above)
+   is checked against the trunk, the rigid branches and the neighbour trunks with the robot's bounding
+   capsules (:meth:`ArmKinematics.capsules` at the path's closed-form joint configurations); the path with
+   the fewest clearance violations and the least deviation is taken.
+
+Waypoints are connected by 0.01 m Cartesian primitives (the env's differential IK executes them): each
+step takes the primitive that best reduces the error to the current waypoint. The expert writes both forms
+of its action: the primitive index (``action_key``, for the raw env) and the preference vector
+(``pref_key``: +1 for the chosen primitive, -1 elsewhere), so that its data trains the preference actor
+directly.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+
+from pushavoid_trl.envs.orchard import scenarios as sc
+from pushavoid_trl.envs.orchard.task import BIN_POS, GRASPING, PLACING
+from pushavoid_trl.kinematics import CLOSE, OPEN, PRIMITIVE_DIRECTIONS, ArmKinematics
+
+PAPER_PREGRASP_OFFSET = (0.45, 0.4)  # (back along the approach axis, below), paper section 2.4, metres
+
+
+@dataclass
+class ExpertConfig:
+    pregrasp_scale: float = 1.0 / 3.0  # s: pre-grasp offset = s * (0.45 back, 0.4 below)
+    guide_margin: float = 0.015  # beyond palm radius + branch radius (m)
+    sweep_overshoot: float = 0.04  # rise above the approach axis at the end of the sweep (m)
+    tol: float = 0.0055  # waypoint reached: every axis within this (the primitives move on a 0.01 m lattice)
+    grasp_tol: float = 0.008
+    stall_steps: int = 25  # no progress for this many steps: give the waypoint up
+    max_close_steps: int = 12  # closes at the fruit without a grasp: re-open and retry
+    retreat_back: float = 0.25  # pull the fruit back along the approach axis before flying to the bin (m)
+    carry_height: float = 0.25  # bin drop point height above the bin (the task's drop point is z = 0.6)
+    rigid_margin: float = 0.012  # required capsule clearance to rigid geometry (m)
+    lift_back: float | None = 0.095  # TCP depth (m before the fruit) of the lift; None: the pre-grasp depth
+    lift_open: bool = False  # open the fingers before the lift (the top finger lifts) instead of after
+    settle: bool = True  # come back down to the approach axis after the overshoot
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    n = np.linalg.norm(v)
+    return v / n if n > 1e-12 else v
+
+
+def closest_segment_points(p0, p1, q0, q1):
+    """Closest points between segments p0p1 and q0q1 (broadcast over leading dims): returns (s, t, dist)."""
+    d1, d2, r = p1 - p0, q1 - q0, p0 - q0
+    a = (d1 * d1).sum(-1)
+    e = (d2 * d2).sum(-1)
+    f = (d2 * r).sum(-1)
+    c = (d1 * r).sum(-1)
+    b = (d1 * d2).sum(-1)
+    denom = a * e - b * b
+    eps = 1e-12
+    s = np.where(denom > eps, np.clip((b * f - c * e) / np.maximum(denom, eps), 0.0, 1.0), 0.0)
+    t = (b * s + f) / np.maximum(e, eps)
+    s = np.where(t < 0.0, np.clip(-c / np.maximum(a, eps), 0.0, 1.0), s)
+    s = np.where(t > 1.0, np.clip((b - c) / np.maximum(a, eps), 0.0, 1.0), s)
+    t = np.clip(t, 0.0, 1.0)
+    cp = p0 + s[..., None] * d1
+    cq = q0 + t[..., None] * d2
+    return s, t, np.linalg.norm(cp - cq, axis=-1)
+
+
+def preference_vector(index: torch.Tensor, n: int = 8) -> torch.Tensor:
+    """+1 for the chosen primitive, -1 elsewhere (shape (..., n), float32)."""
+    return torch.nn.functional.one_hot(index.long(), n).float() * 2.0 - 1.0
+
+
+class PushAndGraspExpert(TensorDictModuleBase):
+    """Privileged push-and-grasp demonstrator for one (unbatched) :class:`OrchardEnv`.
+
+    Args:
+        env: the raw orchard env (possibly the base env of a ``TransformedEnv``); read for privileged geometry.
+        action_key: where the primitive index goes (``"action"`` for the raw env).
+        pref_key: where the preference vector (+1 chosen / -1 elsewhere) goes; e.g. ``"expert_action"``, or
+            ``"action"`` with ``action_key="expert_index"`` when the env expects the preference vector.
+        config: :class:`ExpertConfig`.
+    """
+
+    in_keys = [("arm", "ee_pos"), ("info", "fruit_pos"), ("task", "phase"), ("gripper", "state")]
+
+    def __init__(self, env, action_key="action", pref_key="expert_action", config: ExpertConfig | None = None):
+        super().__init__()
+        if action_key == pref_key:
+            raise ValueError(f"action_key and pref_key must differ, both are {action_key!r}")
+        self.env = env
+        self.action_key = action_key
+        self.pref_key = pref_key
+        self.out_keys = [action_key, pref_key]
+        self.cfg = config or ExpertConfig()
+        self.kin = ArmKinematics()
+        p0 = self.kin.ee_pose(torch.zeros(4))[:3, 3].double().numpy()
+        self._tcp_radial0, self._tcp_z0 = float(p0[0]), float(p0[2])  # TCP at q = 0 (yaw 0, lift 0, reach 0)
+        self._scene_id = None
+        self.plan_info: dict = {}
+
+    # ------------------------------------------------------------------------------ privileged geometry
+    @property
+    def _task(self):
+        env = self.env
+        while not hasattr(env, "task") and hasattr(env, "base_env"):
+            env = env.base_env
+        return env.task
+
+    @property
+    def _physics(self):
+        env = self.env
+        while not hasattr(env, "physics") and hasattr(env, "base_env"):
+            env = env.base_env
+        return env.physics
+
+    def branch_skeletons(self) -> list[np.ndarray]:
+        """Live skeleton of each active flexible branch: (7, 3) polyline of its capsule axes."""
+        task, physics = self._task, self._physics
+        out = []
+        for i in range(len(task.scene.flexible)):
+            pts = []
+            for s, g in enumerate(task.tree.flex_geoms[i]):
+                b = physics.bind(g)
+                axis = b.xmat.reshape(3, 3)[:, 2]
+                half = float(b.size[1])
+                if s == 0:
+                    pts.append(b.xpos - axis * half)
+                pts.append(b.xpos + axis * half)
+            out.append(np.array(pts))
+        return out
+
+    def rigid_capsules(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(a, b, radius) of the trunk, the rigid branches and the neighbour trunks."""
+        scene = self._task.scene
+        a = [scene.trunk]
+        b = [scene.trunk + np.array([0.0, 0.0, sc.TREE_HEIGHT])]
+        r = [sc.TRUNK_RADIUS]
+        for rb in scene.rigid:
+            a.append(rb.start), b.append(rb.end), r.append(rb.radius)
+        for nb in scene.neighbours:
+            a.append(nb), b.append(nb + np.array([0.0, 0.0, sc.TREE_HEIGHT])), r.append(sc.TRUNK_RADIUS)
+        return np.array(a), np.array(b), np.array(r)
+
+    def joint_config(self, p: np.ndarray) -> np.ndarray:
+        """Closed-form joint configuration (..., 4) with the TCP at ``p`` (..., 3): the RPPR arm keeps its
+        wrist roll at 0, so a Cartesian path has exactly one configuration path."""
+        yaw = np.arctan2(p[..., 1], p[..., 0])
+        lift = p[..., 2] - self._tcp_z0
+        reach = np.hypot(p[..., 0], p[..., 1]) - self._tcp_radial0
+        return np.stack([yaw, lift, reach, np.zeros_like(yaw)], -1)
+
+    def path_clearance(self, points: np.ndarray, closure: np.ndarray) -> np.ndarray:
+        """Signed clearance (m) of the robot's bounding capsules to rigid geometry at each path point (N,)."""
+        q = torch.as_tensor(self.joint_config(points), dtype=torch.float32)
+        a, b, rad = self.kin.capsules(q, torch.as_tensor(closure, dtype=torch.float32))
+        a, b, rad = a.double().numpy(), b.double().numpy(), rad.double().numpy()  # (N, C, 3), (C,)
+        ra, rb_, rr = self.rigid_capsules()
+        _, _, d = closest_segment_points(a[:, :, None], b[:, :, None], ra[None, None], rb_[None, None])
+        return (d - rad[None, :, None] - rr[None, None]).min(axis=(1, 2))
+
+    # --------------------------------------------------------------------------------------- planning
+    def _frame(self, fruit):
+        h = np.array([fruit[0], fruit[1], 0.0])
+        h = _unit(h)
+        z = np.array([0.0, 0.0, 1.0])
+        lat = np.cross(z, h)
+        return h, lat, z
+
+    def guide(self, fruit: np.ndarray) -> dict:
+        """Key points, baseline, XOZ normal and guide point of the two flexible branches nearest the
+        approach corridor (empty dict when there is no flexible branch)."""
+        h, lat, z = self._frame(fruit)
+        skel = self.branch_skeletons()
+        if not skel:
+            return {}
+        ray0 = fruit - h * (sc.OBSERVATION_STANDOFF)
+        ray1 = fruit - h * self._task.scene.fruit_radius
+        scored = []
+        for i, pts in enumerate(skel):
+            s, t, d = closest_segment_points(pts[:-1], pts[1:], ray0[None], ray1[None])
+            j = int(np.argmin(d))
+            key = pts[j] + s[j] * (pts[j + 1] - pts[j])
+            scored.append((float(d[j]), i, key, _unit(pts[j + 1] - pts[j])))
+        scored.sort(key=lambda x: x[0])
+        chosen = scored[:2]
+        keys = np.array([c[2] for c in chosen])
+        if len(chosen) == 2 and np.linalg.norm(keys[1] - keys[0]) > 0.02:
+            baseline = _unit(keys[1] - keys[0])
+        else:
+            baseline = chosen[0][3]
+        bh, bz = float(baseline @ h), float(baseline @ z)
+        if math.hypot(bh, bz) < 1e-3:  # baseline along the lateral axis: its XOZ normal is vertical
+            nh, nz = 0.0, 1.0
+        else:
+            nh, nz = -bz, bh
+            if nz < 0 or (nz == 0 and nh > 0):
+                nh, nz = -nh, -nz
+            norm = math.hypot(nh, nz)
+            nh, nz = nh / norm, nz / norm
+        normal = nh * h + nz * z
+        k_mean = keys.mean(0)
+        radius = max(self._task.scene.flexible[c[1]].radius for c in chosen)
+        reach = ArmKinematics.PALM_RADIUS if hasattr(ArmKinematics, "PALM_RADIUS") else 0.065
+        guide = k_mean + normal * (reach + radius + self.cfg.guide_margin)
+        return {"branches": [c[1] for c in chosen], "distances": [c[0] for c in chosen], "keys": keys,
+                "baseline": baseline, "normal": normal, "key": k_mean, "guide": guide}
+
+    def plan(self, tcp: np.ndarray, fruit: np.ndarray) -> None:
+        cfg = self.cfg
+        h, lat, z = self._frame(fruit)
+        self._h = h
+        a, b = (cfg.pregrasp_scale * o for o in PAPER_PREGRASP_OFFSET)
+        g = self.guide(fruit)
+        self.plan_info = dict(g)
+        pregrasp = fruit - a * h - b * z
+        if g:
+            # sweep target: rise at the pre-grasp depth until the branch key point would sit past the guide
+            # point's height above the approach axis (the push along the XOZ normal, realised from below)
+            lift = max(float((g["guide"] - fruit) @ z) - float((g["key"] - fruit) @ z), 0.0)
+            swept = fruit - a * h + z * min(cfg.sweep_overshoot + 0.0 * lift, 0.05)
+        else:
+            swept = fruit - a * h
+        # waypoints: (point, gripper: "closed"/"open"/None, label)
+        lb = a if cfg.lift_back is None else cfg.lift_back
+        lg = "open" if cfg.lift_open else "closed"
+        under = fruit - lb * h - b * z
+        wps = [
+            (tcp - b * z, "closed", "descend"),
+            (pregrasp, "closed", "pregrasp"),
+            (under, lg, "under"),
+            (under, lg, "under"),
+            (fruit - lb * h + z * cfg.sweep_overshoot, lg, "sweep"),
+        ]
+        if cfg.settle:
+            wps.append((fruit - lb * h, lg, "axis"))
+        wps.append((wps[-1][0], "open", "open"))
+        self.waypoints = wps
+        self.plan_info.update(pregrasp=pregrasp, swept=swept)
+
+    # --------------------------------------------------------------------------------------- control
+    def _reset_episode(self):
+        self._scene_id = id(self._task.scene)
+        self._wp = 0
+        self._best = math.inf
+        self._since_best = 0
+        self._closes = 0
+        self._place = None
+        self._planned = False
+
+    @staticmethod
+    def _greedy(error: np.ndarray) -> int:
+        axis = int(np.argmax(np.abs(error)))
+        return axis * 2 + int(error[axis] < 0)
+
+    def _gripper_to(self, want: str | None, closure: float) -> int | None:
+        if want == "closed" and closure < 0.85:
+            return CLOSE
+        if want == "open" and closure > 0.1:
+            return OPEN
+        return None
+
+    def act(self, tcp: np.ndarray, fruit: np.ndarray, phase: int, closure: float) -> int:
+        cfg = self.cfg
+        if id(self._task.scene) != self._scene_id:
+            self._reset_episode()
+        if not self._planned:
+            self.plan(tcp, fruit)
+            self._planned = True
+        h = self._h
+        if phase == PLACING:
+            if self._place is None:
+                # pull the fruit back along the approach axis (the stem breaks), then fly to the drop point
+                drop = np.array([BIN_POS[0], BIN_POS[1], BIN_POS[2] + 0.6])
+                self._place = [tcp - h * cfg.retreat_back, drop]
+            while self._place:
+                err = self._place[0] - tcp
+                if np.abs(err).max() <= cfg.tol:
+                    self._place.pop(0)
+                    continue
+                return self._greedy(err)
+            return OPEN
+        # approach waypoints
+        while self._wp < len(self.waypoints):
+            point, grip, _ = self.waypoints[self._wp]
+            g = self._gripper_to(grip, closure)
+            if g is not None:
+                return g
+            err = point - tcp
+            dist = float(np.linalg.norm(err))
+            if np.abs(err).max() <= cfg.tol:
+                self._next_wp()
+                continue
+            if dist < self._best - 1e-3:
+                self._best, self._since_best = dist, 0
+            else:
+                self._since_best += 1
+                if self._since_best > cfg.stall_steps:
+                    self._next_wp()
+                    continue
+            return self._greedy(err)
+        # final: straight in to the live fruit, then close until the task reports the grasp
+        err = fruit - tcp
+        if np.linalg.norm(err) < cfg.grasp_tol or (phase == GRASPING and np.linalg.norm(err) < 0.02):
+            self._closes += 1
+            if self._closes > cfg.max_close_steps:
+                self._closes = 0
+                return OPEN
+            return CLOSE
+        if closure > 0.1:
+            return OPEN
+        # keep on the approach axis first, then advance
+        ahead = float((fruit - tcp) @ h)
+        on_axis = fruit - h * max(ahead, 0.0)
+        drift = on_axis - tcp
+        if np.linalg.norm(drift) > cfg.tol:
+            return self._greedy(drift)
+        return self._greedy(err)
+
+    def _next_wp(self):
+        self._wp += 1
+        self._best = math.inf
+        self._since_best = 0
+
+    def forward(self, td: TensorDictBase) -> TensorDictBase:
+        if td.batch_size.numel() != 1:
+            raise ValueError(f"PushAndGraspExpert drives one env; got batch size {tuple(td.batch_size)}")
+        tcp = td["arm", "ee_pos"].reshape(3).double().numpy()
+        fruit = td["info", "fruit_pos"].reshape(3).double().numpy()
+        phase = int(td["task", "phase"].reshape(()))
+        closure = float(td["gripper", "state"].reshape(()))
+        a = self.act(tcp, fruit, phase, closure)
+        index = torch.tensor(a, dtype=torch.int64).reshape(td.batch_size)
+        td.set(self.action_key, index)
+        td.set(self.pref_key, preference_vector(index))
+        return td
