@@ -67,12 +67,11 @@ class ExpertConfig:
     guide_margin: float = 0.015  # beyond palm radius + branch radius (m)
     sweep_overshoot: float = 0.04  # rise above the approach axis at the end of the sweep (m)
     tol: float = 0.0055  # waypoint reached: every axis within this (the primitives move on a 0.01 m lattice)
-    grasp_tol: float = 0.008
     stall_steps: int = 25  # no progress for this many steps: give the waypoint up
     max_close_steps: int = 12  # closes at the fruit without a grasp: re-open and retry
     retreat_back: float = 0.25  # pull the fruit back along the approach axis before flying to the bin (m)
     carry_height: float = 0.25  # bin drop point height above the bin (the task's drop point is z = 0.6)
-    rigid_margin: float = 0.012  # required capsule clearance to rigid geometry (m)
+    rigid_margin: float = 0.004  # required capsule clearance to rigid geometry (m; the capsules are already conservative)
     lift_back: float | None = 0.095  # TCP depth (m before the fruit) of the lift; None: the pre-grasp depth
     lift_open: bool = False  # open the fingers before the lift (the top finger lifts) instead of after
     settle: bool = True  # come back down to the approach axis after the overshoot
@@ -243,42 +242,82 @@ class PushAndGraspExpert(TensorDictModuleBase):
         return {"branches": [c[1] for c in chosen], "distances": [c[0] for c in chosen], "keys": keys,
                 "baseline": baseline, "normal": normal, "key": k_mean, "guide": guide}
 
+    def _candidate(self, tcp, fruit, e_pass, d_rise, e_final, overshoot):
+        """One approach polyline: (points (K, 3), gripper per leg, labels) and its retreat."""
+        h, _, z = self._frame(fruit)
+        a = self.cfg.pregrasp_scale * PAPER_PREGRASP_OFFSET[0]
+        pts = [tcp + e_pass * z, fruit - a * h + e_pass * z, fruit - d_rise * h + e_pass * z]
+        grip = ["closed", "closed", "closed"]
+        labels = ["descend", "pregrasp", "under" if e_pass < 0 else "pass"]
+        if overshoot > 0:
+            pts.append(fruit - d_rise * h + (e_final + overshoot) * z)
+            grip.append("closed")
+            labels.append("sweep")
+        pts.append(fruit - d_rise * h + e_final * z)
+        grip.append("closed")
+        labels.append("axis")
+        pts.append(pts[-1])
+        grip.append("open")
+        labels.append("open")
+        grasp = fruit + e_final * z
+        retreat = [grasp - d_rise * h, pts[2], pts[0]]
+        return pts, grip, labels, grasp, retreat
+
+    def _densify(self, pts: list, closures: list, step: float = 0.005):
+        out, cl = [], []
+        for p0, p1, c in zip(pts[:-1], pts[1:], closures):
+            n = max(int(np.ceil(np.linalg.norm(p1 - p0) / step)), 1)
+            t = np.linspace(0.0, 1.0, n + 1)[:, None]
+            out.append(p0 + t * (p1 - p0))
+            cl.append(np.full(n + 1, c))
+        return np.concatenate(out), np.concatenate(cl)
+
     def plan(self, tcp: np.ndarray, fruit: np.ndarray) -> None:
+        """Choose the approach: the push-from-below path when it keeps clear of rigid geometry, else the
+        least-deviating detour that does (or, when none does, the one with the largest clearance)."""
         cfg = self.cfg
         h, lat, z = self._frame(fruit)
         self._h = h
-        a, b = (cfg.pregrasp_scale * o for o in PAPER_PREGRASP_OFFSET)
+        b = cfg.pregrasp_scale * PAPER_PREGRASP_OFFSET[1]
         g = self.guide(fruit)
         self.plan_info = dict(g)
-        pregrasp = fruit - a * h - b * z
-        if g:
-            # sweep target: rise at the pre-grasp depth until the branch key point would sit past the guide
-            # point's height above the approach axis (the push along the XOZ normal, realised from below)
-            lift = max(float((g["guide"] - fruit) @ z) - float((g["key"] - fruit) @ z), 0.0)
-            swept = fruit - a * h + z * min(cfg.sweep_overshoot + 0.0 * lift, 0.05)
-        else:
-            swept = fruit - a * h
-        # waypoints: (point, gripper: "closed"/"open"/None, label)
-        lb = a if cfg.lift_back is None else cfg.lift_back
-        lg = "open" if cfg.lift_open else "closed"
-        under = fruit - lb * h - b * z
-        wps = [
-            (tcp - b * z, "closed", "descend"),
-            (pregrasp, "closed", "pregrasp"),
-            (under, lg, "under"),
-            (under, lg, "under"),
-            (fruit - lb * h + z * cfg.sweep_overshoot, lg, "sweep"),
-        ]
-        if cfg.settle:
-            wps.append((fruit - lb * h, lg, "axis"))
-        wps.append((wps[-1][0], "open", "open"))
-        self.waypoints = wps
-        self.plan_info.update(pregrasp=pregrasp, swept=swept)
+        default = (-b, cfg.lift_back, 0.0, cfg.sweep_overshoot)
+        cands = [default]
+        for e_final in (0.0, -0.01, 0.01):  # on the 0.01 m primitive lattice through the fruit centre
+            for e_pass in (-b, -0.10, -0.07, -0.05, -0.03, 0.0, 0.03, 0.05, 0.07, 0.10, 0.13):
+                for d_rise in (cfg.lift_back, cfg.lift_back + 0.03):
+                    cands.append((e_pass, d_rise, e_final, cfg.sweep_overshoot if e_pass <= -0.05 else 0.0))
+        all_pts, all_cl, spans = [], [], []
+        built = []
+        for c in cands:
+            pts, grip, labels, grasp, retreat = self._candidate(tcp, fruit, *c)
+            closures = [1.0 if gr == "closed" else 0.0 for gr in grip[1:]] + [0.0]
+            path = [tcp] + pts + [grasp]
+            p_app, c_app = self._densify(path, [1.0] + closures)
+            p_ret, c_ret = self._densify([grasp] + retreat, [0.25] * len(retreat))
+            p = np.concatenate([p_app, p_ret])
+            spans.append((sum(len(x) for x in all_pts), len(p)))
+            all_pts.append(p)
+            all_cl.append(np.concatenate([c_app, c_ret]))
+            built.append((pts, grip, labels, grasp, retreat))
+        clear = self.path_clearance(np.concatenate(all_pts), np.concatenate(all_cl))
+        mins = np.array([clear[o:o + n].min() for o, n in spans])
+        cost = np.array([2 * abs(c[2]) + abs(c[0] - default[0]) + 0.1 * abs(default[1] - c[1]) for c in cands])
+        ok = mins >= cfg.rigid_margin
+        best = int(np.argmin(np.where(ok, cost, np.inf))) if ok.any() else int(np.argmax(mins))
+        pts, grip, labels, grasp, retreat = built[best]
+        self.waypoints = list(zip(pts, grip, labels))
+        self._grasp_offset = grasp - fruit
+        self._retreat = retreat
+        self.plan_info.update(candidate=dict(zip(("e_pass", "d_rise", "e_final", "overshoot"), cands[best])),
+                              clearance=float(mins[best]), feasible=bool(ok[best]), pregrasp=pts[1])
 
     # --------------------------------------------------------------------------------------- control
     def _reset_episode(self):
         self._scene_id = id(self._task.scene)
         self._wp = 0
+        self._wp_steps = 0
+        self._open_tries = 0
         self._best = math.inf
         self._since_best = 0
         self._closes = 0
@@ -309,7 +348,8 @@ class PushAndGraspExpert(TensorDictModuleBase):
             if self._place is None:
                 # pull the fruit back along the approach axis (the stem breaks), then fly to the drop point
                 drop = np.array([BIN_POS[0], BIN_POS[1], BIN_POS[2] + 0.6])
-                self._place = [tcp - h * cfg.retreat_back, drop]
+                # reverse of the approach: back along the axis, then through the pass waypoints
+                self._place = [tcp - h * self.plan_info["candidate"]["d_rise"]] + list(self._retreat[1:]) + [drop]
             while self._place:
                 err = self._place[0] - tcp
                 if np.abs(err).max() <= cfg.tol:
@@ -320,6 +360,10 @@ class PushAndGraspExpert(TensorDictModuleBase):
         # approach waypoints
         while self._wp < len(self.waypoints):
             point, grip, _ = self.waypoints[self._wp]
+            self._wp_steps += 1
+            if self._wp_steps > 2 * cfg.stall_steps:  # blocked (e.g. fingers held by branches): move on
+                self._next_wp()
+                continue
             g = self._gripper_to(grip, closure)
             if g is not None:
                 return g
@@ -336,26 +380,29 @@ class PushAndGraspExpert(TensorDictModuleBase):
                     self._next_wp()
                     continue
             return self._greedy(err)
-        # final: straight in to the live fruit, then close until the task reports the grasp
+        # final: straight in to the live fruit (plus the planned height offset), then close until the grasp
+        fruit = fruit + self._grasp_offset
         err = fruit - tcp
-        if np.linalg.norm(err) < cfg.grasp_tol or (phase == GRASPING and np.linalg.norm(err) < 0.02):
+        if np.abs(err).max() <= cfg.tol or (phase == GRASPING and np.linalg.norm(err) < 0.02):
             self._closes += 1
             if self._closes > cfg.max_close_steps:
                 self._closes = 0
                 return OPEN
             return CLOSE
-        if closure > 0.1:
+        if closure > 0.1 and self._open_tries < cfg.stall_steps:
+            self._open_tries += 1
             return OPEN
         # keep on the approach axis first, then advance
         ahead = float((fruit - tcp) @ h)
         on_axis = fruit - h * max(ahead, 0.0)
         drift = on_axis - tcp
-        if np.linalg.norm(drift) > cfg.tol:
+        if np.abs(drift).max() > cfg.tol:
             return self._greedy(drift)
         return self._greedy(err)
 
     def _next_wp(self):
         self._wp += 1
+        self._wp_steps = 0
         self._best = math.inf
         self._since_best = 0
 
