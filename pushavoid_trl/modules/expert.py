@@ -68,6 +68,8 @@ class ExpertConfig:
     sweep_overshoot: float = 0.04  # rise above the approach axis at the end of the sweep (m)
     tol: float = 0.0055  # waypoint reached: every axis within this (the primitives move on a 0.01 m lattice)
     stall_steps: int = 25  # no progress for this many steps: give the waypoint up
+    grip_stall_steps: int = 4  # fingers that have not moved for this many steps are blocked: carry on
+    guide_sweep: bool = False  # rise to the guide point's height instead of sweep_overshoot (measured worse)
     max_close_steps: int = 12  # closes at the fruit without a grasp: re-open and retry
     retreat_back: float = 0.25  # pull the fruit back along the approach axis before flying to the bin (m)
     carry_height: float = 0.25  # bin drop point height above the bin (the task's drop point is z = 0.6)
@@ -281,12 +283,16 @@ class PushAndGraspExpert(TensorDictModuleBase):
         b = cfg.pregrasp_scale * PAPER_PREGRASP_OFFSET[1]
         g = self.guide(fruit)
         self.plan_info = dict(g)
-        default = (-b, cfg.lift_back, 0.0, cfg.sweep_overshoot)
+        over = cfg.sweep_overshoot
+        if g and cfg.guide_sweep:  # rise to the guide point's height above the approach axis
+            over = float(np.clip((g["guide"] - fruit) @ z, cfg.sweep_overshoot, 0.09))
+        self._over = over
+        default = (-b, cfg.lift_back, 0.0, over)
         cands = [default]
         for e_final in (0.0, -0.01, 0.01):  # on the 0.01 m primitive lattice through the fruit centre
             for e_pass in (-b, -0.10, -0.07, -0.05, -0.03, 0.0, 0.03, 0.05, 0.07, 0.10, 0.13):
                 for d_rise in (cfg.lift_back, cfg.lift_back + 0.03):
-                    cands.append((e_pass, d_rise, e_final, cfg.sweep_overshoot if e_pass <= -0.05 else 0.0))
+                    cands.append((e_pass, d_rise, e_final, over if e_pass <= -0.05 else 0.0))
         all_pts, all_cl, spans = [], [], []
         built = []
         for c in cands:
@@ -316,6 +322,7 @@ class PushAndGraspExpert(TensorDictModuleBase):
     def _reset_episode(self):
         self._scene_id = id(self._task.scene)
         self._wp = 0
+        self._grip_hist = []
         self._wp_steps = 0
         self._open_tries = 0
         self._best = math.inf
@@ -330,11 +337,22 @@ class PushAndGraspExpert(TensorDictModuleBase):
         return axis * 2 + int(error[axis] < 0)
 
     def _gripper_to(self, want: str | None, closure: float) -> int | None:
+        """The gripper command still needed for ``want``; None when there (or when the fingers are blocked,
+        e.g. held by branches: no closure change over the last few steps)."""
+        cmd = None
         if want == "closed" and closure < 0.85:
-            return CLOSE
+            cmd = CLOSE
         if want == "open" and closure > 0.1:
-            return OPEN
-        return None
+            cmd = OPEN
+        if cmd is None:
+            self._grip_hist = []
+            return None
+        self._grip_hist.append(closure)
+        if len(self._grip_hist) > self.cfg.grip_stall_steps and \
+                abs(self._grip_hist[-1] - self._grip_hist[-1 - self.cfg.grip_stall_steps]) < 0.01:
+            self._grip_hist = []
+            return None
+        return cmd
 
     def act(self, tcp: np.ndarray, fruit: np.ndarray, phase: int, closure: float) -> int:
         cfg = self.cfg
@@ -389,7 +407,7 @@ class PushAndGraspExpert(TensorDictModuleBase):
                 self._closes = 0
                 return OPEN
             return CLOSE
-        if closure > 0.1 and self._open_tries < cfg.stall_steps:
+        if closure > 0.1 and self._open_tries < cfg.grip_stall_steps:
             self._open_tries += 1
             return OPEN
         # keep on the approach axis first, then advance
