@@ -69,11 +69,13 @@ class ExpertConfig:
     tol: float = 0.0055  # waypoint reached: every axis within this (the primitives move on a 0.01 m lattice)
     stall_steps: int = 25  # no progress for this many steps: give the waypoint up
     grip_stall_steps: int = 4  # fingers that have not moved for this many steps are blocked: carry on
+    max_replans: int = 2  # blocked on the way in: back off and plan another path, at most this often
+    recover_back: float = 0.12  # how far to back off along the approach axis (m)
     guide_sweep: bool = False  # rise to the guide point's height instead of sweep_overshoot (measured worse)
     max_close_steps: int = 12  # closes at the fruit without a grasp: re-open and retry
     retreat_back: float = 0.25  # pull the fruit back along the approach axis before flying to the bin (m)
     carry_height: float = 0.25  # bin drop point height above the bin (the task's drop point is z = 0.6)
-    rigid_margin: float = 0.004  # required capsule clearance to rigid geometry (m; the capsules are already conservative)
+    rigid_margin: float = 0.01  # required capsule clearance to rigid geometry (m): covers the 0.01 m staircase
     lift_back: float | None = 0.095  # TCP depth (m before the fruit) of the lift; None: the pre-grasp depth
     lift_open: bool = False  # open the fingers before the lift (the top finger lifts) instead of after
     settle: bool = True  # come back down to the approach axis after the overshoot
@@ -289,12 +291,13 @@ class PushAndGraspExpert(TensorDictModuleBase):
         self._over = over
         default = (-b, cfg.lift_back, 0.0, over)
         cands = [default]
-        for e_final in (0.0, -0.01, 0.01):  # on the 0.01 m primitive lattice through the fruit centre
+        for e_final in (0.0, -0.01, 0.01, -0.02, 0.02):  # on the 0.01 m primitive lattice through the fruit
             for e_pass in (-b, -0.10, -0.07, -0.05, -0.03, 0.0, 0.03, 0.05, 0.07, 0.10, 0.13):
                 for d_rise in (cfg.lift_back, cfg.lift_back + 0.03):
                     cands.append((e_pass, d_rise, e_final, over if e_pass <= -0.05 else 0.0))
         all_pts, all_cl, spans = [], [], []
         built = []
+        cands = [c for c in cands if (round(c[0], 3), round(c[2], 3)) not in self._excluded] or cands
         for c in cands:
             pts, grip, labels, grasp, retreat = self._candidate(tcp, fruit, *c)
             closures = [1.0 if gr == "closed" else 0.0 for gr in grip[1:]] + [0.0]
@@ -322,6 +325,9 @@ class PushAndGraspExpert(TensorDictModuleBase):
     def _reset_episode(self):
         self._scene_id = id(self._task.scene)
         self._wp = 0
+        self._replans = 0
+        self._excluded: set = set()
+        self._recover = None
         self._grip_hist = []
         self._wp_steps = 0
         self._open_tries = 0
@@ -375,6 +381,17 @@ class PushAndGraspExpert(TensorDictModuleBase):
                     continue
                 return self._greedy(err)
             return OPEN
+        if self._recover:
+            err = self._recover[0] - tcp
+            self._wp_steps += 1
+            if np.abs(err).max() > cfg.tol and self._wp_steps < cfg.stall_steps:
+                return self._greedy(err)
+            self._recover = None
+            self.plan(tcp, fruit)
+            self._wp = -1
+            self._next_wp()
+            self._open_tries = 0
+            self._closes = 0
         # approach waypoints
         while self._wp < len(self.waypoints):
             point, grip, _ = self.waypoints[self._wp]
@@ -399,8 +416,21 @@ class PushAndGraspExpert(TensorDictModuleBase):
                     continue
             return self._greedy(err)
         # final: straight in to the live fruit (plus the planned height offset), then close until the grasp
+        fruit_live = fruit
         fruit = fruit + self._grasp_offset
         err = fruit - tcp
+        dist = float(np.linalg.norm(err))
+        if dist < self._best - 1e-3:
+            self._best, self._since_best = dist, 0
+        elif phase != GRASPING:
+            self._since_best += 1
+            if self._since_best > cfg.stall_steps and self._replans < cfg.max_replans:
+                # blocked on the way in (rigid geometry, a wedged branch): back off, plan another path
+                self._replans += 1
+                c = self.plan_info["candidate"]
+                self._excluded.add((round(c["e_pass"], 3), round(c["e_final"], 3)))
+                self._recover = [tcp - h * cfg.recover_back]
+                return self.act(tcp, fruit_live, phase, closure)
         if np.abs(err).max() <= cfg.tol or (phase == GRASPING and np.linalg.norm(err) < 0.02):
             self._closes += 1
             if self._closes > cfg.max_close_steps:
