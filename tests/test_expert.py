@@ -1,0 +1,144 @@
+"""The push-and-grasp expert: success floor, fewer entrapments than the straight-in pilot, both action forms,
+rare rigid contact, and the paper's geometric construction (key points, XOZ normal, guide point).
+
+Episodes run without camera rendering (``render_camera=False``: the fruit counts as localized at once), which
+changes nothing the expert or the pilot reads and keeps the file within its time budget; the benchmark
+``benchmarks/expert_success.py`` measures the same with the camera on.
+"""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from pushavoid_trl.envs import make_orchard_env
+from pushavoid_trl.modules.expert import ExpertConfig, PushAndGraspExpert, preference_vector
+from pushavoid_trl.modules.pilot import ScriptedPilot
+
+SEEDS = range(10)
+
+
+def _episode(env, policy, seed, check=None):
+    env.set_seed(seed)
+    td = env.reset()
+    out = {"steps": 0, "entrapment": 0, "rigid": 0}
+    with torch.no_grad():
+        while True:
+            td = policy(td)
+            if check is not None:
+                check(td)
+            td = env.step(td)
+            nxt = td["next"]
+            out["steps"] += 1
+            out["entrapment"] += int(nxt["info", "entrapment"])
+            out["rigid"] += int(nxt["info", "rigid_contact"])
+            if bool(nxt["done"]):
+                break
+            td = nxt
+    out["harvested"] = bool(nxt["info", "harvested"])
+    out["terminated"] = bool(nxt["terminated"])
+    return out
+
+
+def _check_both_forms(td):
+    index = td["action"]
+    pref = td["expert_action"]
+    assert index.dtype == torch.int64 and index.shape == ()
+    assert pref.shape == (8,) and pref.dtype == torch.float32
+    assert set(pref.tolist()) <= {-1.0, 1.0} and int((pref == 1).sum()) == 1
+    assert int(pref.argmax()) == int(index)
+
+
+@pytest.fixture(scope="module")
+def single_flexible():
+    env = make_orchard_env("single_flexible", seed=0, render_camera=False)
+    expert = PushAndGraspExpert(env)
+    pilot = ScriptedPilot()
+    res = {"expert": [_episode(env, expert, s, check=_check_both_forms if s == 0 else None) for s in SEEDS],
+           "pilot": [_episode(env, pilot, s) for s in SEEDS]}
+    env.close()
+    return res
+
+
+def test_expert_harvests_at_least_80_percent_of_single_flexible(single_flexible):
+    ok = [r["harvested"] for r in single_flexible["expert"]]
+    assert sum(ok) >= 8, ok
+    assert all(r["terminated"] for r in single_flexible["expert"] if r["harvested"])
+
+
+def test_expert_traps_branches_less_than_the_straight_in_pilot(single_flexible):
+    e = sum(r["entrapment"] for r in single_flexible["expert"])
+    p = sum(r["entrapment"] for r in single_flexible["pilot"])
+    # measured: expert 152 entrapment steps over seeds 0-9, pilot 469
+    assert e < 0.6 * p, (e, p)
+
+
+def test_preference_vector_argmax_is_the_index():
+    idx = torch.arange(8)
+    pref = preference_vector(idx)
+    assert torch.equal(pref.argmax(-1), idx)
+    assert torch.equal((pref == 1).sum(-1), torch.ones(8, dtype=torch.long))
+    assert set(pref.unique().tolist()) == {-1.0, 1.0}
+
+
+def test_keys_are_configurable_and_must_differ():
+    env = make_orchard_env("single_flexible", seed=0, render_camera=False)
+    try:
+        ex = PushAndGraspExpert(env, action_key="expert_index", pref_key="action")
+        td = ex(env.reset())
+        assert td["action"].shape == (8,) and int(td["action"].argmax()) == int(td["expert_index"])
+        with pytest.raises(ValueError, match="must differ"):
+            PushAndGraspExpert(env, action_key="action", pref_key="action")
+    finally:
+        env.close()
+
+
+@pytest.mark.parametrize("scenario, max_contact_steps", [("rigid", 30), ("hybrid", 30)])
+def test_rigid_contact_stays_rare(scenario, max_contact_steps):
+    """Measured on seeds 0-4: rigid 10 contact steps in all (one episode), hybrid 9 (two episodes), against
+    the pilot's hundreds (it pushes the palm into the branch)."""
+    env = make_orchard_env(scenario, seed=0, render_camera=False)
+    expert = PushAndGraspExpert(env)
+    rows = [_episode(env, expert, s) for s in range(5)]
+    env.close()
+    contact = sum(r["rigid"] for r in rows)
+    steps = sum(r["steps"] for r in rows)
+    assert sum(r["harvested"] for r in rows) >= 4, rows
+    assert contact <= max_contact_steps and contact / steps < 0.03, rows
+    assert sum(r["rigid"] > 0 for r in rows) <= 2, rows
+
+
+def test_guide_point_follows_the_paper_construction():
+    env = make_orchard_env("multi_flexible", seed=0, render_camera=False)
+    try:
+        env.set_seed(1)
+        td = env.reset()
+        ex = PushAndGraspExpert(env)
+        ex(td)
+        fruit = td["info", "fruit_pos"].double().numpy()
+        g = ex.plan_info
+        assert len(g["branches"]) == 2  # the two flexible branches nearest the approach corridor
+        h = np.append(fruit[:2] / np.linalg.norm(fruit[:2]), 0.0)
+        z = np.array([0.0, 0.0, 1.0])
+        n = g["normal"]
+        lateral = np.cross(z, h)
+        assert abs(n @ lateral) < 1e-9 and n @ z > 0 and abs(np.linalg.norm(n) - 1) < 1e-9  # in XOZ, upper side
+        b = g["baseline"]
+        b_xoz = (b @ h) * h + (b @ z) * z
+        assert abs(n @ b_xoz) < 1e-9  # normal to the baseline within XOZ
+        assert np.linalg.norm(g["guide"] - g["key"]) > 0.065  # beyond the gripper (palm) radius
+        # pre-grasp waypoint: the paper's (z - 0.45, y + 0.4) scaled by 1/3: 0.15 m back, 0.133 m below
+        pre = g["pregrasp"] - fruit
+        assert abs(pre @ h + 0.15) < 1e-6 and abs(pre @ z + 0.4 / 3) < 1e-6
+    finally:
+        env.close()
+
+
+def test_expert_refuses_batched_input():
+    env = make_orchard_env("single_flexible", seed=0, render_camera=False)
+    try:
+        td = env.reset().expand(2).clone()
+        with pytest.raises(ValueError, match="one env"):
+            PushAndGraspExpert(env, config=ExpertConfig())(td)
+    finally:
+        env.close()
