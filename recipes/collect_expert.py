@@ -1,0 +1,143 @@
+"""Collect push-and-grasp expert demonstrations into a TorchRL ``ReplayBuffer`` on ``LazyMemmapStorage``.
+
+    python recipes/collect_expert.py episodes=600 scenarios=[random] out_dir=data/expert
+
+Each stored transition carries the configured keys plus ``episode`` and ``seed``. The buffer lives in
+``out_dir/buffer`` (TorchRL's ``dumps`` layout, refreshed after every stored episode, so an interrupted run keeps
+what it finished); ``out_dir/episodes.csv`` has one row per attempted episode (seed, scenario, harvested, steps).
+A rerun with ``resume=true`` counts the completed episodes from those files and continues with the next seed.
+The success rate goes to a TorchRL ``CSVLogger`` under ``out_dir/logs`` and to the progress bar.
+"""
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+
+import hydra
+import torch
+from omegaconf import DictConfig, OmegaConf
+from tensordict import TensorDict
+from torchrl.data import LazyMemmapStorage, ReplayBuffer
+from torchrl.record.loggers.csv import CSVLogger
+from tqdm.auto import tqdm
+
+from pushavoid_trl.envs import make_orchard_env
+from pushavoid_trl.envs.orchard.scenarios import SCENARIOS
+from pushavoid_trl.modules.expert import PushAndGraspExpert
+
+CSV_FIELDS = ("episode", "seed", "scenario", "harvested", "steps", "entrapment_steps", "rigid_contact_steps")
+NEVER = ("camera", "gaussians")
+
+
+def _key(k: str) -> tuple[str, ...] | str:
+    parts = tuple(k.split("/"))
+    return parts if len(parts) > 1 else parts[0]
+
+
+def check_config(cfg) -> None:
+    if not isinstance(cfg.episodes, int) or cfg.episodes <= 0:
+        raise ValueError(f"episodes must be a positive int, got {cfg.episodes!r}")
+    bad = [s for s in cfg.scenarios if s not in SCENARIOS]
+    if not cfg.scenarios or bad:
+        raise ValueError(f"scenarios: unknown {bad or '(empty)'}; known {list(SCENARIOS)}")
+    bad = [k for k in cfg.store_keys if set(str(k).split("/")[:2]) & set(NEVER)]
+    if bad:
+        raise ValueError(f"store_keys: {bad} must not be stored (camera/* and gaussians/* stay out of replay buffers)")
+    if cfg.max_transitions < cfg.max_steps:
+        raise ValueError(f"max_transitions ({cfg.max_transitions}) must hold at least one episode ({cfg.max_steps})")
+
+
+def make_buffer(path: Path, capacity: int) -> ReplayBuffer:
+    return ReplayBuffer(storage=LazyMemmapStorage(capacity, scratch_dir=path / "storage"), batch_size=256)
+
+
+def read_log(path: Path) -> list[dict]:
+    if not path.exists():
+        return []
+    with path.open() as f:
+        return list(csv.DictReader(f))
+
+
+def select(rollout: TensorDict, keys, episode: int, seed: int) -> TensorDict:
+    out = rollout.select(*[_key(k) for k in keys], strict=True).clone()
+    n = rollout.shape[0]
+    out.set("episode", torch.full((n,), episode, dtype=torch.int64))
+    out.set("seed", torch.full((n,), seed, dtype=torch.int64))
+    return out
+
+
+def collect(cfg) -> dict:
+    check_config(cfg)
+    out = Path(cfg.out_dir)
+    buf_dir, log_path = out / "buffer", out / "episodes.csv"
+    rows = read_log(log_path)
+    if rows and not cfg.resume:
+        raise ValueError(f"{out} already holds {len(rows)} episodes; pass resume=true or another out_dir")
+    out.mkdir(parents=True, exist_ok=True)
+    rb = make_buffer(buf_dir, cfg.max_transitions)
+    if (buf_dir / "storage" / "storage_metadata.json").exists():
+        rb.loads(buf_dir)
+    # an episode stored but not logged (killed between the buffer refresh and the log row): log it from the buffer
+    if len(rb):
+        ep, counts = rb["episode"].unique(return_counts=True)
+        missing = [(int(e), int(c)) for e, c in zip(ep, counts) if int(e) >= len(rows)]
+        for e, c in missing:
+            rows.append({"episode": e, "seed": int(cfg.seed) + e, "scenario": cfg.scenarios[e % len(cfg.scenarios)],
+                         "harvested": "True", "steps": c, "entrapment_steps": "", "rigid_contact_steps": ""})
+        if missing:
+            with log_path.open("a", newline="") as f:
+                w = csv.DictWriter(f, fieldnames=CSV_FIELDS)
+                if f.tell() == 0:
+                    w.writeheader()
+                w.writerows(rows[-len(missing):])
+    start = len(rows)
+    logger = CSVLogger(exp_name="collect_expert", log_dir=str(out / "logs"))
+    envs, experts = {}, {}
+    successes = sum(r["harvested"] == "True" for r in rows)
+    new_log = not log_path.exists() or log_path.stat().st_size == 0
+    with log_path.open("w" if new_log else "a", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=CSV_FIELDS)
+        if new_log:
+            writer.writeheader()
+        bar = tqdm(range(start, cfg.episodes), initial=start, total=cfg.episodes, desc="expert episodes")
+        for i in bar:
+            scenario = cfg.scenarios[i % len(cfg.scenarios)]
+            if scenario not in envs:
+                envs[scenario] = make_orchard_env(scenario, seed=cfg.seed, max_steps=cfg.max_steps,
+                                                  render_camera=cfg.render_camera)
+                experts[scenario] = PushAndGraspExpert(envs[scenario])
+            env, expert = envs[scenario], experts[scenario]
+            seed = int(cfg.seed) + i
+            env.set_seed(seed)
+            with torch.no_grad():
+                r = env.rollout(cfg.max_steps, expert, break_when_any_done=True)
+            harvested = bool(r["next", "info", "harvested"][-1])
+            if harvested or not cfg.only_successful:
+                if len(rb) + r.shape[0] > cfg.max_transitions:
+                    raise RuntimeError(f"storage full ({len(rb)} of {cfg.max_transitions}); raise max_transitions")
+                rb.extend(select(r, cfg.store_keys, i, seed))
+                rb.dumps(buf_dir)
+            successes += harvested
+            writer.writerow({"episode": i, "seed": seed, "scenario": scenario, "harvested": harvested,
+                             "steps": r.shape[0], "entrapment_steps": int(r["next", "info", "entrapment"].sum()),
+                             "rigid_contact_steps": int(r["next", "info", "rigid_contact"].sum())})
+            f.flush()
+            rate = successes / (i + 1)
+            logger.log_scalar("success_rate", rate, step=i + 1)
+            logger.log_scalar("stored_transitions", len(rb), step=i + 1)
+            bar.set_postfix(success=f"{rate:.2f}", transitions=len(rb))
+    for env in envs.values():
+        env.close()
+    result = {"episodes": cfg.episodes, "successes": successes, "success_rate": successes / cfg.episodes,
+              "transitions": len(rb), "buffer": str(buf_dir)}
+    print("expert collection:", " ".join(f"{k}={v}" for k, v in result.items()))
+    return result
+
+
+@hydra.main(version_base="1.3", config_path="conf", config_name="collect_expert")
+def main(cfg: DictConfig) -> None:
+    collect(cfg)
+
+
+if __name__ == "__main__":
+    main()

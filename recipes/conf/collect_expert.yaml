@@ -1,0 +1,29 @@
+# Expert demonstrations for BC (paper section 2.4: 600 trajectories, about 150,000 steps).
+episodes: 600                     # episodes to attempt in total (a resumed run counts those already on disk)
+scenarios: [random]               # episode i runs scenarios[i % len(scenarios)]
+seed: 0                           # episode i gets env seed  seed + i
+max_steps: 600
+only_successful: true             # store harvested episodes only
+render_camera: true               # the camera localizes the fruit (false: skip rendering, faster)
+out_dir: data/expert              # ReplayBuffer (LazyMemmapStorage) under out_dir/buffer, episodes.csv, logs
+max_transitions: 200000           # storage capacity
+store_keys:                       # stored keys ("a/b" = nested); camera/* and gaussians/* are never stored
+  - arm
+  - gripper
+  - task
+  - action
+  - expert_action
+  - next/arm
+  - next/gripper
+  - next/task
+  - next/reward
+  - next/done
+  - next/terminated
+  - next/truncated
+resume: true                      # continue from what out_dir holds (false: refuse a non-empty out_dir)
+
+hydra:
+  run:
+    dir: ${out_dir}/hydra/${now:%Y-%m-%d_%H-%M-%S}
+  job:
+    chdir: false

@@ -1,0 +1,58 @@
+"""recipes/collect_expert.py: demonstrations land in a LazyMemmapStorage replay buffer on disk, a rerun resumes
+from what is on disk, only the configured keys are stored, and bad config values fail at start."""
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+
+import pytest
+import torch
+from omegaconf import OmegaConf
+
+ROOT = Path(__file__).resolve().parent.parent
+_spec = importlib.util.spec_from_file_location("collect_expert", ROOT / "recipes" / "collect_expert.py")
+collect_expert = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(collect_expert)
+
+
+def _cfg(tmp_path, **over):
+    cfg = OmegaConf.load(ROOT / "recipes" / "conf" / "collect_expert.yaml")
+    cfg.pop("hydra")
+    cfg.merge_with({"episodes": 2, "scenarios": ["single_flexible"], "render_camera": False,
+                    "out_dir": str(tmp_path / "expert"), "max_transitions": 5000, **over})
+    return cfg
+
+
+def test_collects_resumes_and_stores_only_the_configured_keys(tmp_path):
+    first = collect_expert.collect(_cfg(tmp_path))
+    assert first["successes"] == 2 and first["transitions"] > 300
+    second = collect_expert.collect(_cfg(tmp_path, episodes=3))  # resumes: runs episode 2 only
+    rows = collect_expert.read_log(tmp_path / "expert" / "episodes.csv")
+    assert [int(r["episode"]) for r in rows] == [0, 1, 2] and [int(r["seed"]) for r in rows] == [0, 1, 2]
+    rb = collect_expert.make_buffer(tmp_path / "expert" / "buffer", 5000)
+    rb.loads(tmp_path / "expert" / "buffer")
+    assert len(rb) == second["transitions"] == sum(int(r["steps"]) for r in rows)
+    ep = rb["episode"]
+    assert ep.unique().tolist() == [0, 1, 2]
+    data = rb[:]
+    assert "camera" not in data.keys() and ("next", "camera") not in data.keys(include_nested=True)
+    assert "info" not in data.keys()
+    pref, idx = data["expert_action"], data["action"]
+    assert torch.equal(pref.argmax(-1), idx)
+    # each stored episode ends in the harvest (terminated, not truncated)
+    last = torch.cat([torch.nonzero(ep == e).max().reshape(1) for e in (0, 1, 2)])
+    assert data["next", "terminated"][last].all() and not data["next", "truncated"][last].any()
+
+
+def test_refuses_to_overwrite_without_resume(tmp_path):
+    collect_expert.collect(_cfg(tmp_path, episodes=1))
+    with pytest.raises(ValueError, match="resume=true"):
+        collect_expert.collect(_cfg(tmp_path, episodes=2, resume=False))
+
+
+@pytest.mark.parametrize("over, match", [({"episodes": 0}, "episodes"), ({"scenarios": ["orchard"]}, "orchard"),
+                                         ({"store_keys": ["action", "camera/depth"]}, "camera/depth"),
+                                         ({"max_transitions": 10}, "max_transitions")])
+def test_bad_config_values_fail_at_start_naming_them(tmp_path, over, match):
+    with pytest.raises(ValueError, match=match):
+        collect_expert.collect(_cfg(tmp_path, **over))
