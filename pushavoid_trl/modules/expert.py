@@ -15,28 +15,31 @@ and ``z``):
    in front of the fruit. Two branches: the baseline joins the two key points; one branch: the baseline is
    the branch's own direction at its key point. The push direction ``n`` is the baseline's normal in the
    XOZ plane, taken on the upper side (``n . z > 0``).
-3. **Guide point.** ``G = K + n * (palm radius + branch radius + margin)``, K the mean key point: the
-   position the occluding branches are pushed to, beyond the gripper radius, i.e. clear of the finger cage.
-   The gripper realises it from below with its fingers closed into a compact bundle: it passes under the
-   branches, rises into them, and sweeps them up and onto the top finger (a branch resting on the top
-   finger stays outside the cage; one left beside the gripper falls into a gap between two fingers, which
-   is the entrapment the straight-in pilot suffers). The sweep ends when the push has carried the key point
-   past ``G``'s height above the approach axis.
+3. **Guide point.** ``G = K + n * (palm radius + branch radius + margin)``, K the mean key point: where the
+   paper's push carries the branches, beyond the gripper radius, i.e. clear of the finger cage. In our world
+   the push is executed from below with the fingers closed into a compact bundle: the gripper passes under
+   the branches, rises into them at ``lift_back`` (0.095 m) before the fruit and sweeps them up and onto the
+   top finger, to ``sweep_overshoot`` (0.04 m) above the approach axis, then settles back onto the axis.
+   A branch pushed to rest against the top finger stays outside the cage; one left beside the gripper falls
+   into a gap between two fingers (the entrapment the straight-in pilot suffers). Rising to G's height
+   instead (``guide_sweep=True``) was measured and trapped more (multi_flexible seeds 0-9: 356 entrapment
+   steps against 231), so the fixed overshoot is the default and G is reported in ``plan_info``.
 4. **Pre-grasp waypoint.** The paper's offset (z - 0.45, y + 0.4) in its camera-aligned fruit frame (optical
-   z forward, optical y down) means "0.45 back along the approach axis and 0.4 below the fruit". Here it is
-   ``fruit - a * h - b * z`` with (a, b) = s * (0.45, 0.4) and s = 1/3 by default (a = 0.15 m, b = 0.133 m),
-   because our observation standoff is only 0.38 m: the paper's 0.45 m would lie behind the observation
-   pose, while s = 1/3 keeps the waypoint in front of every branch crossing (crossings lie 0.065-0.115 m
-   before the fruit centre, the fingertips 0.035 m ahead of the TCP) and far enough below the approach
-   axis that the closed bundle and the palm (radius 65 mm) pass under the occluding branches.
+   z forward, optical y down) reads "0.45 back along the approach axis and 0.4 below the fruit". Here it is
+   ``fruit - a * h - b * z`` with (a, b) = s * (0.45, 0.4), s = 1/3 (a = 0.15 m, b = 0.133 m): our
+   observation standoff is only 0.38 m, so the paper's 0.45 m would lie behind the observation pose, while
+   s = 1/3 keeps the waypoint in front of every branch crossing (0.065-0.115 m before the fruit centre) and
+   far enough below the axis that the closed bundle and the palm (radius 65 mm) pass under the branches.
 5. **Grasp and place.** From the swept pose the gripper opens (the top finger lifts the branch further),
-   goes straight in to the live fruit position, closes until the task reports the grasp, pulls the fruit
-   back along its approach path (the stem breaks), flies to the bin and opens above it.
-6. **Rigid branches** (``rigid``, ``hybrid``, ``random``) are avoided by planning: every candidate path (the
-   push path above and a family of detours: approach heights and lateral offsets, passing below or above)
-   is checked against the trunk, the rigid branches and the neighbour trunks with the robot's bounding
-   capsules (:meth:`ArmKinematics.capsules` at the path's closed-form joint configurations); the path with
-   the fewest clearance violations and the least deviation is taken.
+   goes straight in to the live fruit position, closes until the task reports the grasp, retreats along the
+   reverse of its approach (the stem breaks on the pull), flies to the bin drop point and opens.
+6. **Rigid branches** (``rigid``, ``hybrid``, ``random``) are avoided by planning: the push path and a
+   family of detours (pass height -0.133..+0.13 m, rise depth, grasp height offset -0.02..+0.02 m on the
+   primitive lattice) are checked, retreat included, against the trunk, the rigid branches and the
+   neighbour trunks with the robot's bounding capsules (:meth:`ArmKinematics.capsules` at the path's
+   closed-form joint configurations). The least-deviating path with ``rigid_margin`` clearance is taken
+   (none: the one with the largest clearance). Blocked on the way in, the expert backs off and re-plans
+   without that path (at most ``max_replans`` times).
 
 Waypoints are connected by 0.01 m Cartesian primitives (the env's differential IK executes them): each
 step takes the primitive that best reduces the error to the current waypoint. The expert writes both forms
@@ -59,6 +62,7 @@ from pushavoid_trl.envs.orchard.task import BIN_POS, GRASPING, PLACING
 from pushavoid_trl.kinematics import CLOSE, OPEN, PRIMITIVE_DIRECTIONS, ArmKinematics
 
 PAPER_PREGRASP_OFFSET = (0.45, 0.4)  # (back along the approach axis, below), paper section 2.4, metres
+PALM_RADIUS = 0.065  # the gripper's widest part (palm disc), as in ArmKinematics.capsules
 
 
 @dataclass
@@ -73,12 +77,9 @@ class ExpertConfig:
     recover_back: float = 0.12  # how far to back off along the approach axis (m)
     guide_sweep: bool = False  # rise to the guide point's height instead of sweep_overshoot (measured worse)
     max_close_steps: int = 12  # closes at the fruit without a grasp: re-open and retry
-    retreat_back: float = 0.25  # pull the fruit back along the approach axis before flying to the bin (m)
-    carry_height: float = 0.25  # bin drop point height above the bin (the task's drop point is z = 0.6)
     rigid_margin: float = 0.01  # required capsule clearance to rigid geometry (m): covers the 0.01 m staircase
-    lift_back: float | None = 0.095  # TCP depth (m before the fruit) of the lift; None: the pre-grasp depth
-    lift_open: bool = False  # open the fingers before the lift (the top finger lifts) instead of after
-    settle: bool = True  # come back down to the approach axis after the overshoot
+    lift_back: float = 0.095  # TCP depth (m before the fruit) of the lift: the closed bundle's tip stays in
+                              # front of the fruit (0.035 m finger reach + 0.009 m finger radius + 0.045 m fruit)
 
 
 def _unit(v: np.ndarray) -> np.ndarray:
@@ -241,8 +242,7 @@ class PushAndGraspExpert(TensorDictModuleBase):
         normal = nh * h + nz * z
         k_mean = keys.mean(0)
         radius = max(self._task.scene.flexible[c[1]].radius for c in chosen)
-        reach = ArmKinematics.PALM_RADIUS if hasattr(ArmKinematics, "PALM_RADIUS") else 0.065
-        guide = k_mean + normal * (reach + radius + self.cfg.guide_margin)
+        guide = k_mean + normal * (PALM_RADIUS + radius + self.cfg.guide_margin)
         return {"branches": [c[1] for c in chosen], "distances": [c[0] for c in chosen], "keys": keys,
                 "baseline": baseline, "normal": normal, "key": k_mean, "guide": guide}
 
