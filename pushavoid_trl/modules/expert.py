@@ -137,7 +137,7 @@ class PushAndGraspExpert(TensorDictModuleBase):
         self.kin = ArmKinematics()
         p0 = self.kin.ee_pose(torch.zeros(4))[:3, 3].double().numpy()
         self._tcp_radial0, self._tcp_z0 = float(p0[0]), float(p0[2])  # TCP at q = 0 (yaw 0, lift 0, reach 0)
-        self._scene_id = None
+        self._scene = None  # the episode's Scene object (held, so a new episode is a new object)
         self.plan_info: dict = {}
 
     # ------------------------------------------------------------------------------ privileged geometry
@@ -323,7 +323,7 @@ class PushAndGraspExpert(TensorDictModuleBase):
 
     # --------------------------------------------------------------------------------------- control
     def _reset_episode(self):
-        self._scene_id = id(self._task.scene)
+        self._scene = self._task.scene
         self._wp = 0
         self._replans = 0
         self._excluded: set = set()
@@ -362,7 +362,7 @@ class PushAndGraspExpert(TensorDictModuleBase):
 
     def act(self, tcp: np.ndarray, fruit: np.ndarray, phase: int, closure: float) -> int:
         cfg = self.cfg
-        if id(self._task.scene) != self._scene_id:
+        if self._task.scene is not self._scene:
             self._reset_episode()
         if not self._planned:
             self.plan(tcp, fruit)
