@@ -288,7 +288,6 @@ class PushAndGraspExpert(TensorDictModuleBase):
         over = cfg.sweep_overshoot
         if g and cfg.guide_sweep:  # rise to the guide point's height above the approach axis
             over = float(np.clip((g["guide"] - fruit) @ z, cfg.sweep_overshoot, 0.09))
-        self._over = over
         default = (-b, cfg.lift_back, 0.0, over)
         cands = [default]
         for e_final in (0.0, -0.01, 0.01, -0.02, 0.02):  # on the 0.01 m primitive lattice through the fruit
