@@ -1,0 +1,467 @@
+"""The paper's anthropomorphic push-and-grasp expert (section 2.4), with privileged simulator geometry.
+
+**Privileged.** Like the paper's expert, this policy reads the simulator's ground truth: it holds a reference
+to the raw :class:`~pushavoid_trl.envs.torchrl_env.OrchardEnv` and reads the scene (``env.task.scene``: fruit,
+flexible and rigid branches), the live flexible-branch skeletons (``env.physics.bind(geom).xpos/xmat``) and the
+fruit position. It is a demonstrator for behaviour cloning, never a deployable policy.
+
+The heuristic, in our world frame (arm base at the origin, robot looks along +x, approach axis ``h`` = the
+horizontal ray from the base through the fruit, ``z`` up; the paper's XOZ plane is the plane spanned by ``h``
+and ``z``):
+
+1. **Branch skeletons.** The two flexible branches nearest the approach corridor (observation pose -> fruit)
+   are selected; each branch's skeleton is its chain of 6 capsule axes, read live from the physics.
+2. **Baseline and push direction.** Each branch's key point is its skeleton point nearest the approach ray
+   in front of the fruit. Two branches: the baseline joins the two key points; one branch: the baseline is
+   the branch's own direction at its key point. The push direction ``n`` is the baseline's normal in the
+   XOZ plane, taken on the upper side (``n . z > 0``).
+3. **Guide point.** ``G = K + n * (palm radius + branch radius + margin)``, K the mean key point: where the
+   paper's push carries the branches, beyond the gripper radius, i.e. clear of the finger cage. In our world
+   the push is executed from below with the fingers closed into a compact bundle: the gripper passes under
+   the branches, rises into them at ``lift_back`` (0.095 m) before the fruit and sweeps them up and onto the
+   top finger, to ``sweep_overshoot`` (0.04 m) above the approach axis, then settles back onto the axis.
+   A branch pushed to rest against the top finger stays outside the cage; one left beside the gripper falls
+   into a gap between two fingers (the entrapment the straight-in pilot suffers). Rising to G's height
+   instead (``guide_sweep=True``) was measured and trapped more (multi_flexible seeds 0-9: 356 entrapment
+   steps against 231), so the fixed overshoot is the default and G is reported in ``plan_info``.
+4. **Pre-grasp waypoint.** The paper's offset (z - 0.45, y + 0.4) in its camera-aligned fruit frame (optical
+   z forward, optical y down) reads "0.45 back along the approach axis and 0.4 below the fruit". Here it is
+   ``fruit - a * h - b * z`` with (a, b) = s * (0.45, 0.4), s = 1/3 (a = 0.15 m, b = 0.133 m): our
+   observation standoff is only 0.38 m, so the paper's 0.45 m would lie behind the observation pose, while
+   s = 1/3 keeps the waypoint in front of every branch crossing (0.065-0.115 m before the fruit centre) and
+   far enough below the axis that the closed bundle and the palm (radius 65 mm) pass under the branches.
+5. **Grasp and place.** From the swept pose the gripper opens (the top finger lifts the branch further),
+   goes straight in to the live fruit position, closes until the task reports the grasp, retreats along the
+   reverse of its approach (the stem breaks on the pull), flies to the bin drop point and opens.
+6. **Rigid branches** (``rigid``, ``hybrid``, ``random``) are avoided by planning: the push path and a
+   family of detours (pass height -0.133..+0.13 m, rise depth, grasp height offset -0.02..+0.02 m on the
+   primitive lattice) are checked, retreat included, against the trunk, the rigid branches and the
+   neighbour trunks with the robot's bounding capsules (:meth:`ArmKinematics.capsules` at the path's
+   closed-form joint configurations). The least-deviating path with ``rigid_margin`` clearance is taken
+   (none: the one with the largest clearance). Blocked on the way in, the expert backs off and re-plans
+   without that path (at most ``max_replans`` times).
+
+Waypoints are connected by 0.01 m Cartesian primitives (the env's differential IK executes them): each
+step takes the primitive that best reduces the error to the current waypoint. The expert writes both forms
+of its action: the primitive index (``action_key``, for the raw env) and the preference vector
+(``pref_key``: +1 for the chosen primitive, -1 elsewhere), so that its data trains the preference actor
+directly.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+
+from pushavoid_trl.envs.orchard import scenarios as sc
+from pushavoid_trl.envs.orchard.task import BIN_POS, GRASPING, PLACING
+from pushavoid_trl.kinematics import CLOSE, OPEN, PRIMITIVE_DIRECTIONS, ArmKinematics
+
+PAPER_PREGRASP_OFFSET = (0.45, 0.4)  # (back along the approach axis, below), paper section 2.4, metres
+PALM_RADIUS = 0.065  # the gripper's widest part (palm disc), as in ArmKinematics.capsules
+
+
+@dataclass
+class ExpertConfig:
+    pregrasp_scale: float = 1.0 / 3.0  # s: pre-grasp offset = s * (0.45 back, 0.4 below)
+    guide_margin: float = 0.015  # beyond palm radius + branch radius (m)
+    sweep_overshoot: float = 0.04  # rise above the approach axis at the end of the sweep (m)
+    tol: float = 0.0055  # waypoint reached: every axis within this (the primitives move on a 0.01 m lattice)
+    stall_steps: int = 25  # no progress for this many steps: give the waypoint up
+    grip_stall_steps: int = 4  # fingers that have not moved for this many steps are blocked: carry on
+    max_replans: int = 2  # blocked on the way in: back off and plan another path, at most this often
+    recover_back: float = 0.12  # how far to back off along the approach axis (m)
+    guide_sweep: bool = False  # rise to the guide point's height instead of sweep_overshoot (measured worse)
+    max_close_steps: int = 12  # closes at the fruit without a grasp: re-open and retry
+    rigid_margin: float = 0.01  # required capsule clearance to rigid geometry (m): covers the 0.01 m staircase
+    lift_back: float = 0.095  # TCP depth (m before the fruit) of the lift: the closed bundle's tip stays in
+                              # front of the fruit (0.035 m finger reach + 0.009 m finger radius + 0.045 m fruit)
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    n = np.linalg.norm(v)
+    return v / n if n > 1e-12 else v
+
+
+def closest_segment_points(p0, p1, q0, q1):
+    """Closest points between segments p0p1 and q0q1 (broadcast over leading dims): returns (s, t, dist)."""
+    d1, d2, r = p1 - p0, q1 - q0, p0 - q0
+    a = (d1 * d1).sum(-1)
+    e = (d2 * d2).sum(-1)
+    f = (d2 * r).sum(-1)
+    c = (d1 * r).sum(-1)
+    b = (d1 * d2).sum(-1)
+    denom = a * e - b * b
+    eps = 1e-12
+    s = np.where(denom > eps, np.clip((b * f - c * e) / np.maximum(denom, eps), 0.0, 1.0), 0.0)
+    t = (b * s + f) / np.maximum(e, eps)
+    s = np.where(t < 0.0, np.clip(-c / np.maximum(a, eps), 0.0, 1.0), s)
+    s = np.where(t > 1.0, np.clip((b - c) / np.maximum(a, eps), 0.0, 1.0), s)
+    t = np.clip(t, 0.0, 1.0)
+    cp = p0 + s[..., None] * d1
+    cq = q0 + t[..., None] * d2
+    return s, t, np.linalg.norm(cp - cq, axis=-1)
+
+
+def preference_vector(index: torch.Tensor, n: int = 8) -> torch.Tensor:
+    """+1 for the chosen primitive, -1 elsewhere (shape (..., n), float32)."""
+    return torch.nn.functional.one_hot(index.long(), n).float() * 2.0 - 1.0
+
+
+class PushAndGraspExpert(TensorDictModuleBase):
+    """Privileged push-and-grasp demonstrator for one (unbatched) :class:`OrchardEnv`.
+
+    Args:
+        env: the raw orchard env (possibly the base env of a ``TransformedEnv``); read for privileged geometry.
+        action_key: where the primitive index goes (``"action"`` for the raw env).
+        pref_key: where the preference vector (+1 chosen / -1 elsewhere) goes; e.g. ``"expert_action"``, or
+            ``"action"`` with ``action_key="expert_index"`` when the env expects the preference vector.
+        config: :class:`ExpertConfig`.
+    """
+
+    in_keys = [("arm", "ee_pos"), ("info", "fruit_pos"), ("task", "phase"), ("gripper", "state")]
+
+    def __init__(self, env, action_key="action", pref_key="expert_action", config: ExpertConfig | None = None):
+        super().__init__()
+        if action_key == pref_key:
+            raise ValueError(f"action_key and pref_key must differ, both are {action_key!r}")
+        self.env = env
+        self.action_key = action_key
+        self.pref_key = pref_key
+        self.out_keys = [action_key, pref_key]
+        self.cfg = config or ExpertConfig()
+        self.kin = ArmKinematics()
+        p0 = self.kin.ee_pose(torch.zeros(4))[:3, 3].double().numpy()
+        self._tcp_radial0, self._tcp_z0 = float(p0[0]), float(p0[2])  # TCP at q = 0 (yaw 0, lift 0, reach 0)
+        self._scene = None  # the episode's Scene object (held, so a new episode is a new object)
+        self.plan_info: dict = {}
+
+    # ------------------------------------------------------------------------------ privileged geometry
+    @property
+    def _task(self):
+        env = self.env
+        while not hasattr(env, "task") and hasattr(env, "base_env"):
+            env = env.base_env
+        return env.task
+
+    @property
+    def _physics(self):
+        env = self.env
+        while not hasattr(env, "physics") and hasattr(env, "base_env"):
+            env = env.base_env
+        return env.physics
+
+    def branch_skeletons(self) -> list[np.ndarray]:
+        """Live skeleton of each active flexible branch: (7, 3) polyline of its capsule axes."""
+        task, physics = self._task, self._physics
+        out = []
+        for i in range(len(task.scene.flexible)):
+            pts = []
+            for s, g in enumerate(task.tree.flex_geoms[i]):
+                b = physics.bind(g)
+                axis = b.xmat.reshape(3, 3)[:, 2]
+                half = float(b.size[1])
+                if s == 0:
+                    pts.append(b.xpos - axis * half)
+                pts.append(b.xpos + axis * half)
+            out.append(np.array(pts))
+        return out
+
+    def rigid_capsules(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(a, b, radius) of the trunk, the rigid branches and the neighbour trunks."""
+        scene = self._task.scene
+        a = [scene.trunk]
+        b = [scene.trunk + np.array([0.0, 0.0, sc.TREE_HEIGHT])]
+        r = [sc.TRUNK_RADIUS]
+        for rb in scene.rigid:
+            a.append(rb.start), b.append(rb.end), r.append(rb.radius)
+        for nb in scene.neighbours:
+            a.append(nb), b.append(nb + np.array([0.0, 0.0, sc.TREE_HEIGHT])), r.append(sc.TRUNK_RADIUS)
+        return np.array(a), np.array(b), np.array(r)
+
+    def joint_config(self, p: np.ndarray) -> np.ndarray:
+        """Closed-form joint configuration (..., 4) with the TCP at ``p`` (..., 3): the RPPR arm keeps its
+        wrist roll at 0, so a Cartesian path has exactly one configuration path."""
+        yaw = np.arctan2(p[..., 1], p[..., 0])
+        lift = p[..., 2] - self._tcp_z0
+        reach = np.hypot(p[..., 0], p[..., 1]) - self._tcp_radial0
+        return np.stack([yaw, lift, reach, np.zeros_like(yaw)], -1)
+
+    def path_clearance(self, points: np.ndarray, closure: np.ndarray) -> np.ndarray:
+        """Signed clearance (m) of the robot's bounding capsules to rigid geometry at each path point (N,)."""
+        q = torch.as_tensor(self.joint_config(points), dtype=torch.float32)
+        a, b, rad = self.kin.capsules(q, torch.as_tensor(closure, dtype=torch.float32))
+        a, b, rad = a.double().numpy(), b.double().numpy(), rad.double().numpy()  # (N, C, 3), (C,)
+        ra, rb_, rr = self.rigid_capsules()
+        _, _, d = closest_segment_points(a[:, :, None], b[:, :, None], ra[None, None], rb_[None, None])
+        return (d - rad[None, :, None] - rr[None, None]).min(axis=(1, 2))
+
+    # --------------------------------------------------------------------------------------- planning
+    def _frame(self, fruit):
+        h = np.array([fruit[0], fruit[1], 0.0])
+        h = _unit(h)
+        z = np.array([0.0, 0.0, 1.0])
+        lat = np.cross(z, h)
+        return h, lat, z
+
+    def guide(self, fruit: np.ndarray) -> dict:
+        """Key points, baseline, XOZ normal and guide point of the two flexible branches nearest the
+        approach corridor (empty dict when there is no flexible branch)."""
+        h, lat, z = self._frame(fruit)
+        skel = self.branch_skeletons()
+        if not skel:
+            return {}
+        ray0 = fruit - h * (sc.OBSERVATION_STANDOFF)
+        ray1 = fruit - h * self._task.scene.fruit_radius
+        scored = []
+        for i, pts in enumerate(skel):
+            s, t, d = closest_segment_points(pts[:-1], pts[1:], ray0[None], ray1[None])
+            j = int(np.argmin(d))
+            key = pts[j] + s[j] * (pts[j + 1] - pts[j])
+            scored.append((float(d[j]), i, key, _unit(pts[j + 1] - pts[j])))
+        scored.sort(key=lambda x: x[0])
+        chosen = scored[:2]
+        keys = np.array([c[2] for c in chosen])
+        if len(chosen) == 2 and np.linalg.norm(keys[1] - keys[0]) > 0.02:
+            baseline = _unit(keys[1] - keys[0])
+        else:
+            baseline = chosen[0][3]
+        bh, bz = float(baseline @ h), float(baseline @ z)
+        if math.hypot(bh, bz) < 1e-3:  # baseline along the lateral axis: its XOZ normal is vertical
+            nh, nz = 0.0, 1.0
+        else:
+            nh, nz = -bz, bh
+            if nz < 0 or (nz == 0 and nh > 0):
+                nh, nz = -nh, -nz
+            norm = math.hypot(nh, nz)
+            nh, nz = nh / norm, nz / norm
+        normal = nh * h + nz * z
+        k_mean = keys.mean(0)
+        radius = max(self._task.scene.flexible[c[1]].radius for c in chosen)
+        guide = k_mean + normal * (PALM_RADIUS + radius + self.cfg.guide_margin)
+        return {"branches": [c[1] for c in chosen], "distances": [c[0] for c in chosen], "keys": keys,
+                "baseline": baseline, "normal": normal, "key": k_mean, "guide": guide}
+
+    def _candidate(self, tcp, fruit, e_pass, d_rise, e_final, overshoot):
+        """One approach polyline: (points (K, 3), gripper per leg, labels) and its retreat."""
+        h, _, z = self._frame(fruit)
+        a = self.cfg.pregrasp_scale * PAPER_PREGRASP_OFFSET[0]
+        pts = [tcp + e_pass * z, fruit - a * h + e_pass * z, fruit - d_rise * h + e_pass * z]
+        grip = ["closed", "closed", "closed"]
+        labels = ["descend", "pregrasp", "under" if e_pass < 0 else "pass"]
+        if overshoot > 0:
+            pts.append(fruit - d_rise * h + (e_final + overshoot) * z)
+            grip.append("closed")
+            labels.append("sweep")
+        pts.append(fruit - d_rise * h + e_final * z)
+        grip.append("closed")
+        labels.append("axis")
+        pts.append(pts[-1])
+        grip.append("open")
+        labels.append("open")
+        grasp = fruit + e_final * z
+        retreat = [grasp - d_rise * h, pts[2], pts[0]]
+        return pts, grip, labels, grasp, retreat
+
+    def _densify(self, pts: list, closures: list, step: float = 0.005):
+        out, cl = [], []
+        for p0, p1, c in zip(pts[:-1], pts[1:], closures):
+            n = max(int(np.ceil(np.linalg.norm(p1 - p0) / step)), 1)
+            t = np.linspace(0.0, 1.0, n + 1)[:, None]
+            out.append(p0 + t * (p1 - p0))
+            cl.append(np.full(n + 1, c))
+        return np.concatenate(out), np.concatenate(cl)
+
+    def plan(self, tcp: np.ndarray, fruit: np.ndarray) -> None:
+        """Choose the approach: the push-from-below path when it keeps clear of rigid geometry, else the
+        least-deviating detour that does (or, when none does, the one with the largest clearance)."""
+        cfg = self.cfg
+        h, lat, z = self._frame(fruit)
+        self._h = h
+        b = cfg.pregrasp_scale * PAPER_PREGRASP_OFFSET[1]
+        g = self.guide(fruit)
+        self.plan_info = dict(g)
+        over = cfg.sweep_overshoot
+        if g and cfg.guide_sweep:  # rise to the guide point's height above the approach axis
+            over = float(np.clip((g["guide"] - fruit) @ z, cfg.sweep_overshoot, 0.09))
+        default = (-b, cfg.lift_back, 0.0, over)
+        cands = [default]
+        for e_final in (0.0, -0.01, 0.01, -0.02, 0.02):  # on the 0.01 m primitive lattice through the fruit
+            for e_pass in (-b, -0.10, -0.07, -0.05, -0.03, 0.0, 0.03, 0.05, 0.07, 0.10, 0.13):
+                for d_rise in (cfg.lift_back, cfg.lift_back + 0.03):
+                    cands.append((e_pass, d_rise, e_final, over if e_pass <= -0.05 else 0.0))
+        all_pts, all_cl, spans = [], [], []
+        built = []
+        cands = [c for c in cands if (round(c[0], 3), round(c[2], 3)) not in self._excluded] or cands
+        for c in cands:
+            pts, grip, labels, grasp, retreat = self._candidate(tcp, fruit, *c)
+            closures = [1.0 if gr == "closed" else 0.0 for gr in grip[1:]] + [0.0]
+            path = [tcp] + pts + [grasp]
+            p_app, c_app = self._densify(path, [1.0] + closures)
+            p_ret, c_ret = self._densify([grasp] + retreat, [0.25] * len(retreat))
+            p = np.concatenate([p_app, p_ret])
+            spans.append((sum(len(x) for x in all_pts), len(p)))
+            all_pts.append(p)
+            all_cl.append(np.concatenate([c_app, c_ret]))
+            built.append((pts, grip, labels, grasp, retreat))
+        clear = self.path_clearance(np.concatenate(all_pts), np.concatenate(all_cl))
+        mins = np.array([clear[o:o + n].min() for o, n in spans])
+        cost = np.array([2 * abs(c[2]) + abs(c[0] - default[0]) + 0.1 * abs(default[1] - c[1]) for c in cands])
+        ok = mins >= cfg.rigid_margin
+        best = int(np.argmin(np.where(ok, cost, np.inf))) if ok.any() else int(np.argmax(mins))
+        pts, grip, labels, grasp, retreat = built[best]
+        self.waypoints = list(zip(pts, grip, labels))
+        self._grasp_offset = grasp - fruit
+        self._retreat = retreat
+        self.plan_info.update(candidate=dict(zip(("e_pass", "d_rise", "e_final", "overshoot"), cands[best])),
+                              clearance=float(mins[best]), feasible=bool(ok[best]), pregrasp=pts[1])
+
+    # --------------------------------------------------------------------------------------- control
+    def _reset_episode(self):
+        self._scene = self._task.scene
+        self._wp = 0
+        self._replans = 0
+        self._excluded: set = set()
+        self._recover = None
+        self._grip_hist = []
+        self._wp_steps = 0
+        self._open_tries = 0
+        self._best = math.inf
+        self._since_best = 0
+        self._closes = 0
+        self._place = None
+        self._planned = False
+
+    @staticmethod
+    def _greedy(error: np.ndarray) -> int:
+        axis = int(np.argmax(np.abs(error)))
+        return axis * 2 + int(error[axis] < 0)
+
+    def _gripper_to(self, want: str | None, closure: float) -> int | None:
+        """The gripper command still needed for ``want``; None when there (or when the fingers are blocked,
+        e.g. held by branches: no closure change over the last few steps)."""
+        cmd = None
+        if want == "closed" and closure < 0.85:
+            cmd = CLOSE
+        if want == "open" and closure > 0.1:
+            cmd = OPEN
+        if cmd is None:
+            self._grip_hist = []
+            return None
+        self._grip_hist.append(closure)
+        if len(self._grip_hist) > self.cfg.grip_stall_steps and \
+                abs(self._grip_hist[-1] - self._grip_hist[-1 - self.cfg.grip_stall_steps]) < 0.01:
+            self._grip_hist = []
+            return None
+        return cmd
+
+    def act(self, tcp: np.ndarray, fruit: np.ndarray, phase: int, closure: float) -> int:
+        cfg = self.cfg
+        if self._task.scene is not self._scene:
+            self._reset_episode()
+        if not self._planned:
+            self.plan(tcp, fruit)
+            self._planned = True
+        h = self._h
+        if phase == PLACING:
+            if self._place is None:
+                # pull the fruit back along the approach axis (the stem breaks), then fly to the drop point
+                drop = np.array([BIN_POS[0], BIN_POS[1], BIN_POS[2] + 0.6])
+                # reverse of the approach: back along the axis, then through the pass waypoints
+                self._place = [tcp - h * self.plan_info["candidate"]["d_rise"]] + list(self._retreat[1:]) + [drop]
+            while self._place:
+                err = self._place[0] - tcp
+                if np.abs(err).max() <= cfg.tol:
+                    self._place.pop(0)
+                    continue
+                return self._greedy(err)
+            return OPEN
+        if self._recover:
+            err = self._recover[0] - tcp
+            self._wp_steps += 1
+            if np.abs(err).max() > cfg.tol and self._wp_steps < cfg.stall_steps:
+                return self._greedy(err)
+            self._recover = None
+            self.plan(tcp, fruit)
+            self._wp = -1
+            self._next_wp()
+            self._open_tries = 0
+            self._closes = 0
+        # approach waypoints
+        while self._wp < len(self.waypoints):
+            point, grip, _ = self.waypoints[self._wp]
+            self._wp_steps += 1
+            if self._wp_steps > 2 * cfg.stall_steps:  # blocked (e.g. fingers held by branches): move on
+                self._next_wp()
+                continue
+            g = self._gripper_to(grip, closure)
+            if g is not None:
+                return g
+            err = point - tcp
+            dist = float(np.linalg.norm(err))
+            if np.abs(err).max() <= cfg.tol:
+                self._next_wp()
+                continue
+            if dist < self._best - 1e-3:
+                self._best, self._since_best = dist, 0
+            else:
+                self._since_best += 1
+                if self._since_best > cfg.stall_steps:
+                    self._next_wp()
+                    continue
+            return self._greedy(err)
+        # final: straight in to the live fruit (plus the planned height offset), then close until the grasp
+        fruit_live = fruit
+        fruit = fruit + self._grasp_offset
+        err = fruit - tcp
+        dist = float(np.linalg.norm(err))
+        if dist < self._best - 1e-3:
+            self._best, self._since_best = dist, 0
+        elif phase != GRASPING:
+            self._since_best += 1
+            if self._since_best > cfg.stall_steps and self._replans < cfg.max_replans:
+                # blocked on the way in (rigid geometry, a wedged branch): back off, plan another path
+                self._replans += 1
+                c = self.plan_info["candidate"]
+                self._excluded.add((round(c["e_pass"], 3), round(c["e_final"], 3)))
+                self._recover = [tcp - h * cfg.recover_back]
+                return self.act(tcp, fruit_live, phase, closure)
+        if np.abs(err).max() <= cfg.tol or (phase == GRASPING and np.linalg.norm(err) < 0.02):
+            self._closes += 1
+            if self._closes > cfg.max_close_steps:
+                self._closes = 0
+                return OPEN
+            return CLOSE
+        if closure > 0.1 and self._open_tries < cfg.grip_stall_steps:
+            self._open_tries += 1
+            return OPEN
+        # keep on the approach axis first, then advance
+        ahead = float((fruit - tcp) @ h)
+        on_axis = fruit - h * max(ahead, 0.0)
+        drift = on_axis - tcp
+        if np.abs(drift).max() > cfg.tol:
+            return self._greedy(drift)
+        return self._greedy(err)
+
+    def _next_wp(self):
+        self._wp += 1
+        self._wp_steps = 0
+        self._best = math.inf
+        self._since_best = 0
+
+    def forward(self, td: TensorDictBase) -> TensorDictBase:
+        if td.batch_size.numel() != 1:
+            raise ValueError(f"PushAndGraspExpert drives one env; got batch size {tuple(td.batch_size)}")
+        tcp = td["arm", "ee_pos"].reshape(3).double().numpy()
+        fruit = td["info", "fruit_pos"].reshape(3).double().numpy()
+        phase = int(td["task", "phase"].reshape(()))
+        closure = float(td["gripper", "state"].reshape(()))
+        a = self.act(tcp, fruit, phase, closure)
+        index = torch.tensor(a, dtype=torch.int64).reshape(td.batch_size)
+        td.set(self.action_key, index)
+        td.set(self.pref_key, preference_vector(index))
+        return td
