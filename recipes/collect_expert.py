@@ -21,6 +21,7 @@ from torchrl.data import LazyMemmapStorage, ReplayBuffer
 from torchrl.record.loggers.csv import CSVLogger
 from tqdm.auto import tqdm
 
+import pushavoid_trl
 from pushavoid_trl.envs import make_orchard_env
 from pushavoid_trl.envs.orchard.scenarios import SCENARIOS
 from pushavoid_trl.modules.expert import PushAndGraspExpert
@@ -43,6 +44,8 @@ def check_config(cfg) -> None:
     bad = [k for k in cfg.store_keys if set(str(k).split("/")[:2]) & set(NEVER)]
     if bad:
         raise ValueError(f"store_keys: {bad} must not be stored (camera/* and gaussians/* stay out of replay buffers)")
+    if cfg.pipeline not in ("full", "raw"):
+        raise ValueError(f"pipeline must be 'full' (perception + shield) or 'raw' (the bare env), got {cfg.pipeline!r}")
     if cfg.max_transitions < cfg.max_steps:
         raise ValueError(f"max_transitions ({cfg.max_transitions}) must hold at least one episode ({cfg.max_steps})")
 
@@ -103,9 +106,17 @@ def collect(cfg) -> dict:
         for i in bar:
             scenario = cfg.scenarios[i % len(cfg.scenarios)]
             if scenario not in envs:
-                envs[scenario] = make_orchard_env(scenario, seed=cfg.seed, max_steps=cfg.max_steps,
-                                                  render_camera=cfg.render_camera)
-                experts[scenario] = PushAndGraspExpert(envs[scenario])
+                if cfg.pipeline == "full":
+                    # perception and shield on: the stored observation is the 425-d state the actor sees, and
+                    # the expert's +1/-1 preference vector is the action that the shield executes
+                    envs[scenario] = pushavoid_trl.make_env(scenario, seed=cfg.seed, max_steps=cfg.max_steps,
+                                                            shield=True, action="preference")
+                    experts[scenario] = PushAndGraspExpert(envs[scenario], action_key="expert_index",
+                                                           pref_key="action")
+                else:
+                    envs[scenario] = make_orchard_env(scenario, seed=cfg.seed, max_steps=cfg.max_steps,
+                                                      render_camera=cfg.render_camera)
+                    experts[scenario] = PushAndGraspExpert(envs[scenario])
             env, expert = envs[scenario], experts[scenario]
             seed = int(cfg.seed) + i
             env.set_seed(seed)

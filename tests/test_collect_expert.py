@@ -18,9 +18,30 @@ _spec.loader.exec_module(collect_expert)
 def _cfg(tmp_path, **over):
     cfg = OmegaConf.load(ROOT / "recipes" / "conf" / "collect_expert.yaml")
     cfg.pop("hydra")
-    cfg.merge_with({"episodes": 2, "scenarios": ["single_flexible"], "render_camera": False,
-                    "out_dir": str(tmp_path / "expert"), "max_transitions": 5000, **over})
+    cfg.merge_with({"episodes": 2, "scenarios": ["single_flexible"], "render_camera": False, "pipeline": "raw",
+                    "store_keys": RAW_KEYS, "out_dir": str(tmp_path / "expert"), "max_transitions": 5000, **over})
     return cfg
+
+
+RAW_KEYS = ["arm", "gripper", "task", "action", "expert_action", "next/arm", "next/gripper", "next/task",
+            "next/reward", "next/done", "next/terminated", "next/truncated"]
+
+
+def test_full_pipeline_collection_stores_the_425_observation_and_the_preference_action(tmp_path):
+    cfg = OmegaConf.load(ROOT / "recipes" / "conf" / "collect_expert.yaml")
+    cfg.pop("hydra")
+    cfg.merge_with({"episodes": 1, "scenarios": ["single_flexible"], "out_dir": str(tmp_path / "full"),
+                    "max_transitions": 2000})
+    out = collect_expert.collect(cfg)
+    assert out["successes"] == 1
+    rb = collect_expert.make_buffer(tmp_path / "full" / "buffer", 2000)
+    rb.loads(tmp_path / "full" / "buffer")
+    data = rb[:]
+    assert data["observation"].shape[1:] == (425,) and torch.isfinite(data["observation"]).all()
+    a = data["action"]
+    assert a.shape[1:] == (8,) and set(a.unique().tolist()) <= {-1.0, 1.0}
+    assert (a.argmax(-1) == data["expert_index"].reshape(-1)).all()
+    assert "camera" not in data.keys() and "gaussians" not in data.keys()
 
 
 def test_collects_resumes_and_stores_only_the_configured_keys(tmp_path):

@@ -4,18 +4,18 @@ scenarios: [random]               # episode i runs scenarios[i % len(scenarios)]
 seed: 0                           # episode i gets env seed  seed + i
 max_steps: 600
 only_successful: true             # store harvested episodes only
-render_camera: true               # the camera localizes the fruit (false: skip rendering, faster)
+render_camera: true               # raw pipeline only: the camera localizes the fruit (false: faster)
+pipeline: full                    # full: pushavoid_trl.make_env (perception + shield), stores the 425-d observation
+                                  # raw: the bare env (observation-free keys; fast, for tests)
 out_dir: data/expert              # ReplayBuffer (LazyMemmapStorage) under out_dir/buffer, episodes.csv, logs
 max_transitions: 200000           # storage capacity
 store_keys:                       # stored keys ("a/b" = nested); camera/* and gaussians/* are never stored
-  - arm
-  - gripper
+  - observation
+  - action                        # the expert's +1/-1 preference vector (what BC regresses the actor on)
+  - expert_index
+  - action_mask
   - task
-  - action
-  - expert_action
-  - next/arm
-  - next/gripper
-  - next/task
+  - next/observation
   - next/reward
   - next/done
   - next/terminated
