@@ -5,7 +5,7 @@ STAMP   := .venv/.installed
 export MUJOCO_GL ?= egl
 ARGS    ?=
 
-.PHONY: setup run test bench clean
+.PHONY: setup run pilot test bench clean
 
 setup: $(STAMP)
 
@@ -17,7 +17,15 @@ $(STAMP): pyproject.toml
 	$(PIP) install -q -e ".[test,distributed]"
 	touch $(STAMP)
 
+# The main job: evaluate the committed checkpoints (assets/checkpoints/) and the planners on the paper's four
+# lab scenarios, print Table 3 / pooled tables, write figure12.png and videos under runs/evaluate/.
+# 5 paired trials per scenario and method fit ~15 min on 2 cores; the paper's protocol is ARGS="trials=20".
+RUN_DEFAULTS := trials=5 workers=2
 run: setup
+	OMP_NUM_THREADS=1 $(PY) recipes/evaluate.py $(RUN_DEFAULTS) $(ARGS)
+
+# One rendered episode of the scripted pilot (the world's smoke test).
+pilot: setup
 	$(PY) -m pushavoid_trl.run $(ARGS)
 
 test: setup
