@@ -3,7 +3,7 @@
 Every rigid and flexible capsule geom of the tree is tiled along its axis by Gaussians whose k-sigma envelope is
 the capsule's own cross-section (radial sigma = R / k, axial sigma = spacing / k, so neighbours overlap).
 Written under the same keys and shapes as the project's GaussianMap (``gaussians/mean, cov, sem, opacity,
-valid``), with one-hot semantics from ``env.geom_classes``: the shield can be tested on the orchard with
+hits, valid``), with one-hot semantics from ``env.geom_classes``: the shield can be tested on the orchard with
 perception noise off, before (or independently of) the perception stage.
 """
 
@@ -34,7 +34,7 @@ class GroundTruthGaussianMap(Transform):
 
     def __init__(self, capacity: int = 1024, spacing: float = 0.03, k: float = 2.0,
                  classes: tuple[int, ...] = (RIGID, FLEXIBLE), max_height: float = 5.0) -> None:
-        keys = [("gaussians", n) for n in ("mean", "cov", "sem", "opacity", "valid")]
+        keys = [("gaussians", n) for n in ("mean", "cov", "sem", "opacity", "hits", "valid")]
         super().__init__(in_keys=[], out_keys=keys)
         self.capacity, self.spacing, self.k, self.classes, self.max_height = capacity, spacing, k, classes, max_height
 
@@ -69,7 +69,9 @@ class GroundTruthGaussianMap(Transform):
                 raise ValueError(f"GroundTruthGaussianMap: {len(m)} Gaussians exceed capacity {N}")
             mean[: len(m)], cov[: len(m)], sem[: len(m)], valid[: len(m)] = m, c, s, True
         f = lambda x: torch.as_tensor(x, dtype=torch.float32)  # noqa: E731
-        return {"mean": f(mean), "cov": f(cov), "sem": f(sem), "opacity": f(valid), "valid": torch.as_tensor(valid)}
+        hits = torch.as_tensor(valid.astype(np.int64) * 1000)  # ground truth: as if seen many times
+        return {"mean": f(mean), "cov": f(cov), "sem": f(sem), "opacity": f(valid), "hits": hits,
+                "valid": torch.as_tensor(valid)}
 
     def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
         for name, val in self._map().items():
@@ -88,4 +90,5 @@ class GroundTruthGaussianMap(Transform):
         observation_spec["gaussians", "sem"] = Bounded(0.0, 1.0, (N, NUM_CLASSES))
         observation_spec["gaussians", "opacity"] = Bounded(0.0, 1.0, (N,))
         observation_spec["gaussians", "valid"] = Binary(N, shape=(N,), dtype=torch.bool)
+        observation_spec["gaussians", "hits"] = Unbounded((N,), dtype=torch.int64)
         return observation_spec

@@ -78,6 +78,10 @@ def make_orchard_shield(
     same phase) still holds where the arm has moved since. With the literal cache (margin 0) a seeded
     fruit-seeking walk in ``hybrid`` touched a rigid branch on 3 of 300 steps, right after a gripper
     primitive; with the margin it touched none and no step was left with every primitive masked.
+    And ``min_hits=2``: an obstacle must have been observed twice, so that one mislabelled pixel of the default
+    detector noise (a one-hit "rigid" Gaussian on a flexible branch) does not mask a push. With it off, the
+    shield overrode the push-and-grasp expert on 318 of 600 steps of ``random`` seed 0 and it never harvested;
+    with noise off it overrode none.
     ``physics_lookahead=env`` (the unbatched orchard env the shield is appended to) replaces the Gaussian test
     by :class:`PhysicsLookahead` on that env's physics: the ground-truth mode, for tests and audits.
     """
@@ -89,6 +93,8 @@ def make_orchard_shield(
         selection="swept",
         max_obstacles=256,
         cache_margin=0.02,
+        map_keys={"hits": ("gaussians", "hits")},
+        min_hits=2,
     )
     opts.update(kwargs)
     predictor = ArmPrimitivePredictor(kin, horizon=horizon)

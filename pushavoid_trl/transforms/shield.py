@@ -46,6 +46,7 @@ DEFAULT_MAP_KEYS: dict[str, NestedKey | None] = {
     "sem": ("gaussians", "sem"),
     "valid": ("gaussians", "valid"),
     "opacity": ("gaussians", "opacity"),
+    "hits": None,  # optional: ("gaussians", "hits") with min_hits > 1
 }
 
 # private entries handed from the inverse pass to ``_step`` through the (shallow-cloned) input tensordict
@@ -81,6 +82,10 @@ class ActionShield(Transform):
         adaptive_slots: gather only the next power of two (>= 8, <= ``max_obstacles``) above the largest
             qualifying count instead of always ``max_obstacles``: same result, cost follows the neighbourhood.
         min_opacity: Gaussians below it are ignored (needs ``map_keys["opacity"]``).
+        min_hits: Gaussians observed fewer times are ignored (needs ``map_keys["hits"]``). With a noisy
+            detector a single mislabelled pixel makes a one-hit "rigid" Gaussian on a flexible branch; the next
+            view fuses it back below the threshold. Requiring 2 hits keeps such flickers from masking the
+            pushes the method exists for, at the price of a one-step delay for a newly seen rigid surface.
         inflation: ``"additive"`` (Sigma + r^2 I, the issue's) or ``"outer"`` (always conservative), see
             ``pushavoid_trl.gaussians.collision``.
         sweep: also test the segments joining each capsule endpoint between consecutive look-ahead steps, so the
@@ -123,6 +128,7 @@ class ActionShield(Transform):
         local_radius: float = 0.5,
         max_obstacles: int = 256,
         min_opacity: float = 0.0,
+        min_hits: int = 1,
         adaptive_slots: bool = True,
         inflation: Inflation = "additive",
         sweep: bool = True,
@@ -163,6 +169,7 @@ class ActionShield(Transform):
         self.map_keys = keys
         self.k_sigma, self.rigid_threshold, self.rigid_class = float(k_sigma), float(rigid_threshold), int(rigid_class)
         self.local_radius, self.max_obstacles, self.min_opacity = float(local_radius), int(max_obstacles), min_opacity
+        self.min_hits = int(min_hits)
         self.inflation, self.sweep, self.penalty = inflation, bool(sweep), float(penalty)
         self.selection, self.adaptive_slots = selection, bool(adaptive_slots)
         self.cache = bool(cache)
@@ -237,6 +244,8 @@ class ActionShield(Transform):
 
         mk = self.map_keys
         mean, cov, sem, valid = (td.get(mk[n]) for n in ("mean", "cov", "sem", "valid"))
+        if self.min_hits > 1 and mk.get("hits") is not None:
+            valid = valid & (td.get(mk["hits"]) >= self.min_hits)
         opacity = td.get(mk["opacity"]) if mk["opacity"] is not None and self.min_opacity > 0 else None
         r_eff = radius + self.cache_margin
         common = dict(max_count=self.max_obstacles, class_index=self.rigid_class, threshold=self.rigid_threshold,
