@@ -363,11 +363,15 @@ def load_expert_buffer(cfg: DictConfig) -> TensorDictReplayBuffer:
             n = int(json.load(f)["len"])
         if n == 0:
             raise ConfigError(f"algo.bc.expert_path={str(path)!r} holds an empty buffer")
+        from tensordict import TensorDict
+
+        # the dumped storage keeps its full capacity on disk; only the first ``len`` rows hold data
+        data = TensorDict.load_memmap(path / "storage")[:n]
         rb = TensorDictReplayBuffer(
             storage=LazyTensorStorage(n), batch_size=int(cfg.algo.bc.batch_size),
             generator=torch.Generator().manual_seed(int(cfg.seed) + 1),
         )
-        rb.loads(path)
+        rb.extend(data.clone())
     else:
         from tensordict import TensorDict
 
