@@ -52,7 +52,7 @@ def test_unknown_key_is_named(tmp_path: Path):
     [
         ("buffer.size=0", "buffer.size"),
         ("optim.gamma=1.5", "optim.gamma"),
-        ("collector.type=ray", "collector.type"),
+        ("collector.type=gossip", "collector.type"),
         ("logger.backend=wandb", "logger.backend"),
         ("env.factory=no.such.module.make", "env.factory"),
         ("train.frames_per_batch=0", "train.frames_per_batch"),
