@@ -12,9 +12,12 @@ EXPERT=${EXPERT:-data/expert/random}
   $PY recipes/collect_expert.py episodes=${EXPERT_EPISODES:-40} scenarios=[random] out_dir=$EXPERT
 common=(preset=cpu scenario=random num_threads=1 progress=false
         train.total_frames=$FRAMES train.init_random_frames=1500 train.frames_per_batch=500
-        eval.interval_frames=6000 eval.episodes=4 checkpoint.interval_frames=4000
-        algo.bc.expert_path=$EXPERT/buffer algo.bc.pretrain_steps=1000)
-train() { $PY -m recipes.train algo=$1 run_dir=runs/train/$1 "${common[@]}" > runs/train/$1.log 2>&1; }
+        eval.interval_frames=6000 eval.episodes=4 checkpoint.interval_frames=4000)
+bc=(algo.bc.expert_path=$EXPERT/buffer algo.bc.pretrain_steps=1000)
+train() {
+  local extra=(); [ "$1" = ae_td3 ] && extra=("${bc[@]}")
+  $PY -m recipes.train algo=$1 run_dir=runs/train/$1 "${common[@]}" "${extra[@]}" > runs/train/$1.log 2>&1
+}
 mkdir -p runs/train assets/checkpoints
 train ae_td3 & train td3 & wait
 train dqn & train sac & wait
