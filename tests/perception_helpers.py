@@ -47,3 +47,17 @@ def iou(pred: torch.Tensor, gt: torch.Tensor, c: int) -> float:
     inter = ((pred == c) & (gt == c)).sum()
     union = ((pred == c) | (gt == c)).sum()
     return float(inter) / max(1, int(union))
+
+
+def scene_tensordict(scene):
+    """A plain-MuJoCo scene frame with the env's other keys filled in, as the perception chain expects."""
+    import torch
+
+    td = scene.tensordict()
+    ids = td["camera", "segmentation"]
+    td["camera", "segmentation"] = torch.where(ids[..., 1] == 5, ids[..., 0], torch.full_like(ids[..., 0], -1))
+    td["arm"] = {"ee_pos": torch.tensor([0.3, 0.0, 0.5]), "ee_quat": torch.tensor([1.0, 0, 0, 0]),
+                 "joint_vel": torch.zeros(4)}
+    td["gripper"] = {"state": torch.zeros(1)}
+    td["task"] = {"phase": torch.tensor([1])}
+    return td

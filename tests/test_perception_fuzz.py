@@ -14,6 +14,7 @@ from pushavoid_trl.gaussians import GaussianMapConfig
 from pushavoid_trl.perception.segmenter import SegmenterNoise
 from pushavoid_trl.transforms import make_perception_transforms
 from tests.mujoco_scene import Scene
+from tests.perception_helpers import scene_tensordict
 
 H, W = 40, 64
 SPECIAL = st.sampled_from([0.0, -0.0, np.nan, np.inf, -np.inf, 1e30, -1e30, 1e-30, -1.0, 4.0, 1e6])
@@ -23,13 +24,7 @@ DEPTH_VALUES = st.one_of(st.floats(0.0, 5.0, width=32), SPECIAL)
 @pytest.fixture(scope="module")
 def scene_td():
     scene = Scene()
-    td = scene.tensordict()
-    ids = td["camera", "segmentation"]
-    td["camera", "segmentation"] = torch.where(ids[..., 1] == 5, ids[..., 0], torch.full_like(ids[..., 0], -1))
-    td["arm"] = {"ee_pos": torch.tensor([0.3, 0.0, 0.5]), "ee_quat": torch.tensor([1.0, 0, 0, 0]),
-                 "joint_vel": torch.zeros(4)}
-    td["gripper"] = {"state": torch.zeros(1)}
-    td["task"] = {"phase": torch.tensor([1])}
+    td = scene_tensordict(scene)
     yield scene, td
     scene.close()
 

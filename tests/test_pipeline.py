@@ -7,6 +7,7 @@ from torchrl.envs.utils import check_env_specs
 
 import pushavoid_trl
 from pushavoid_trl.perception.segmenter import SegmenterNoise
+from pushavoid_trl.testing.policies import FruitSeekingRandomPreferences
 
 
 @pytest.fixture(autouse=True)
@@ -15,21 +16,6 @@ def _one_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(n)
-
-
-class FruitSeekingRandomPreferences:
-    """Seeded uniform preferences in [-1, 1]^8, biased towards the fruit on each axis (pure noise rarely
-    leaves the observation pose, so it could never touch a branch)."""
-
-    def __init__(self, seed: int, bias: float = 0.5) -> None:
-        self.gen, self.bias = torch.Generator().manual_seed(seed), bias
-
-    def __call__(self, td):
-        p = torch.rand(8, generator=self.gen) * 2 - 1
-        d = td["info", "fruit_pos"] - td["arm", "ee_pos"]
-        p[:6] += self.bias * torch.stack([d[0], -d[0], d[1], -d[1], d[2], -d[2]]).sign()
-        td["action"] = p.clamp(-1, 1)
-        return td
 
 
 @pytest.mark.parametrize("action", ["preference", "index"])

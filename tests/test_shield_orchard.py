@@ -10,6 +10,7 @@ from torchrl.envs import Compose, TransformedEnv, check_env_specs
 from pushavoid_trl.envs import make_orchard_env
 from pushavoid_trl.kinematics import PRIMITIVE_DIRECTIONS, STEP, ArmKinematics
 from pushavoid_trl.testing.orchard_gt_map import GroundTruthGaussianMap
+from pushavoid_trl.testing.policies import FruitSeekingRandomPreferences
 from pushavoid_trl.transforms.orchard_shield import ArmCapsuleModel, ArmPrimitivePredictor, make_orchard_shield
 
 
@@ -20,21 +21,6 @@ def _one_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(n)
-
-
-class FruitSeekingRandomPreferences:
-    """Seeded uniform preferences in [-1, 1]^8, biased by +-bias towards the fruit on each axis: a random policy
-    that actually reaches into the canopy (pure noise rarely leaves the observation pose)."""
-
-    def __init__(self, seed: int, bias: float = 0.5) -> None:
-        self.gen, self.bias = torch.Generator().manual_seed(seed), bias
-
-    def __call__(self, td):
-        p = torch.rand(8, generator=self.gen) * 2 - 1
-        d = td["info", "fruit_pos"] - td["arm", "ee_pos"]
-        p[:6] += self.bias * torch.stack([d[0], -d[0], d[1], -d[1], d[2], -d[2]]).sign()
-        td["action"] = p.clamp(-1, 1)
-        return td
 
 
 def test_predictor_and_capsules_match_the_env_kinematics():
