@@ -67,3 +67,26 @@ def test_killed_parallel_env_worker_gives_a_clear_error_and_a_checkpoint(tmp_pat
     after = latest_checkpoint(run_dir / "checkpoints")
     assert int(after.name.split("_")[1]) >= int(before.name.split("_")[1])
     assert (after / "state.pt").stat().st_mtime >= killed_at, "no checkpoint was written after the worker died"
+
+
+def test_evaluation_fans_episodes_out_over_ray_with_the_same_records(tmp_path: Path):
+    pytest.importorskip("ray", reason="the [distributed] extra (ray) is not installed")
+    import ray
+    from hydra import compose, initialize_config_dir
+    from omegaconf import OmegaConf
+
+    from pushavoid_trl.evaluation.runner import run_evaluation
+
+    def config(*overrides):
+        with initialize_config_dir(config_dir=str(ROOT / "recipes" / "conf"), version_base="1.3"):
+            return OmegaConf.to_container(compose(config_name="evaluate", overrides=list(overrides)), resolve=True)
+
+    common = ("trials=2", "methods=[ae_td3,rrt_connect]", "scenarios=[rigid,hybrid]", "video=false",
+              "episode_fn=tests._fake_episodes:fake_episode")
+    try:
+        run_evaluation(config(*common, "workers=2", "backend=ray"), tmp_path / "ray")
+    finally:
+        ray.shutdown()
+    run_evaluation(config(*common), tmp_path / "inproc")
+    assert (tmp_path / "ray" / "records.csv").read_text() == (tmp_path / "inproc" / "records.csv").read_text()
+    assert (tmp_path / "ray" / "figure12.png").is_file()

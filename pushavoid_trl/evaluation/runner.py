@@ -116,6 +116,34 @@ def _checked(out: EpisodeOutcome, spec: EpisodeSpec) -> EpisodeOutcome:
     return out
 
 
+def _run_on_ray(fn_path: str, specs: list[EpisodeSpec], workers: int, address: str | None, bar) -> list[EpisodeOutcome]:
+    """Fan the episodes out over Ray tasks (a local instance, or the cluster at ``address``), at most
+    ``workers`` at a time; results come back in spec order."""
+    import os
+
+    try:
+        import ray
+    except ImportError as e:
+        raise RuntimeError(f"backend='ray' needs ray (pip install -e .[distributed]): {e}") from e
+    repo = str(Path(__file__).resolve().parents[2])
+    runtime_env = {"env_vars": {"MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"), "PYTHONPATH": repo,
+                                "OMP_NUM_THREADS": "1"}}
+    if not ray.is_initialized():
+        kw = {"address": address} if address else {"num_cpus": workers, "include_dashboard": False}
+        ray.init(runtime_env=runtime_env, ignore_reinit_error=True, **kw)
+    task = ray.remote(num_cpus=1)(_run_one)
+    pending, results, nxt = {}, {}, 0
+    while nxt < len(specs) or pending:
+        while nxt < len(specs) and len(pending) < workers:
+            pending[task.remote((fn_path, specs[nxt]))] = nxt
+            nxt += 1
+        done, _ = ray.wait(list(pending), num_returns=1)
+        for ref in done:
+            results[pending.pop(ref)] = ray.get(ref)
+            bar.update()
+    return [results[i] for i in range(len(specs))]
+
+
 def write_records(records: Sequence[EpisodeRecord], path: Path) -> Path:
     fields = list(records[0].as_dict())
     with open(path, "w", newline="") as f:
@@ -145,11 +173,16 @@ def run_evaluation(cfg: Mapping, run_dir: str | Path, episode_fn: EpisodeFn | No
     fn_path = str(cfg.get("episode_fn", "pushavoid_trl.evaluation.runner:orchard_episode"))
     bar = tqdm(total=len(specs), desc="episodes", unit="ep")
     outcomes: list[EpisodeOutcome] = []
+    backend = str(cfg.get("backend", "process"))
+    if backend not in ("process", "ray"):
+        raise ValueError(f"backend={backend!r}; expected 'process' or 'ray'")
     if workers == 1 or episode_fn is not None:
         fn = episode_fn or resolve(fn_path)
         for spec in specs:
             outcomes.append(_checked(fn(spec), spec))
             bar.update()
+    elif backend == "ray":
+        outcomes = _run_on_ray(fn_path, specs, workers, cfg.get("ray_address"), bar)
     else:
         with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as ex:
             for out in ex.map(_run_one, [(fn_path, s) for s in specs]):  # map keeps the spec order

@@ -7,7 +7,9 @@ reference: ae_td3                              # compared against every other me
 alpha: 0.05
 time_basis: localized                          # localized | harvested (see evaluation/metrics.py)
 max_steps: 600
-workers: 1                                     # >1: episodes in spawned worker processes
+workers: 1                                     # >1: episodes in parallel workers
+backend: process                               # process (spawned local processes) | ray (Ray tasks)
+ray_address: null                              # backend=ray: null = a local Ray instance, else the cluster
 video: true                                    # one episode (trial 0) per method and scenario
 video_fps: 10
 checkpoints_dir: assets/checkpoints            # <dir>/<method>.pt for the learned methods
