@@ -25,7 +25,7 @@ def read_returns(run: Path) -> tuple[str, np.ndarray, np.ndarray]:
     files = sorted(run.glob("logs/*/scalars/episode/return.csv"))
     if not files:
         raise FileNotFoundError(f"{run}: no logs/<algo>/scalars/episode/return.csv (is it a recipes/train.py run?)")
-    algo = files[0].parts[-5]
+    algo = files[0].parts[-4]
     rows = list(csv.reader(files[0].open()))
     ep = np.array([float(r[0]) for r in rows])
     ret = np.array([float(r[1]) for r in rows])
