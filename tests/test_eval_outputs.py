@@ -85,3 +85,21 @@ def test_video_side_by_side(tmp_path):
         write_episode_video(cams, maps[:2], tmp_path / "x.gif")
     with pytest.raises(ValueError, match="suffix"):
         write_episode_video(cams, maps, tmp_path / "x.avi")
+
+
+def test_figure12_draws_degenerate_intervals_without_failing(tmp_path):
+    """All-success, all-failure and identical-time cells (CI bounds at or a rounding error past the estimate)."""
+    from pushavoid_trl.evaluation.figures import figure12
+    from pushavoid_trl.evaluation.metrics import EpisodeRecord
+    from pushavoid_trl.evaluation.tables import pooled_table, scenario_table
+
+    recs = []
+    for s in ("rigid", "hybrid"):
+        for i in range(5):
+            recs.append(EpisodeRecord("ae_td3", s, i, True, False, False, False, 30.0, 600))
+            recs.append(EpisodeRecord("rrt_connect", s, i, True, True, True, True, 12.0 + 0.1 * i, 250))
+    methods, scenarios = ["ae_td3", "rrt_connect"], ["rigid", "hybrid"]
+    t3 = scenario_table(recs, methods, scenarios, "localized")
+    pooled = pooled_table(recs, methods=methods, reference="ae_td3", alpha=0.05, time_basis="localized")
+    out = figure12(t3, pooled, tmp_path / "figure12.png", methods, scenarios)
+    assert out.is_file() and out.stat().st_size > 1000

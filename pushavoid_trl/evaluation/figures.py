@@ -60,8 +60,10 @@ def figure12(
                 c, l_, h_ = (float(row.iloc[0][f"{name}_{k}"]) * scale for k in (val, lo, hi))
                 v.append(c)
                 # NaN bounds (n < 2 for time, n = 0 for rates) draw no error bar rather than failing.
-                e_lo.append(c - l_ if np.isfinite(l_) else 0.0)
-                e_hi.append(h_ - c if np.isfinite(h_) else 0.0)
+                # Clamped at 0: a Wilson bound at 0% or 100% can land a rounding error beyond the estimate,
+                # and a degenerate t interval (all times equal) is exactly the estimate.
+                e_lo.append(max(c - l_, 0.0) if np.isfinite(l_) and np.isfinite(c) else 0.0)
+                e_hi.append(max(h_ - c, 0.0) if np.isfinite(h_) and np.isfinite(c) else 0.0)
             ax.bar(x + (j - (len(methods) - 1) / 2) * width, v, width, yerr=[e_lo, e_hi], capsize=3,
                    label=m, color=colors[j], edgecolor="black", linewidth=0.5)
         ax.set_xticks(x, groups, rotation=15)
