@@ -76,7 +76,7 @@ def profile_stages(scenario: str, steps: int) -> None:
     }
     names = {}
     for k, v in stats.items():
-        if k[2] in ("_call", "_step", "_inv_call", "_reset") and "transforms" in k[0]:
+        if k[2] in ("_call", "_step", "_inv_call", "_reset") and "transforms" in k[0] and not k[0].endswith("_base.py"):
             names.setdefault(os.path.basename(k[0]) + ":" + k[2], 0.0)
             names[os.path.basename(k[0]) + ":" + k[2]] += v[3] / steps
     print(f"  per-stage profile, ms per env step (total {1e3 * total:.2f} ms under the profiler):")
@@ -104,7 +104,9 @@ def main() -> None:
     results = {}
     results["1 worker (Collector)"] = fps_of(Collector(make, policy, frames_per_batch=args.fpb, total_frames=total), args.fpb)
     results["2 workers (MultiSyncCollector, per-worker perception)"] = fps_of(
-        MultiSyncCollector([make, functools.partial(pushavoid_trl.make_env, args.scenario, seed=1)], policy,
+        MultiSyncCollector([make, functools.partial(pushavoid_trl.make_env, args.scenario, seed=1)],
+                           # a parameter-free policy has no weights to share: build it in each worker instead
+                           policy_factory=functools.partial(RandomPolicy, policy.mode, seed=0),
                            frames_per_batch=args.fpb, total_frames=total), args.fpb)
     results["2 workers (ParallelEnv, perception batched in parent)"] = fps_of(
         Collector(parent_batched_env(args.scenario, 2), policy, frames_per_batch=args.fpb, total_frames=total), args.fpb)
