@@ -12,16 +12,17 @@ from pathlib import Path
 import pytest
 
 from recipes.utils import latest_checkpoint
-from tests.toy_env import toy_overrides
+from tests.toy_env import toy_overrides, write_expert_buffer
 
 ROOT = Path(__file__).resolve().parents[1]
 ENV = {**os.environ, "PYTHONPATH": str(ROOT), "HYDRA_FULL_ERROR": "1"}
 
 
-def test_train_recipe_runs_on_ray_collector_with_two_local_workers(tmp_path: Path):
+def test_train_recipe_runs_ae_td3_on_ray_collector_with_two_local_workers(tmp_path: Path):
     pytest.importorskip("ray", reason="the [distributed] extra (ray) is not installed")
+    expert = write_expert_buffer(tmp_path / "expert", n_frames=64)
     out = subprocess.run(
-        [sys.executable, "-m", "recipes.train", *toy_overrides("td3", tmp_path / "run"), "collector=ray",
+        [sys.executable, "-m", "recipes.train", *toy_overrides("ae_td3", tmp_path / "run", expert), "collector=ray",
          "collector.num_workers=2", "train.total_frames=200"],
         cwd=ROOT, env=ENV, capture_output=True, text=True, timeout=240,
     )
