@@ -1,4 +1,4 @@
-"""`make run`: one rendered episode of the scripted pilot in the orchard, and its outcome.
+"""`make pilot`: one rendered episode of the scripted pilot in the orchard, and its outcome.
 
 Usage: ``python -m pushavoid_trl.run [scenario=single_flexible] [seed=0] [out=runs/pilot]`` (Hydra-style
 ``key=value`` overrides; an unknown key is an error that names it).
