@@ -19,15 +19,7 @@ from pushavoid_trl.testing.toy_scene import ball_ellipsoid_distance
 
 torch.set_default_dtype(torch.float32)
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """Small tensors: on a loaded 2-core machine torch's intra-op threads stall on each other (a 2k-element sqrt
-    measured 17 ms with 2 threads vs 2 us with 1), so these tests run single-threaded and restore afterwards."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def _random_cov(gen: torch.Generator, n: int, lo: float, hi: float) -> torch.Tensor:

@@ -10,12 +10,7 @@ from pushavoid_trl.perception.segmenter import SegmenterNoise
 from pushavoid_trl.testing.policies import FruitSeekingRandomPreferences
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.mark.parametrize("action", ["preference", "index"])

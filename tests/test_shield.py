@@ -17,15 +17,7 @@ from pushavoid_trl.transforms.shield import ActionShield
 
 KEYS = dict(ee_pos_key=("robot", "ee_pos"), ee_quat_key=("robot", "ee_quat"), phase_key=("task", "phase"))
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """Small tensors: on a loaded 2-core machine torch's intra-op threads stall on each other (a 2k-element sqrt
-    measured 17 ms with 2 threads vs 2 us with 1), so these tests run single-threaded and restore afterwards."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def make_shield(**kw) -> ActionShield:

@@ -14,13 +14,7 @@ from pushavoid_trl.testing.policies import FruitSeekingRandomPreferences
 from pushavoid_trl.transforms.orchard_shield import ArmCapsuleModel, ArmPrimitivePredictor, make_orchard_shield
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """Small tensors: single-threaded torch avoids intra-op stalls on the shared 2-core machine."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def test_predictor_and_capsules_match_the_env_kinematics():
