@@ -208,6 +208,20 @@ def capsule_gaussian_margin(
     return margin
 
 
+def _gather_smallest(key: torch.Tensor, ok: torch.Tensor, mean: torch.Tensor, cov: torch.Tensor,
+                     opacity: torch.Tensor | None, min_opacity: float, max_count: int, n: int, adaptive: bool):
+    """The fixed-size slots both selectors share: the qualifying Gaussians (``ok``, opacity-filtered) with the
+    smallest ``key``, gathered into (mean, cov, mask) of ``_slots`` width, plus the count that qualified."""
+    if opacity is not None:
+        ok = ok & (opacity >= min_opacity)
+    n_found = ok.sum(-1)
+    kk = _slots(n_found, max_count, n, adaptive)
+    _, idx = torch.topk(key.masked_fill(~ok, float("inf")), kk, dim=-1, largest=False, sorted=False)
+    mean_k = mean.gather(-2, idx.unsqueeze(-1).expand(*idx.shape, 3))
+    cov_k = cov.gather(-3, idx[..., None, None].expand(*idx.shape, 3, 3))
+    return mean_k, cov_k, ok.gather(-1, idx), n_found
+
+
 def select_local_gaussians(
     mean: torch.Tensor,
     cov: torch.Tensor,
@@ -254,16 +268,7 @@ def select_local_gaussians(
         raise TypeError(f"gaussians valid must be bool, got {valid.dtype}")
     d2 = (mean - center.unsqueeze(-2)).pow(2).sum(-1)  # (..., N)
     ok = valid & (sem[..., class_index] > threshold) & (d2 <= radius * radius)
-    if opacity is not None:
-        ok = ok & (opacity >= min_opacity)
-    n_found = ok.sum(-1)
-    kk = _slots(n_found, max_count, n, adaptive)
-    key = d2.masked_fill(~ok, float("inf"))
-    _, idx = torch.topk(key, kk, dim=-1, largest=False, sorted=False)
-    mean_k = mean.gather(-2, idx.unsqueeze(-1).expand(*idx.shape, 3))
-    cov_k = cov.gather(-3, idx[..., None, None].expand(*idx.shape, 3, 3))
-    mask_k = ok.gather(-1, idx)
-    return mean_k, cov_k, mask_k, n_found
+    return _gather_smallest(d2, ok, mean, cov, opacity, min_opacity, max_count, n, adaptive)
 
 
 def envelope_reach(
@@ -337,12 +342,4 @@ def select_near_capsules(
     reach = envelope_reach(cov, radius, k=k, inflation=inflation)  # (..., Cap, N)
     slack = (dist - spread.unsqueeze(-1) - reach).amin(-2)  # (..., N)
     ok = valid & (sem[..., class_index] > threshold) & (slack <= 0)
-    if opacity is not None:
-        ok = ok & (opacity >= min_opacity)
-    n_found = ok.sum(-1)
-    kk = _slots(n_found, max_count, n, adaptive)
-    key = slack.masked_fill(~ok, float("inf"))
-    _, idx = torch.topk(key, kk, dim=-1, largest=False, sorted=False)
-    mean_k = mean.gather(-2, idx.unsqueeze(-1).expand(*idx.shape, 3))
-    cov_k = cov.gather(-3, idx[..., None, None].expand(*idx.shape, 3, 3))
-    return mean_k, cov_k, ok.gather(-1, idx), n_found
+    return _gather_smallest(slack, ok, mean, cov, opacity, min_opacity, max_count, n, adaptive)
