@@ -331,7 +331,7 @@ def make_scheduler(cfg: DictConfig, optimizers: dict[str, torch.optim.Optimizer]
 # data
 # --------------------------------------------------------------------------------------------
 def excluded_keys(cfg: DictConfig) -> list[Any]:
-    """Heavy/privileged subtrees never stored: ``camera/*``, ``gaussians/*``, ``info/*``."""
+    """Subtrees never stored (``buffer.exclude``): camera, map, privileged info, the shield's bookkeeping."""
     keys = [str(k) for k in cfg.buffer.exclude]
     return [*keys, *[("next", k) for k in keys]]
 

@@ -41,7 +41,7 @@ buffer:
   size: 1000000
   storage: memmap       # memmap | tensor
   scratch_dir: null     # where the memmap lives (null: a temp folder)
-  exclude: [camera, gaussians, info, param, gaussian_obs, proprio]   # heavy, privileged or already inside observation
+  exclude: [camera, gaussians, info, shield, param, gaussian_obs, proprio]   # heavy, privileged, shield bookkeeping or already inside observation
 
 eval:
   interval_frames: 20000
