@@ -3,7 +3,7 @@
 Measured in one run: 1 worker (``Collector``), 2 workers (``MultiSyncCollector`` over 2 env processes, and
 ``Collector`` over a 2-worker ``ParallelEnv`` with perception batched in the parent), and ``RayCollector``
 with 2 local workers, each printed with its ratio against 1 worker. Then a per-stage profile of one env step.
-Run: ``MUJOCO_GL=egl .venv/bin/python benchmarks/collect.py [--frames 400]``
+Run: ``.venv/bin/python benchmarks/collect.py [--frames 400]``
 """
 from __future__ import annotations
 
@@ -119,7 +119,7 @@ def main() -> None:
             rc = RayCollector([make, functools.partial(pushavoid_trl.make_env, args.scenario, seed=1)], policy,
                               frames_per_batch=args.fpb, total_frames=total, num_collectors=2,
                               ray_init_config={"num_cpus": 2, "include_dashboard": False, "ignore_reinit_error": True,
-                                               "runtime_env": {"env_vars": {"MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"),
+                                               "runtime_env": {"env_vars": {**{k: os.environ[k] for k in ("MUJOCO_GL",) if k in os.environ},
                                                                             "PYTHONPATH": repo}}},
                               remote_configs={"num_cpus": 1})
             it = iter(rc)

@@ -2,7 +2,7 @@
 
 Both are measured in the same run on the same compiled model. The goal (issue: orchard world) is an env
 overhead of at most 2x raw physics without camera rendering. Prints a per-stage profile of the rest.
-Run: ``MUJOCO_GL=egl .venv/bin/python benchmarks/env_step.py [--steps 400]``
+Run: ``.venv/bin/python benchmarks/env_step.py [--steps 400]``
 """
 from __future__ import annotations
 

@@ -431,7 +431,8 @@ def make_ray_collector(cfg: DictConfig, policy: nn.Module, *, seed: int, **commo
         raise ConfigError(f"collector.type='ray' needs ray (pip install -e .[distributed]): {err}") from err
     n = int(cfg.collector.num_workers)
     repo = str(Path(__file__).resolve().parents[1])
-    runtime_env = {"env_vars": {"MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"), "PYTHONPATH": repo}}
+    # MUJOCO_GL only when the caller set it: the default ray-cast camera needs no GL in the workers
+    runtime_env = {"env_vars": {**{k: os.environ[k] for k in ("MUJOCO_GL",) if k in os.environ}, "PYTHONPATH": repo}}
     if cfg.collector.get("address"):
         init = {"address": str(cfg.collector.address), "runtime_env": runtime_env, "ignore_reinit_error": True}
     else:

@@ -126,7 +126,8 @@ def _run_on_ray(fn_path: str, specs: list[EpisodeSpec], workers: int, address: s
     except ImportError as e:
         raise RuntimeError(f"backend='ray' needs ray (pip install -e .[distributed]): {e}") from e
     repo = str(Path(__file__).resolve().parents[2])
-    runtime_env = {"env_vars": {"MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"), "PYTHONPATH": repo,
+    # MUJOCO_GL only when the caller set it: the default ray-cast camera needs no GL in the workers
+    runtime_env = {"env_vars": {**{k: os.environ[k] for k in ("MUJOCO_GL",) if k in os.environ}, "PYTHONPATH": repo,
                                 "OMP_NUM_THREADS": "1"}}
     if not ray.is_initialized():
         kw = {"address": address} if address else {"num_cpus": workers, "include_dashboard": False}

@@ -132,19 +132,43 @@ class GripperObservables(composer.Observables):
         return observable.Generic(lambda physics: np.array([self._entity.closure(physics)], np.float32))
 
 
+CAMERA_BACKENDS = ("raycast", "egl")
+
+
 class EyeInHandCamera(composer.Entity):
     """ToF RGB-D camera, FOV 81 x 56 deg (64 x 40 px keeps square pixels: 2 atan(1.6 tan 28 deg) = 80.8 deg).
-    Depth is z-depth in metres with 0 where there is no return (beyond ``max_range``)."""
+    Depth is z-depth in metres with 0 where there is no return (beyond ``max_range``).
+
+    ``backend="raycast"`` (default) casts one ray per pixel centre with ``mujoco.mj_multiRay`` from the camera
+    pose and the same intrinsics: it needs no OpenGL and is ~5x cheaper than depth + segmentation through
+    Mesa's llvmpipe; ``backend="egl"`` renders both with a ``mujoco.Renderer`` (the GL path, also used for RGB
+    and videos). Both see the geoms of groups 0-2 (the renderer's default ``geomgroup``), so the entrapment
+    detector and the spur (group 3) stay invisible either way."""
 
     FOVY = 56.0
 
-    def _build(self, name: str = "camera", width: int = 64, height: int = 40, max_range: float = 3.0):
+    def _build(self, name: str = "camera", width: int = 64, height: int = 40, max_range: float = 3.0,
+               backend: str = "raycast"):
+        if backend not in CAMERA_BACKENDS:
+            raise ValueError(f"camera backend must be one of {CAMERA_BACKENDS}, got {backend!r}")
         root = mjcf.RootElement(model=name)
         # looks along the mount's +x with +z up (MuJoCo cameras look along their -z, +y up)
         self.camera = root.worldbody.add("camera", name="eye", pos=(0, 0, 0), xyaxes=(0, -1, 0, 0, 0, 1),
                                          fovy=self.FOVY)
         self.width, self.height, self.max_range = width, height, max_range
+        self.backend = backend
         self.K = intrinsics_from_fovy(self.FOVY, width, height)
+        # unit-z-depth rays through the pixel centres in MuJoCo's camera frame (x right, y up, looking along -z):
+        # mj_multiRay returns the hit distance in units of the ray vector, so with |ray_z| = 1 it is z-depth
+        u = np.arange(width) + 0.5
+        v = np.arange(height) + 0.5
+        uu, vv = np.meshgrid(u, v)
+        rays_cv = np.stack([(uu - self.K[0, 2]) / self.K[0, 0], (vv - self.K[1, 2]) / self.K[1, 1],
+                            np.ones_like(uu)], axis=-1).reshape(-1, 3)
+        self._rays_mj = rays_cv * np.array([1.0, -1.0, -1.0])  # optical (OpenCV) frame -> MuJoCo camera frame
+        self._ray_dist = np.empty(width * height)
+        self._ray_geom = np.empty(width * height, np.int32)
+        self._geomgroup = np.array([1, 1, 1, 0, 0, 0], np.uint8)
         self.cached_depth = np.zeros((height, width), np.float32)
         self.cached_segmentation = np.full((height, width), -1, np.int32)
         self._mjcf_root = root
@@ -177,6 +201,7 @@ class EyeInHandCamera(composer.Entity):
         return entry[1]
 
     def render_depth(self, physics) -> np.ndarray:
+        """z-depth (H, W) float32 through the GL renderer (``backend="egl"``)."""
         r = self._renderer(physics)
         r.update_scene(physics.data.ptr, camera=self._cam_id)
         r.enable_depth_rendering()
@@ -186,6 +211,7 @@ class EyeInHandCamera(composer.Entity):
         return d.astype(np.float32)
 
     def render_segmentation(self, physics) -> np.ndarray:
+        """Geom ids (H, W) int32 through the GL renderer, -1 where no geom is seen."""
         import mujoco
 
         r = self._renderer(physics)
@@ -196,10 +222,33 @@ class EyeInHandCamera(composer.Entity):
         ids = np.where(seg[..., 1] == int(mujoco.mjtObj.mjOBJ_GEOM), seg[..., 0], -1)
         return ids.astype(np.int32)
 
+    def raycast(self, physics) -> tuple[np.ndarray, np.ndarray]:
+        """z-depth (H, W) float32 and geom ids (H, W) int32 from one ``mj_multiRay`` call per frame.
+
+        Hits beyond the renderer's far plane (``vis.map.zfar`` x extent) count as no geom, as in the GL image;
+        depth beyond ``max_range`` is 0 (no ToF return), the id stays."""
+        import mujoco
+
+        m, d = physics.model, physics.data
+        cam = physics.bind(self.camera)
+        R = np.asarray(cam.xmat).reshape(3, 3)
+        vec = self._rays_mj @ R.T  # world-frame rays, still unit z-depth
+        zfar = float(m.vis.map.zfar * m.stat.extent)
+        mujoco.mj_multiRay(m.ptr, d.ptr, np.asarray(cam.xpos, np.float64), vec.reshape(-1), self._geomgroup, 1, -1,
+                           self._ray_geom, self._ray_dist, None, vec.shape[0], zfar)
+        dist, geom = self._ray_dist, self._ray_geom
+        hit = (geom >= 0) & (dist >= 0) & (dist < zfar)
+        depth = np.where(hit & (dist < self.max_range), dist, 0.0).astype(np.float32).reshape(self.height, self.width)
+        ids = np.where(hit, geom, -1).astype(np.int32).reshape(self.height, self.width)
+        return depth, ids
+
     def cache_frame(self, physics) -> None:
-        """Render depth and segmentation once per control step; the observables and the task share them."""
-        self.cached_depth = self.render_depth(physics)
-        self.cached_segmentation = self.render_segmentation(physics)
+        """Depth and segmentation once per control step; the observables and the task share them."""
+        if self.backend == "raycast":
+            self.cached_depth, self.cached_segmentation = self.raycast(physics)
+        else:
+            self.cached_depth = self.render_depth(physics)
+            self.cached_segmentation = self.render_segmentation(physics)
 
     def pose(self, physics) -> np.ndarray:
         cam = physics.bind(self.camera)

@@ -82,7 +82,8 @@ class HarvestTask(composer.Task):
     def __init__(self, scenario: str = "random", reward: RewardConfig | None = None, camera_width: int = 64,
                  camera_height: int = 40, control_timestep: float = 0.05, physics_timestep: float = 0.002,
                  grasp_radius: float = 0.03, stem_break_force: float = 15.0, stem_break_distance: float = 0.015,
-                 pregrasp_standoff: float = 0.12, render_camera: bool = True):
+                 pregrasp_standoff: float = 0.12, render_camera: bool = True,
+                 camera_backend: str = "raycast"):
         if scenario not in sc.SCENARIOS:
             raise ValueError(f"unknown scenario {scenario!r}; expected one of {sc.SCENARIOS}")
         self.scenario = scenario
@@ -115,7 +116,7 @@ class HarvestTask(composer.Task):
 
         self.arm = Arm()
         self.gripper = Gripper()
-        self.camera = EyeInHandCamera(width=camera_width, height=camera_height)
+        self.camera = EyeInHandCamera(width=camera_width, height=camera_height, backend=camera_backend)
         self.arm.attach(self.gripper, attach_site=self.arm.gripper_mount)
         self.arm.attach(self.camera, attach_site=self.arm.camera_mount)
         self._arena.attach(self.arm)
