@@ -6,6 +6,7 @@ exactly the motion that the env executes. Everything is batched: one call serves
 from __future__ import annotations
 
 import math
+from importlib import resources
 from pathlib import Path
 
 import mujoco
@@ -14,7 +15,8 @@ import pytorch_kinematics as pk
 import pytorch_kinematics.mjcf as _pk_mjcf
 import torch
 
-ARM_XML = Path(__file__).resolve().parent.parent / "assets" / "arm.xml"
+# package data (pyproject's [tool.setuptools.package-data]): ships inside the wheel, found wherever it is installed
+ARM_XML = Path(str(resources.files("pushavoid_trl") / "assets" / "arm.xml"))
 JOINTS = ("yaw", "lift", "reach", "wrist")
 END_LINK = "wrist_link"
 STEP = 0.01  # Cartesian primitive step (m), paper section 2.6

@@ -9,8 +9,12 @@ from pushavoid_trl.gaussians import GaussianMapConfig, RenderConfig
 from pushavoid_trl.perception.segmenter import SegmenterNoise
 from pushavoid_trl.transforms import make_perception_transforms
 
-# Keys that replay buffers never store: raw frames, the map, the shield's cache, privileged info.
-HEAVY_KEYS = ("camera", "gaussians", "gaussian_obs", ("shield", "cache"))
+# The one list of subtrees that replay buffers never store (the training recipe's buffers, the expert
+# collection's ``store_keys`` check and the docs read it): raw frames and the map (heavy), privileged sim
+# ``info``, the shield's bookkeeping (``action_mask`` stays), the actor's pre-tanh ``param``, and the
+# ``gaussian_obs`` / ``proprio`` parts that ``observation`` already holds.
+REPLAY_EXCLUDED_KEYS = ("camera", "gaussians", "gaussian_obs", "info", "shield", "param", "proprio")
+HEAVY_KEYS = REPLAY_EXCLUDED_KEYS  # the earlier name
 
 
 def make_env(

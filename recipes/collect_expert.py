@@ -25,9 +25,10 @@ import pushavoid_trl
 from pushavoid_trl.envs import make_orchard_env
 from pushavoid_trl.envs.orchard.scenarios import SCENARIOS
 from pushavoid_trl.modules.expert import PushAndGraspExpert
+from pushavoid_trl.pipeline import REPLAY_EXCLUDED_KEYS
 
 CSV_FIELDS = ("episode", "seed", "scenario", "harvested", "steps", "entrapment_steps", "rigid_contact_steps")
-NEVER = ("camera", "gaussians")
+NEVER = REPLAY_EXCLUDED_KEYS  # camera/*, gaussians/*, info/*, ...: the one list replay buffers never store
 
 
 def _key(k: str) -> tuple[str, ...] | str:
@@ -43,7 +44,7 @@ def check_config(cfg) -> None:
         raise ValueError(f"scenarios: unknown {bad or '(empty)'}; known {list(SCENARIOS)}")
     bad = [k for k in cfg.store_keys if set(str(k).split("/")[:2]) & set(NEVER)]
     if bad:
-        raise ValueError(f"store_keys: {bad} must not be stored (camera/* and gaussians/* stay out of replay buffers)")
+        raise ValueError(f"store_keys: {bad} must not be stored ({', '.join(NEVER)} stay out of replay buffers)")
     if cfg.pipeline not in ("full", "raw"):
         raise ValueError(f"pipeline must be 'full' (perception + shield) or 'raw' (the bare env), got {cfg.pipeline!r}")
     if cfg.max_transitions < cfg.max_steps:

@@ -12,6 +12,7 @@ checkpoint until the frame or episode budget is spent.
 from __future__ import annotations
 
 import sys
+import time
 from collections import deque
 from pathlib import Path
 
@@ -24,6 +25,9 @@ import torch
 import tqdm
 from omegaconf import DictConfig, OmegaConf
 
+from pushavoid_trl import checkpoint as ckpt_io
+from pushavoid_trl.algorithms import get_algorithm, params
+from pushavoid_trl.algorithms.ae_td3 import hard_sync_target_actor, load_expert_buffer
 from recipes import utils
 
 
@@ -32,11 +36,12 @@ def train(cfg: DictConfig) -> dict:
     utils.validate_config(cfg)
     run_dir = Path(str(cfg.run_dir))
     ckpt_root = run_dir / "checkpoints"
-    ckpt = utils.latest_checkpoint(ckpt_root)
+    ckpt = ckpt_io.latest_checkpoint(ckpt_root)
     if ckpt is not None and not cfg.resume:
         raise utils.ConfigError(f"run_dir={str(run_dir)!r} already holds checkpoints: pass resume=true to "
                                 "continue it, or choose another run_dir")
     algo = cfg.algo.name
+    algorithm = get_algorithm(algo)  # the registry: agent, loss, optimisers and update step of this method
     utils.seed_everything(int(cfg.seed))
     if int(cfg.num_threads) > 0:
         torch.set_num_threads(int(cfg.num_threads))
@@ -45,13 +50,13 @@ def train(cfg: DictConfig) -> dict:
     eval_env = utils.make_env(utils.env_config(cfg, int(cfg.seed) + int(cfg.eval.seed_offset)))
 
     # ---- agent, loss, optimisers, schedulers, buffers -----------------------------------------
-    agent = utils.make_agent(cfg, eval_env)
-    loss_module, target_updater = utils.make_loss(cfg, agent, eval_env)
-    optimizers = utils.make_optimizer(cfg, loss_module)
+    agent = algorithm.make_agent(cfg, eval_env)
+    loss_module, target_updater = algorithm.make_loss(cfg, agent, eval_env)
+    optimizers = algorithm.make_optimizers(cfg, loss_module)
     schedulers = utils.make_scheduler(cfg, optimizers)
-    update = utils.make_update(cfg, loss_module, optimizers, target_updater)
+    update = algorithm.make_update(cfg, loss_module, optimizers, target_updater)
     replay_buffer = utils.make_replay_buffer(cfg)
-    expert_buffer = utils.load_expert_buffer(cfg) if algo == "ae_td3" else None
+    expert_buffer = load_expert_buffer(cfg) if algorithm.uses_expert else None
 
     counters = {
         "frames": 0, "train_frames": 0, "updates": 0, "episodes": 0, "iterations": 0, "bc_pretrain_steps": 0,
@@ -59,7 +64,7 @@ def train(cfg: DictConfig) -> dict:
     }
     history = {"best_success": float("-inf"), "last_eval": {}}
 
-    def state() -> dict:
+    def state() -> dict:  # tensors and plain containers only: it loads with weights_only=True
         return {
             "counters": dict(counters),
             "history": dict(history),
@@ -67,7 +72,7 @@ def train(cfg: DictConfig) -> dict:
             "exploration_policy": agent.exploration_policy.state_dict(),
             "optimizers": {k: o.state_dict() for k, o in optimizers.items()},
             "schedulers": {k: s.state_dict() for k, s in schedulers.items()},
-            "rng": utils.rng_state(),
+            "rng": ckpt_io.rng_state(),
             "config": OmegaConf.to_container(cfg, resolve=True),
         }
 
@@ -75,7 +80,7 @@ def train(cfg: DictConfig) -> dict:
     if cfg.resume and ckpt is None:
         print(f"resume=true but {ckpt_root} holds no checkpoint: starting a new run", flush=True)
     if cfg.resume and ckpt is not None:
-        saved = utils.load_checkpoint(ckpt, replay_buffer)
+        saved = ckpt_io.load_checkpoint(ckpt, replay_buffer)
         loss_module.load_state_dict(saved["loss_module"])
         agent.exploration_policy.load_state_dict(saved["exploration_policy"])
         for k, o in optimizers.items():
@@ -84,7 +89,7 @@ def train(cfg: DictConfig) -> dict:
             s.load_state_dict(saved["schedulers"][k])
         counters.update(saved["counters"])
         history.update(saved["history"])
-        utils.set_rng_state(saved["rng"])
+        ckpt_io.set_rng_state(saved["rng"])
         print(f"resumed from {ckpt}: frames={counters['frames']} updates={counters['updates']} "
               f"episodes={counters['episodes']} buffer={len(replay_buffer)}", flush=True)
     counters["process_start_frames"] = counters["frames"]
@@ -99,11 +104,11 @@ def train(cfg: DictConfig) -> dict:
 
     def checkpoint() -> None:
         counters["last_ckpt_frames"] = counters["frames"]
-        utils.save_checkpoint(ckpt_root, state(), replay_buffer, keep=int(cfg.checkpoint.keep))
+        ckpt_io.save_checkpoint(ckpt_root, state(), replay_buffer, keep=int(cfg.checkpoint.keep))
 
     # ---- BC pre-training of the actor on the expert buffer (ae_td3) ------------------------------
-    if algo == "ae_td3" and counters["bc_pretrain_steps"] < int(cfg.algo.bc.pretrain_steps):
-        bc_optim = torch.optim.Adam(utils._params(loss_module.actor_network_params), lr=cfg.algo.bc.pretrain_lr)
+    if expert_buffer is not None and counters["bc_pretrain_steps"] < int(cfg.algo.bc.pretrain_steps):
+        bc_optim = torch.optim.Adam(params(loss_module.actor_network_params), lr=cfg.algo.bc.pretrain_lr)
         steps = range(counters["bc_pretrain_steps"], int(cfg.algo.bc.pretrain_steps))
         for step in tqdm.tqdm(steps, desc="BC pre-training", disable=not cfg.progress):
             bc_loss = loss_module.bc.bc_error(expert_buffer.sample(int(cfg.algo.bc.batch_size)))
@@ -113,7 +118,7 @@ def train(cfg: DictConfig) -> dict:
             counters["bc_pretrain_steps"] = step + 1
             if step % 100 == 0:
                 log({"pretrain/bc_error": bc_loss.item()}, step)
-        utils.hard_sync_target_actor(loss_module)
+        hard_sync_target_actor(loss_module)
         checkpoint()
 
     # ---- online phase ---------------------------------------------------------------------------
@@ -122,7 +127,7 @@ def train(cfg: DictConfig) -> dict:
     remaining = total_frames - counters["frames"]
     recent = {k: deque(maxlen=20) for k in ("return", "success", "collision")}
     pbar = tqdm.tqdm(total=total_frames, initial=counters["frames"], desc=algo, disable=not cfg.progress)
-    timer = utils.Timer()
+    t0 = time.perf_counter()
 
     def finished() -> bool:
         return counters["frames"] >= total_frames or (0 < total_episodes <= counters["episodes"])
@@ -165,7 +170,7 @@ def train(cfg: DictConfig) -> dict:
                 collector.update_policy_weights_()
 
             # logs and the progress bar
-            fps = (counters["frames"] - counters["process_start_frames"]) / max(timer(), 1e-9)
+            fps = (counters["frames"] - counters["process_start_frames"]) / max(time.perf_counter() - t0, 1e-9)
             train_log = {f"train/{k}": v for k, v in metrics.items()}
             train_log.update({f"train/episode_{k}": float(np.mean(v)) for k, v in stats.items() if v})
             train_log.update({"train/episodes": counters["episodes"], "train/updates": counters["updates"],
@@ -202,11 +207,9 @@ def train(cfg: DictConfig) -> dict:
     history["last_eval"] = final
     log({f"eval/final_{k}": v for k, v in final.items()}, counters["frames"])
     checkpoint()
-    torch.save(
-        {"actor": agent.actor.state_dict(), "algo": algo, "config": OmegaConf.to_container(cfg, resolve=True),
-         "git_revision": utils.git_revision(), "counters": dict(counters), "final_eval": final},
-        run_dir / "actor.pt",
-    )
+    ckpt_io.save_actor(run_dir / "actor.pt", agent.actor.state_dict(), algo=algo,
+                       config=OmegaConf.to_container(cfg, resolve=True), git_revision=ckpt_io.git_revision(),
+                       counters=dict(counters), final_eval=final)
     eval_env.close()
     return {"counters": dict(counters), "final_eval": final}
 

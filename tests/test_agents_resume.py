@@ -64,7 +64,7 @@ def test_resume_after_sigkill_continues_counters_buffer_and_optimisers(tmp_path:
     assert first.returncode == -signal.SIGKILL
 
     ckpt = latest_checkpoint(run_dir / "checkpoints")
-    saved = torch.load(ckpt / "state.pt", weights_only=False)
+    saved = torch.load(ckpt / "state.pt", weights_only=True)
     frames, updates = saved["counters"]["frames"], saved["counters"]["updates"]
     assert frames >= 150 and updates > 0
     assert _buffer_len(ckpt) == frames
@@ -81,7 +81,7 @@ def test_resume_after_sigkill_continues_counters_buffer_and_optimisers(tmp_path:
     assert (int(m[1]), int(m[2]), int(m[4])) == (frames, updates, frames)
     assert int(m[3]) == saved["counters"]["episodes"]
 
-    final = torch.load(latest_checkpoint(run_dir / "checkpoints") / "state.pt", weights_only=False)
+    final = torch.load(latest_checkpoint(run_dir / "checkpoints") / "state.pt", weights_only=True)
     c = final["counters"]
     assert c["frames"] == target
     assert c["process_start_frames"] == frames  # continued, did not start over

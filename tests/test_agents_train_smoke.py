@@ -37,13 +37,13 @@ def test_smoke_training_run(algo: str, tmp_path: Path, expert_path: Path):
     assert 0.0 <= out["final_eval"]["success"] <= 1.0
 
     ckpt = latest_checkpoint(run_dir / "checkpoints")
-    state = torch.load(ckpt / "state.pt", weights_only=False)
+    state = torch.load(ckpt / "state.pt", weights_only=True)
     assert state["counters"]["frames"] == 200
     stored = {"/".join(k) if isinstance(k, tuple) else k for k in _stored_keys(ckpt / "replay_buffer" / "storage")}
     assert "observation" in stored and "next/reward" in stored
     assert not any(k.split("/")[0] in ("info", "camera", "gaussians") or k.startswith("next/info") for k in stored)
 
-    saved = torch.load(run_dir / "actor.pt", weights_only=False)
+    saved = torch.load(run_dir / "actor.pt", weights_only=True)
     assert saved["algo"] == algo and saved["counters"]["frames"] == 200
     scalars = run_dir / "logs" / algo / "scalars"
     assert (scalars / "eval" / "success.csv").exists()
@@ -73,7 +73,7 @@ def test_bc_pretraining_alone_copies_the_expert(tmp_path: Path, expert_path: Pat
     assert out["final_eval"]["success"] == 1.0
     assert out["final_eval"]["collision"] == 0.0
     # the target actor starts from the pre-trained actor, not from its random init
-    state = torch.load(latest_checkpoint(tmp_path / "bc" / "checkpoints") / "state.pt", weights_only=False)
+    state = torch.load(latest_checkpoint(tmp_path / "bc" / "checkpoints") / "state.pt", weights_only=True)
     sd = state["loss_module"]
     online = {k[len("actor_network_params."):]: v for k, v in sd.items() if k.startswith("actor_network_params.")}
     target = {k[len("target_actor_network_params."):]: v for k, v in sd.items()
@@ -98,14 +98,15 @@ def test_saved_actor_reloads_as_the_same_policy(algo: str, tmp_path: Path):
     from torchrl.envs import ExplorationType, set_exploration_type
 
     from pushavoid_trl.modules.policy import load_policy
-    from recipes.utils import env_config, make_agent, make_env
+    from pushavoid_trl.algorithms import get_algorithm
+    from recipes.utils import env_config, make_env
 
     cfg = compose(toy_overrides(algo, tmp_path / "run"))
     train(cfg)
     env = make_env(env_config(cfg, seed=123))
     policy = load_policy(algo, env=env, checkpoint=tmp_path / "run" / "actor.pt")
-    saved = torch.load(tmp_path / "run" / "actor.pt", weights_only=False)
-    reference = make_agent(cfg, env).eval_policy
+    saved = torch.load(tmp_path / "run" / "actor.pt", weights_only=True)
+    reference = get_algorithm(algo).make_agent(cfg, env).eval_policy
     reference.load_state_dict(saved["actor"])
     td = env.reset()
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
@@ -146,7 +147,7 @@ def test_same_seed_same_run_bit_for_bit(tmp_path: Path):
 
     def actor(run: str, seed: int) -> dict:
         train(compose(toy_overrides("td3", tmp_path / run) + [f"seed={seed}"]))
-        return torch.load(tmp_path / run / "actor.pt", weights_only=False)["actor"]
+        return torch.load(tmp_path / run / "actor.pt", weights_only=True)["actor"]
 
     a, b, c = actor("a", 3), actor("b", 3), actor("c", 4)
     assert all(torch.equal(a[k], b[k]) for k in a)

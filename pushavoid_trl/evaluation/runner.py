@@ -18,10 +18,11 @@ from pathlib import Path
 import multiprocessing as mp
 import numpy as np
 
+from pushavoid_trl.algorithms import LEARNED as _ALGORITHMS
 from pushavoid_trl.evaluation.metrics import TIME_BASES, EpisodeRecord, fruit_seen, record_from_rollout
 
-METHODS = ("ae_td3", "td3", "dqn", "rrt_connect", "expert", "ddpg", "sac")
-LEARNED = ("ae_td3", "td3", "dqn", "ddpg", "sac")  # these load a checkpoint
+LEARNED = _ALGORITHMS  # these load a checkpoint; the registry (pushavoid_trl.algorithms) lists them
+METHODS = (*LEARNED, "rrt_connect", "expert")
 SCENARIOS = ("single_flexible", "multi_flexible", "rigid", "hybrid")
 
 
@@ -119,15 +120,13 @@ def _checked(out: EpisodeOutcome, spec: EpisodeSpec) -> EpisodeOutcome:
 def _run_on_ray(fn_path: str, specs: list[EpisodeSpec], workers: int, address: str | None, bar) -> list[EpisodeOutcome]:
     """Fan the episodes out over Ray tasks (a local instance, or the cluster at ``address``), at most
     ``workers`` at a time; results come back in spec order."""
-    import os
-
     try:
         import ray
     except ImportError as e:
         raise RuntimeError(f"backend='ray' needs ray (pip install -e .[distributed]): {e}") from e
-    repo = str(Path(__file__).resolve().parents[2])
-    runtime_env = {"env_vars": {"MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"), "PYTHONPATH": repo,
-                                "OMP_NUM_THREADS": "1"}}
+    from pushavoid_trl.distributed import ray_runtime_env
+
+    runtime_env = ray_runtime_env(fn_path.split(":")[0])  # py_modules: the workers import the driver's code
     if not ray.is_initialized():
         kw = {"address": address} if address else {"num_cpus": workers, "include_dashboard": False}
         ray.init(runtime_env=runtime_env, ignore_reinit_error=True, **kw)

@@ -6,20 +6,18 @@ from pathlib import Path
 from typing import Any
 
 import torch
+from omegaconf import OmegaConf
 from tensordict.nn import TensorDictModuleBase
 from torchrl.envs import EnvBase
 
-from pushavoid_trl.modules.models import make_dqn_actor, make_sac_actor, make_td3_actor
+from pushavoid_trl.algorithms import ALGORITHMS, LEARNED, get_algorithm
+from pushavoid_trl.checkpoint import load_actor_file
 
-LEARNED = ("ae_td3", "td3", "ddpg", "sac", "dqn")
-# How each method meets the env (paper section 3.3): AE-TD3 and the expert run shielded; the TD3/DDPG/SAC/DQN
-# baselines and RRT-Connect run unshielded (the shield still turns a preference vector into its argmax).
+# How each method meets the env (paper section 3.3): the learned ones as the algorithm registry says (AE-TD3
+# shielded; the TD3/DDPG/SAC/DQN baselines unshielded, the shield still turning a preference vector into its
+# argmax); RRT-Connect unshielded and the expert shielded.
 METHOD_ENV = {
-    "ae_td3": dict(shield=True, action="preference"),
-    "td3": dict(shield=False, action="preference"),
-    "ddpg": dict(shield=False, action="preference"),
-    "sac": dict(shield=False, action="preference"),
-    "dqn": dict(shield=False, action="index"),
+    **{name: dict(shield=a.shielded, action=a.env_action) for name, a in ALGORITHMS.items()},
     "rrt_connect": dict(shield=False, action="preference"),
     "expert": dict(shield=True, action="preference"),
 }
@@ -106,27 +104,22 @@ def _rrt_connect_policy(env: EnvBase, seed: int) -> TensorDictModuleBase:
 
 
 def build_actor(algo: str, obs_dim: int, action_spec, model_cfg: dict[str, Any], *, action_mask: bool = False):
-    """The same network ``recipes.utils.make_agent`` builds for ``algo`` (no exploration module)."""
-    cells = list(model_cfg.get("num_cells", (512, 512)))
-    act = str(model_cfg.get("activation", "relu"))
-    if algo == "dqn":
-        return make_dqn_actor(obs_dim, action_spec, cells, act, action_mask_key="action_mask" if action_mask else None)
-    if algo == "sac":
-        return make_sac_actor(obs_dim, action_spec, cells, act)
-    if algo in ("ae_td3", "td3", "ddpg"):
-        return make_td3_actor(obs_dim, action_spec, cells, act)
-    raise ValueError(f"unknown learned method {algo!r}; expected one of {LEARNED}")
+    """The same network the registry's ``make_agent`` builds for ``algo`` (no exploration module)."""
+    model = {"num_cells": list(model_cfg.get("num_cells", (512, 512))),
+             "activation": str(model_cfg.get("activation", "relu"))}
+    cfg = OmegaConf.create({"model": model, "algo": {"use_action_mask": bool(action_mask)}})
+    return get_algorithm(algo).make_actor(cfg, obs_dim, action_spec)
 
 
 def load_actor(checkpoint: str | Path, env: EnvBase) -> tuple[TensorDictModuleBase, dict[str, Any]]:
-    """Rebuild the actor saved in ``checkpoint`` against ``env``'s specs and load its weights."""
-    path = Path(checkpoint)
-    if not path.is_file():
-        raise FileNotFoundError(f"checkpoint {path} does not exist")
-    saved = torch.load(path, map_location="cpu", weights_only=False)
+    """Rebuild the actor saved in ``checkpoint`` against ``env``'s specs and load its weights.
+
+    The file is read with ``weights_only=True`` (``pushavoid_trl.checkpoint``): one that would need arbitrary
+    unpickling is refused, naming it, before anything in it runs."""
+    saved = load_actor_file(Path(checkpoint))
     algo, cfg = saved["algo"], saved["config"]
     obs_dim = env.observation_spec["observation"].shape[-1]
-    mask = algo == "dqn" and bool(cfg["algo"].get("use_action_mask", False))
+    mask = bool(cfg["algo"].get("use_action_mask", False))  # only DQN's actor reads it
     actor = build_actor(algo, obs_dim, env.action_spec, cfg["model"], action_mask=mask)
     actor.load_state_dict(saved["actor"])
     actor.eval()

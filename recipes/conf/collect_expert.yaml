@@ -9,7 +9,7 @@ pipeline: full                    # full: pushavoid_trl.make_env (perception + s
                                   # raw: the bare env (observation-free keys; fast, for tests)
 out_dir: data/expert              # ReplayBuffer (LazyMemmapStorage) under out_dir/buffer, episodes.csv, logs
 max_transitions: 200000           # storage capacity
-store_keys:                       # stored keys ("a/b" = nested); camera/* and gaussians/* are never stored
+store_keys:                       # stored keys ("a/b" = nested); pipeline.REPLAY_EXCLUDED_KEYS are never stored
   - observation
   - action                        # the expert's +1/-1 preference vector (what BC regresses the actor on)
   - expert_index

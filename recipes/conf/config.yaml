@@ -41,7 +41,7 @@ buffer:
   size: 1000000
   storage: memmap       # memmap | tensor
   scratch_dir: null     # where the memmap lives (null: a temp folder)
-  exclude: [camera, gaussians, info, shield, param, gaussian_obs, proprio]   # heavy, privileged, shield bookkeeping or already inside observation
+  exclude: []           # extra subtrees to drop, on top of pushavoid_trl.pipeline.REPLAY_EXCLUDED_KEYS
 
 eval:
   interval_frames: 20000

@@ -32,7 +32,7 @@ def _f32(value, random_state=None):
 
 
 class Arm(composer.Entity):
-    """The RPPR arm of ``assets/arm.xml`` (the file pytorch-kinematics loads too)."""
+    """The RPPR arm of ``pushavoid_trl/assets/arm.xml`` (the file pytorch-kinematics loads too)."""
 
     def _build(self, name: str = "arm"):
         self._mjcf_root = mjcf.from_path(str(ARM_XML))

@@ -1,7 +1,7 @@
 # AE-TD3: TD3 + decaying BC on expert demos, with the action shield (paper section 2.6).
 name: ae_td3
-shield: true
-action_space: continuous
+shield: ${algorithm:${algo.name},shielded}           # from the registry (pushavoid_trl.algorithms)
+action_space: ${algorithm:${algo.name},action_space}  # continuous | discrete
 loss_function: l2
 policy_noise: 0.2       # target smoothing (Table 1)
 noise_clip: 0.5

@@ -1,7 +1,7 @@
 # DDPG baseline on the preference vector, executed by argmax (no shield).
 name: ddpg
-shield: false
-action_space: continuous
+shield: ${algorithm:${algo.name},shielded}           # from the registry (pushavoid_trl.algorithms)
+action_space: ${algorithm:${algo.name},action_space}  # continuous | discrete
 loss_function: l2
 exploration:
   kind: ou

@@ -1,7 +1,7 @@
 # TD3 baseline: no BC, no shield.
 name: td3
-shield: false
-action_space: continuous
+shield: ${algorithm:${algo.name},shielded}           # from the registry (pushavoid_trl.algorithms)
+action_space: ${algorithm:${algo.name},action_space}  # continuous | discrete
 loss_function: l2
 policy_noise: 0.2
 noise_clip: 0.5

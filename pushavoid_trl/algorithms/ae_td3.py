@@ -1,0 +1,68 @@
+"""AE-TD3 (paper section 2.6): TD3 + a decaying BC term on expert demos, run behind the action shield.
+
+Everything but the loss is TD3's; ``AETD3Loss`` is a thin subclass of ``TD3Loss`` (see
+``pushavoid_trl.objectives.ae_td3``) and ``td3.make_update`` already steps its BC counter.
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import torch
+from omegaconf import DictConfig
+from tensordict import TensorDict
+from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.envs import EnvBase
+from torchrl.objectives import LossModule, SoftUpdate
+
+from pushavoid_trl.algorithms import td3
+from pushavoid_trl.algorithms.base import Agent, Algorithm, ConfigError
+from pushavoid_trl.objectives import AETD3Loss
+
+
+def make_loss(cfg: DictConfig, agent: Agent, env: EnvBase) -> tuple[LossModule, SoftUpdate]:
+    loss = AETD3Loss(agent.actor, agent.qvalue, lambda_0=cfg.algo.bc.lambda_0, decay=cfg.algo.bc.decay,
+                     **td3.loss_kwargs(cfg, env))
+    return td3.with_target_updater(cfg, loss)
+
+
+def hard_sync_target_actor(loss: LossModule) -> None:
+    """After BC pre-training the target actor must start from the pre-trained actor too."""
+    target = getattr(loss, "_modules", {}).get("target_actor_network_params")
+    if target is not None:
+        target.data.update_(loss.actor_network_params.data)
+
+
+def load_expert_buffer(cfg: DictConfig) -> TensorDictReplayBuffer:
+    """The expert demos at ``algo.bc.expert_path``: a ``ReplayBuffer.dumps`` folder (what
+    ``recipes/collect_expert.py`` writes) or a ``TensorDict.memmap`` folder, in RAM, sampled with a generator
+    seeded from ``seed + 1``."""
+    path = Path(str(cfg.algo.bc.expert_path))
+    if not path.exists():
+        raise ConfigError(f"algo.bc.expert_path={str(path)!r} does not exist")
+    if (path / "storage").is_dir():
+        with open(path / "storage" / "storage_metadata.json") as f:
+            n = int(json.load(f)["len"])
+        if n == 0:
+            raise ConfigError(f"algo.bc.expert_path={str(path)!r} holds an empty buffer")
+        # the dumped storage keeps its full capacity on disk; only the first ``len`` rows hold data
+        data = TensorDict.load_memmap(path / "storage")[:n].clone()
+    else:
+        data = TensorDict.load_memmap(path).reshape(-1)
+    rb = TensorDictReplayBuffer(
+        storage=LazyTensorStorage(data.numel()), batch_size=int(cfg.algo.bc.batch_size),
+        generator=torch.Generator().manual_seed(int(cfg.seed) + 1),
+    )
+    rb.extend(data)
+    sample = rb.sample(1)
+    for key in ("observation", "action"):
+        if key not in sample.keys():
+            raise ConfigError(f"algo.bc.expert_path={str(path)!r}: the expert buffer has no {key!r} entry")
+    return rb
+
+
+ALGORITHM = Algorithm(
+    name="ae_td3", shielded=True, action_space="continuous", uses_expert=True, make_actor=td3.make_actor,
+    make_agent=td3.make_agent, make_loss=make_loss, make_optimizers=td3.make_optimizers,
+    make_update=td3.make_update,
+)
