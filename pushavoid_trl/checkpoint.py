@@ -19,10 +19,12 @@ from __future__ import annotations
 
 import os
 import pickle
+import pickletools
 import random
 import re
 import shutil
 import subprocess
+import zipfile
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -106,11 +108,12 @@ def load(path: str | Path, *, map_location: str | torch.device = "cpu") -> dict[
         obj = torch.load(path, map_location=map_location, weights_only=True)
     except pickle.UnpicklingError as err:
         found = re.search(r"GLOBAL (\S+)", str(err))
-        if found:
+        names = [found.group(1)] if found else _pickled_globals(path)
+        if names:
             raise CheckpointError(
-                f"{path} is refused: loading it needs arbitrary unpickling (it references {found.group(1)}), which "
-                "can run code. pushavoid_trl checkpoints hold only tensors and plain containers; if you trust the "
-                "file and it is an old-format one, convert it with recipes/convert_checkpoints.py"
+                f"{path} is refused: loading it needs arbitrary unpickling (it references {', '.join(names[:3])}), "
+                "which can run code. pushavoid_trl checkpoints hold only tensors and plain containers; if you "
+                "made the file yourself, convert it with recipes/convert_checkpoints.py --trust"
             ) from None
         raise CheckpointError(f"{path} is not a checkpoint (torch.load: {_first_line(err)})") from None
     except (EOFError, OSError, RuntimeError, ValueError, KeyError, IndexError) as err:
@@ -119,6 +122,29 @@ def load(path: str | Path, *, map_location: str | torch.device = "cpu") -> dict[
     if not isinstance(obj, dict):
         raise CheckpointError(f"{path} is not a checkpoint: it holds a {type(obj).__name__}, not a dict")
     return obj
+
+
+def _pickled_globals(path: Path) -> list[str]:
+    """The Python objects a pickle would import, read statically (``pickletools`` only parses, it runs
+    nothing): for the streams whose opcodes the weights-only unpickler rejects before it reaches the
+    import, e.g. a plain ``pickle.dump`` at protocol 4. Empty when the file does not parse as a pickle."""
+    try:
+        if zipfile.is_zipfile(path):
+            with zipfile.ZipFile(path) as z:
+                data = z.read(next(n for n in z.namelist() if n.endswith("data.pkl")))
+        else:
+            data = path.read_bytes()
+        names, strings = [], []
+        for op, arg, _ in pickletools.genops(data):
+            if op.name in ("GLOBAL", "INST"):
+                names.append(str(arg).replace(" ", "."))
+            elif op.name == "STACK_GLOBAL" and len(strings) >= 2:
+                names.append(f"{strings[-2]}.{strings[-1]}")
+            elif isinstance(arg, str):
+                strings.append(arg)
+        return names
+    except Exception:  # noqa: BLE001 - anything that does not parse is simply not a pickle of objects
+        return []
 
 
 def _first_line(err: BaseException) -> str:

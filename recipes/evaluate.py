@@ -7,6 +7,7 @@ table3.{md,csv,tex}, pooled.{md,csv,tex}, figure12.png, videos/, config.yaml.
 """
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 
 import hydra
@@ -15,6 +16,13 @@ from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 
 from pushavoid_trl.evaluation.runner import run_evaluation
+
+
+def open_overrides(args: list[str]) -> list[str]:
+    """``checkpoints.td3=/path.pt`` -> ``++checkpoints.td3=/path.pt``: ``checkpoints`` is an open mapping
+    (method -> file), so the documented form adds the key instead of failing Hydra's struct check with
+    "Key 'td3' is not in struct". ``++`` adds or overrides, so ``+checkpoints.x=`` / ``++...`` still work."""
+    return [f"++{a}" if a.startswith("checkpoints.") and "=" in a else a for a in args]
 
 
 @hydra.main(version_base="1.3", config_path="conf", config_name="evaluate")
@@ -28,4 +36,5 @@ def main(cfg: DictConfig) -> None:
 
 
 if __name__ == "__main__":
+    sys.argv[1:] = open_overrides(sys.argv[1:])
     main()

@@ -11,32 +11,40 @@ ray = pytest.importorskip("ray", reason="the [distributed] extra (ray) is not in
 
 from torchrl.collectors.distributed import RayCollector  # noqa: E402
 
+from pushavoid_trl.distributed import ray_init_config  # noqa: E402
 from pushavoid_trl.envs import make_orchard_env  # noqa: E402
 from pushavoid_trl.modules.random_policy import RandomPolicy  # noqa: E402
 
 
-def test_ray_collector_with_two_local_workers_collects_orchard_frames():
-    repo = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+def test_ray_collector_with_two_local_workers_collects_orchard_frames(monkeypatch, tmp_path):
+    """Neither a PYTHONPATH nor the checkout reaches the workers: they import the driver's pushavoid_trl from
+    Ray's py_modules copy (not from another installed copy, such as an editable install of another tree)."""
+    monkeypatch.delenv("PYTHONPATH", raising=False)  # the raylet, hence every worker, starts without it
+    monkeypatch.chdir(tmp_path)  # a local Ray worker puts the driver's cwd on sys.path: not the checkout
+
+    def worker_package_path() -> str:  # a closure: cloudpickle ships it by value (this test module is not shipped)
+        import pushavoid_trl
+
+        import sys
+        return os.path.dirname(pushavoid_trl.__file__) + "  " + str(sys.path) + str(os.environ.get("PYTHONPATH"))
+
     collector = RayCollector(
         [functools.partial(make_orchard_env, "single_flexible", seed=s) for s in (0, 1)],
         RandomPolicy("index", n=6, seed=0),
         frames_per_batch=16,
         total_frames=32,
         num_collectors=2,
-        ray_init_config={
-            "num_cpus": 2,
-            "include_dashboard": False,
-            "ignore_reinit_error": True,
-            "runtime_env": {"env_vars": {"MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"), "PYTHONPATH": repo}},
-        },
+        ray_init_config=ray_init_config(2),
         remote_configs={"num_cpus": 1},
     )
     try:
         # iterate rather than list(): RayCollector.__len__ reads an attribute it never sets (torchrl 0.15)
         batches = [b for b in collector]
+        worker_pkg = ray.get(ray.remote(num_cpus=1)(worker_package_path).remote())
     finally:
         collector.shutdown()
         ray.shutdown()
+    assert "runtime_resources" in worker_pkg and "py_modules" in worker_pkg, worker_pkg
     assert len(batches) == 2
     for b in batches:
         assert b.shape == (16,)

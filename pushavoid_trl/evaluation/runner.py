@@ -83,6 +83,9 @@ def check_config(cfg: Mapping) -> None:
         raise ValueError(f"reference={cfg['reference']!r} is not among methods {list(cfg['methods'])}")
     if cfg["time_basis"] not in TIME_BASES:
         raise ValueError(f"time_basis={cfg['time_basis']!r}; expected one of {TIME_BASES}")
+    bad = [m for m in (cfg.get("checkpoints") or {}) if m not in LEARNED]
+    if bad:
+        raise ValueError(f"checkpoints: {bad} are not learned methods; known {list(LEARNED)}")
     if int(cfg.get("workers", 1)) < 1:
         raise ValueError(f"workers={cfg['workers']}: need at least 1")
 

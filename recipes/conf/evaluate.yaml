@@ -13,7 +13,7 @@ ray_address: null                              # backend=ray: null = a local Ray
 video: true                                    # one episode (trial 0) per method and scenario
 video_fps: 10
 checkpoints_dir: assets/checkpoints            # <dir>/<method>.pt for the learned methods
-checkpoints: {}                                # per-method override, e.g. checkpoints.td3=/path/td3.pt
+checkpoints: {}                                # per-method file, e.g. checkpoints.td3=/path/td3.pt (any learned method)
 episode_fn: pushavoid_trl.evaluation.runner:orchard_episode
 episode: {}                                    # extra keyword arguments for make_orchard_env
 run_dir: null                                  # default: Hydra's run folder below
