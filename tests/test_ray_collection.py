@@ -25,8 +25,7 @@ def test_ray_collector_with_two_local_workers_collects_orchard_frames(monkeypatc
     def worker_package_path() -> str:  # a closure: cloudpickle ships it by value (this test module is not shipped)
         import pushavoid_trl
 
-        import sys
-        return os.path.dirname(pushavoid_trl.__file__) + "  " + str(sys.path) + str(os.environ.get("PYTHONPATH"))
+        return os.path.dirname(pushavoid_trl.__file__)
 
     collector = RayCollector(
         [functools.partial(make_orchard_env, "single_flexible", seed=s) for s in (0, 1)],
@@ -38,9 +37,10 @@ def test_ray_collector_with_two_local_workers_collects_orchard_frames(monkeypatc
         remote_configs={"num_cpus": 1},
     )
     try:
+        # asked before collecting: the collector shuts its Ray runtime down once the frames are in
+        worker_pkg = ray.get(ray.remote(num_cpus=0)(worker_package_path).remote())
         # iterate rather than list(): RayCollector.__len__ reads an attribute it never sets (torchrl 0.15)
         batches = [b for b in collector]
-        worker_pkg = ray.get(ray.remote(num_cpus=1)(worker_package_path).remote())
     finally:
         collector.shutdown()
         ray.shutdown()
