@@ -19,10 +19,24 @@ def ray_runtime_env(*packages: str) -> dict[str, Any]:
     env factory's package). Packages installed into site-packages are skipped: the workers share that
     environment. A namespace package (``recipes/``, ``tests/``) has no ``__file__``; Ray reads its ``__path__``."""
     names = dict.fromkeys(["pushavoid_trl", *(p.split(".")[0] for p in packages if p)])
-    modules = [importlib.import_module(n) for n in names]
-    shipped = [m for m in modules if "-packages" not in str(next(iter(getattr(m, "__path__", [""])), ""))]
+    shipped = []
+    for name in names:
+        try:
+            module = importlib.import_module(name)
+        except ImportError:  # not importable here: nothing to ship (the worker reports it if it needs it)
+            continue
+        portions = [str(p) for p in getattr(module, "__path__", [])]
+        if len(portions) > 1:  # a namespace package spread over several folders: Ray takes one folder path
+            shipped += [p for p in portions if "-packages" not in p][:1]
+        elif "-packages" not in _location(module):
+            shipped.append(module)
     env_vars = {"MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"), "OMP_NUM_THREADS": "1"}
     return {"py_modules": shipped, "env_vars": env_vars}
+
+
+def _location(module) -> str:
+    where = getattr(module, "__file__", None)
+    return str(where) if where else str(next(iter(getattr(module, "__path__", [])), ""))
 
 
 def ray_init_config(num_workers: int, address: str | None = None, packages: tuple[str, ...] = ()) -> dict[str, Any]:

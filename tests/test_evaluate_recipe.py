@@ -54,6 +54,20 @@ def test_one_trial_smoke_writes_every_file(tmp_path, capsys):
     assert "Table 3 equivalent" in out and "p (Holm)" in out
 
 
+def test_documented_checkpoint_override_needs_no_plus():
+    """``checkpoints.td3=/path.pt`` (the README's form) works, as do ``+`` and ``++``; a typo is named."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("evaluate_recipe", ROOT / "recipes" / "evaluate.py")
+    evaluate = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(evaluate)
+    for form in ("checkpoints.td3=/x/td3.pt", "+checkpoints.td3=/x/td3.pt", "++checkpoints.td3=/x/td3.pt"):
+        cfg = config(*evaluate.open_overrides([form, "trials=1"]))
+        assert {s.method: s.checkpoint for s in make_specs(cfg)}["td3"] == "/x/td3.pt", form
+    with pytest.raises(ValueError, match="td4"):
+        check_config(config(*evaluate.open_overrides(["checkpoints.td4=/x.pt"])))
+
+
 def test_bad_config_names_the_value():
     with pytest.raises(ValueError, match="foo"):
         check_config(config("methods=[ae_td3,foo]"))
@@ -75,10 +89,11 @@ def test_hydra_entry_with_workers(tmp_path):
     env = dict(os.environ, PYTHONPATH=f"{ROOT}{os.pathsep}{ROOT / 'tests'}", MPLBACKEND="Agg")
     cmd = [sys.executable, str(ROOT / "recipes" / "evaluate.py"), "trials=2", "methods=[ae_td3,rrt_connect]",
            "scenarios=[rigid]", f"run_dir={tmp_path}", "episode_fn=_fake_episodes:fake_episode", "workers=2",
-           f"hydra.run.dir={tmp_path / 'hydra'}"]
+           f"hydra.run.dir={tmp_path / 'hydra'}", f"checkpoints.ae_td3={tmp_path / 'mine.pt'}"]  # documented form
     res = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=120)
     assert res.returncode == 0, res.stderr[-2000:]
     assert (tmp_path / "config.yaml").exists() and (tmp_path / "figure12.png").exists()
+    assert OmegaConf.load(tmp_path / "config.yaml").checkpoints.ae_td3 == str(tmp_path / "mine.pt")
     rows = list(csv.DictReader(open(tmp_path / "records.csv")))
     assert len(rows) == 4
     # the same records as an in-process run: workers change nothing
