@@ -18,10 +18,11 @@ from pathlib import Path
 import multiprocessing as mp
 import numpy as np
 
+from pushavoid_trl.algorithms import LEARNED as _ALGORITHMS
 from pushavoid_trl.evaluation.metrics import TIME_BASES, EpisodeRecord, fruit_seen, record_from_rollout
 
-METHODS = ("ae_td3", "td3", "dqn", "rrt_connect", "expert", "ddpg", "sac")
-LEARNED = ("ae_td3", "td3", "dqn", "ddpg", "sac")  # these load a checkpoint
+LEARNED = _ALGORITHMS  # these load a checkpoint; the registry (pushavoid_trl.algorithms) lists them
+METHODS = (*LEARNED, "rrt_connect", "expert")
 SCENARIOS = ("single_flexible", "multi_flexible", "rigid", "hybrid")
 
 
@@ -82,6 +83,9 @@ def check_config(cfg: Mapping) -> None:
         raise ValueError(f"reference={cfg['reference']!r} is not among methods {list(cfg['methods'])}")
     if cfg["time_basis"] not in TIME_BASES:
         raise ValueError(f"time_basis={cfg['time_basis']!r}; expected one of {TIME_BASES}")
+    bad = [m for m in (cfg.get("checkpoints") or {}) if m not in LEARNED]
+    if bad:
+        raise ValueError(f"checkpoints: {bad} are not learned methods; known {list(LEARNED)}")
     if int(cfg.get("workers", 1)) < 1:
         raise ValueError(f"workers={cfg['workers']}: need at least 1")
 
@@ -119,16 +123,13 @@ def _checked(out: EpisodeOutcome, spec: EpisodeSpec) -> EpisodeOutcome:
 def _run_on_ray(fn_path: str, specs: list[EpisodeSpec], workers: int, address: str | None, bar) -> list[EpisodeOutcome]:
     """Fan the episodes out over Ray tasks (a local instance, or the cluster at ``address``), at most
     ``workers`` at a time; results come back in spec order."""
-    import os
-
     try:
         import ray
     except ImportError as e:
         raise RuntimeError(f"backend='ray' needs ray (pip install -e .[distributed]): {e}") from e
-    repo = str(Path(__file__).resolve().parents[2])
-    # MUJOCO_GL only when the caller set it: the default ray-cast camera needs no GL in the workers
-    runtime_env = {"env_vars": {**{k: os.environ[k] for k in ("MUJOCO_GL",) if k in os.environ}, "PYTHONPATH": repo,
-                                "OMP_NUM_THREADS": "1"}}
+    from pushavoid_trl.distributed import ray_runtime_env
+
+    runtime_env = ray_runtime_env(fn_path.split(":")[0])  # py_modules: the workers import the driver's code
     if not ray.is_initialized():
         kw = {"address": address} if address else {"num_cpus": workers, "include_dashboard": False}
         ray.init(runtime_env=runtime_env, ignore_reinit_error=True, **kw)
