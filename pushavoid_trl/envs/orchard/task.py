@@ -31,19 +31,30 @@ BIN_POS = np.array([0.35, -0.55, 0.0])
 
 @dataclass
 class RewardConfig:
-    """Coefficients of section 2.6; their order must respect k_sc > sigma_danger > (k_g, k_p, k_t, gamma_t)."""
+    """Coefficients of section 2.6; their order must respect k_sc > sigma_danger > (k_g, k_p, k_t, gamma_t).
+
+    The danger term is charged per danger *onset* (a step with entrapment or rigid contact after a step
+    without), ``sigma_danger`` each, plus ``danger_step`` for every step in danger, and its sum over an episode
+    is capped at ``danger_cap``. Charging ``sigma_danger`` on every step (the literal reading) made a harvest
+    with 15 trapped steps worth less than doing nothing; see docs/learning_signal.md for the measurements
+    behind the defaults.
+    """
 
     k_g: float = 4.0  # per metre of progress to the current phase's target
     k_p: float = 4.0  # per metre of progress to the fruit (Approach, Grasping)
     k_t: float = 4.0  # per metre of progress to the bin (Placing)
     k_sc: float = 25.0  # per completed phase
     gamma_t: float = 1e-4  # r_time = -gamma_t * t
-    sigma_danger: float = 5.0  # entrapment or rigid contact in a step
+    sigma_danger: float = 5.0  # per onset of entrapment or rigid contact
+    danger_step: float = 0.25  # per step with entrapment or rigid contact (below sigma_danger)
+    danger_cap: float = 20.0  # most the danger term can take from one episode (math.inf: no cap)
 
     def __post_init__(self):
         for f in fields(self):
             v = getattr(self, f.name)
-            if not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
+            finite_ok = f.name == "danger_cap" and v == math.inf
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) or finite_ok) \
+                    or v < 0:
                 raise ValueError(f"reward.{f.name} must be a finite number >= 0, got {v!r}")
         if not self.k_sc > self.sigma_danger > max(self.k_g, self.k_p, self.k_t, self.gamma_t):
             raise ValueError(
@@ -51,6 +62,19 @@ class RewardConfig:
                 f"k_sc={self.k_sc}, sigma_danger={self.sigma_danger}, k_g={self.k_g}, k_p={self.k_p}, "
                 f"k_t={self.k_t}, gamma_t={self.gamma_t}"
             )
+        if not self.danger_step < self.sigma_danger:
+            raise ValueError(f"reward.danger_step={self.danger_step} must be below "
+                             f"reward.sigma_danger={self.sigma_danger} (an onset costs more than a step)")
+        if self.danger_cap < self.sigma_danger:
+            raise ValueError(f"reward.danger_cap={self.danger_cap} must be >= reward.sigma_danger="
+                             f"{self.sigma_danger} (the cap must allow at least one onset)")
+
+    def danger(self, in_danger: bool, was_in_danger: bool, charged: float) -> float:
+        """Danger charge (>= 0) of one step, given the charge already taken this episode."""
+        if not in_danger:
+            return 0.0
+        c = self.danger_step + (0.0 if was_in_danger else self.sigma_danger)
+        return max(0.0, min(c, self.danger_cap - charged))
 
 
 def _quat_x_to(direction: np.ndarray) -> np.ndarray:
@@ -82,9 +106,18 @@ class HarvestTask(composer.Task):
     def __init__(self, scenario: str = "random", reward: RewardConfig | None = None, camera_width: int = 64,
                  camera_height: int = 40, control_timestep: float = 0.05, physics_timestep: float = 0.002,
                  grasp_radius: float = 0.03, stem_break_force: float = 15.0, stem_break_distance: float = 0.015,
-                 pregrasp_standoff: float = 0.12, render_camera: bool = True):
+                 pregrasp_standoff: float = 0.12, render_camera: bool = True, severe_entrapment_s: float = 1.0):
         if scenario not in sc.SCENARIOS:
             raise ValueError(f"unknown scenario {scenario!r}; expected one of {sc.SCENARIOS}")
+        if isinstance(severe_entrapment_s, bool) or not isinstance(severe_entrapment_s, (int, float)) \
+                or not math.isfinite(severe_entrapment_s) or severe_entrapment_s <= 0:
+            raise ValueError(f"severe_entrapment_s must be a finite number of seconds > 0, got {severe_entrapment_s!r}")
+        if not isinstance(control_timestep, (int, float)) or not control_timestep > 0:
+            raise ValueError(f"control_timestep must be > 0, got {control_timestep!r}")
+        # severe entrapment (the metric's "entanglement that impedes operation"): a branch in the cage while
+        # the fingers are commanded closed (closed into the fingers, or blocking closure), or trapped this
+        # many control steps in a row (severe_entrapment_s of sim time)
+        self.severe_entrapment_steps = max(1, math.ceil(severe_entrapment_s / control_timestep - 1e-9))
         self.scenario = scenario
         self.reward_cfg = reward or RewardConfig()
         self.grasp_radius = grasp_radius
@@ -151,6 +184,7 @@ class HarvestTask(composer.Task):
             "task/phase": observable.Generic(lambda p: np.array([self._phase], dtype=np.int64)),
             "info/rigid_contact": observable.Generic(lambda p: np.array([self._rigid_contact])),
             "info/entrapment": observable.Generic(lambda p: np.array([self._entrapment])),
+            "info/severe_entrapment": observable.Generic(lambda p: np.array([self._severe])),
             "info/grasped": observable.Generic(lambda p: np.array([self._ever_grasped])),
             "info/harvested": observable.Generic(lambda p: np.array([self._harvested])),
             "info/diverged": observable.Generic(lambda p: np.array([self._diverged])),
@@ -180,6 +214,9 @@ class HarvestTask(composer.Task):
     def _reset_state(self):
         self._phase = OBSERVATION
         self._rigid_contact = self._entrapment = self._grasped = self._ever_grasped = False
+        self._severe = self._closed_cmd = self._was_danger = False
+        self._entrap_run = 0
+        self._danger_charged = 0.0
         self._harvested = self._diverged = self._dropped = self._localized = self._stem_broken = False
         self._sim_time = 0.0
         self._steps = 0
@@ -327,6 +364,7 @@ class HarvestTask(composer.Task):
             physics.bind(self.arm.actuators).ctrl = self._q_cmd
         else:
             self.gripper.set_command(physics, closed=(a == CLOSE))
+            self._closed_cmd = a == CLOSE
 
     def after_substep(self, physics, random_state):
         d = physics.data
@@ -356,6 +394,8 @@ class HarvestTask(composer.Task):
         self._rigid_contact = self._step_rigid
         self._entrapment = self._check_entrapment(physics)
         self._step_entrap = self._entrapment
+        self._entrap_run = self._entrap_run + 1 if self._entrapment else 0
+        self._severe = self._entrapment and (self._closed_cmd or self._entrap_run >= self.severe_entrapment_steps)
         completed = 0
         a = self._action
 
@@ -401,14 +441,17 @@ class HarvestTask(composer.Task):
         dist = self._distances(physics)
         prev = self._prev_dist
         r = self.reward_cfg
+        danger = bool(self._entrapment or self._rigid_contact)
         terms = {
             "r_g": r.k_g * (prev["goal"] - dist["goal"]) if prev["phase"] == self._phase else 0.0,
             "r_p": r.k_p * (prev["fruit"] - dist["fruit"]) if self._phase in (APPROACH, GRASPING) else 0.0,
             "r_place": r.k_t * (prev["bin"] - dist["bin"]) if self._phase == PLACING and prev["phase"] == PLACING else 0.0,
             "r_sc": r.k_sc * completed,
             "r_time": -r.gamma_t * self._steps,
-            "r_danger": -r.sigma_danger * float(self._entrapment or self._rigid_contact),
+            "r_danger": -r.danger(danger, self._was_danger, self._danger_charged),
         }
+        self._danger_charged -= terms["r_danger"]
+        self._was_danger = danger
         self._reward_terms = terms
         self._reward = float(sum(terms.values()))
         self._prev_dist = dist
@@ -509,6 +552,10 @@ class HarvestTask(composer.Task):
     @property
     def reward_terms(self) -> dict:
         return dict(self._reward_terms)
+
+    @property
+    def severe_entrapment(self) -> bool:
+        return self._severe
 
     @property
     def grasped(self) -> bool:
