@@ -53,6 +53,8 @@ from torchrl.objectives import DDPGLoss, DQNLoss, LossModule, SACLoss, SoftUpdat
 from torchrl.record.loggers import Logger, get_logger
 from torchrl.weight_update import SharedMemWeightSyncScheme
 
+from pushavoid_trl.evaluation.metrics import episode_any
+from pushavoid_trl.evaluation.seeding import seed_pipeline
 from pushavoid_trl.modules.models import (
     make_dqn_actor,
     make_egreedy,
@@ -528,10 +530,11 @@ def episode_stats(batch: TensorDictBase, cfg: DictConfig) -> dict[str, list[floa
         return stats
     stats["return"] = batch.get(("next", "episode_reward")).reshape(batch.shape)[done].tolist()
     stats["length"] = batch.get(("next", "step_count")).reshape(batch.shape)[done].float().tolist()
+    traj = batch.get(("collector", "traj_ids"), default=None)
     for name, key in (("success", cfg.env.success_key), ("collision", cfg.env.collision_key)):
         flag = _flag(batch, list(key))
-        if flag is not None:
-            stats[name] = flag[done].float().tolist()
+        if flag is not None:  # any step of the episode, not only its last one
+            stats[name] = episode_any(flag, done, traj).float().tolist()
     return stats
 
 
@@ -542,7 +545,7 @@ def evaluate(cfg: DictConfig, env: EnvBase, policy: nn.Module) -> dict[str, floa
     returns, successes, collisions, lengths = [], [], [], []
     with set_exploration_type(ExplorationType.DETERMINISTIC):
         for i in range(int(cfg.eval.episodes)):
-            env.set_seed(base + i)
+            seed_pipeline(env, base + i)  # the scene and the detector/map noise: the same trial every time
             td = env.rollout(int(cfg.env.max_steps), policy, break_when_any_done=True)
             returns.append(td.get(("next", "reward")).sum().item())
             lengths.append(float(td.shape[-1]))

@@ -291,3 +291,38 @@ def test_forward_outside_an_env_recomputes_every_state():
     for t in (0, 7, 29):
         mask, _, _ = env.transform.compute_mask(states[t])
         assert torch.equal(out["action_mask"][t], mask)
+
+
+# ------------------------------------------------------------------------------------------- tie-break
+_TIE_MARGIN = torch.tensor([-0.5, 0.1, 0.6, 0.3, 0.9, 0.2, 0.4, 0.05])  # primitive 0 masked; 4 is the safest
+
+
+def _fixed_mask(td):
+    batch = td.batch_size
+    margin = _TIE_MARGIN.expand(*batch, 8).clone()
+    return margin >= 0, margin, torch.zeros(*batch, 1, dtype=torch.int64)
+
+
+@pytest.mark.parametrize("mode", ["preference", "index"])
+def test_masked_preference_with_ties_goes_to_largest_margin(mode):
+    env = TransformedEnv(PointRobotGaussianEnv(map_seed=0), make_shield(mask_fn=_fixed_mask, action_mode=mode))
+    env.set_seed(0)
+    td = env.reset()
+    # the expert's old +1/-1 vector (or index 0): its choice is masked and seven entries tie at -1
+    td["action"] = torch.tensor([1.0] + [-1.0] * 7) if mode == "preference" else torch.tensor(0)
+    nxt = env.step(td)["next"]
+    assert bool(nxt["shield", "overridden"])
+    assert int(nxt["shield", "action_index"]) == 4  # not the lowest feasible index (1)
+
+
+def test_graded_preference_falls_to_its_second_choice():
+    env = TransformedEnv(PointRobotGaussianEnv(map_seed=0), make_shield(mask_fn=_fixed_mask))
+    env.set_seed(0)
+    td = env.reset()
+    # a ranking: 0 first (masked), 3 second; the margin only breaks ties, it does not override the ranking
+    td["action"] = torch.tensor([1.0, -1.0, -0.5, 0.5, -1.0, -1.0, 0.0, -1.0])
+    assert int(env.step(td)["next", "shield", "action_index"]) == 3
+    # two second choices tied at 0.5: the larger margin (2: 0.6 against 3: 0.3) wins
+    td = env.reset()
+    td["action"] = torch.tensor([1.0, -1.0, 0.5, 0.5, -1.0, -1.0, 0.0, -1.0])
+    assert int(env.step(td)["next", "shield", "action_index"]) == 2

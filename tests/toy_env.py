@@ -178,6 +178,7 @@ def toy_overrides(algo: str, run_dir: str | Path, expert_path: str | Path | None
         f"run_dir={run_dir}",
         "progress=false",
         "num_threads=1",  # tiny nets on a shared 2-core box: threads only contend
+        "env.collision_key=[info,rigid_contact]",  # the toy env's only collision flag (per step)
     ]
     if algo == "ae_td3":
         out += [f"algo.bc.expert_path={expert_path}", "algo.bc.pretrain_steps=20"]

@@ -4,8 +4,9 @@ Definitions, in the paper's words (section 3.3, items 1-4 and the note below the
 
 - grasp success   = fruits grasped / fruits localized by the vision system
 - harvest success = fruits released into the basket / fruits localized
-- collision rate  = harmful collisions (rigid contact, or a flexible branch stuck in the gripper, i.e.
-  entrapment) among the successful harvests; benign pushes of flexible foliage do not count
+- collision rate  = harmful collisions (rigid contact, or a severe entanglement that impedes operation:
+  ``info/severe_entrapment``, a branch closed into the fingers or trapped for 1 s or more in a row) among the
+  successful harvests; benign pushes of flexible foliage, short entrapments included, do not count
 - average time    = "the time consumed to execute the entire harvesting process for a target fruit"
 
 Only localized episodes enter any numerator or denominator: a fruit the perception never saw is not an
@@ -188,7 +189,8 @@ def record_from_rollout(
       i.e. some valid Gaussian has fruit probability ``>= fruit_prob`` at some step (``gaussians/valid``,
       ``gaussians/sem``).
     - ``grasped``/``harvested``: any step true. ``harmful_collision``: any ``rigid_contact`` or
-      ``entrapment`` during the episode.
+      ``severe_entrapment`` at any step of the episode (up to the harvest); a plain ``entrapment`` step is not
+      harmful (the paper's benign push).
     - ``time_s``: ``info/sim_time`` at the first harvested step (the harvesting process is over), else at the
       last step; plus the planning charge, the sum of ``planning_key`` if the policy wrote it.
     - ``steps``: steps up to and including that step.
@@ -209,7 +211,7 @@ def record_from_rollout(
         return _per_step(_lookup(td, ("info", name)), t, f"info/{name}").bool().any(-1)
 
     grasped, harvested = flag("grasped"), flag("harvested")
-    harmful = flag("rigid_contact") | flag("entrapment")
+    harmful = flag("rigid_contact") | flag("severe_entrapment")
     sim_time = _per_step(_lookup(td, ("info", "sim_time")), t, "info/sim_time")[:, 0].double()
 
     if localized_key is not None:
@@ -240,3 +242,28 @@ def record_from_rollout(
         steps=end + 1,
         planning_s=planning_s,
     )
+
+
+def episode_any(flag: torch.Tensor, done: torch.Tensor, traj_ids: torch.Tensor | None = None) -> torch.Tensor:
+    """Per episode that ends in a flat batch of steps (``done`` true), whether ``flag`` held at any of its steps.
+
+    ``flag``, ``done`` and ``traj_ids`` have shape (N,). Steps belong to the episode of their ``traj_ids``
+    (TorchRL collectors write ``("collector", "traj_ids")``); without ids the batch is one env's consecutive
+    steps, cut after each ``done``. Steps of the episode collected in an earlier batch are not seen: flags
+    that must cover a whole episode across batches should be sticky in the env (``info/episode_collision``).
+    Returns a bool tensor with one entry per done step, in batch order.
+    """
+    import torch
+
+    flag, done = flag.reshape(-1).bool(), done.reshape(-1).bool()
+    if flag.shape != done.shape:
+        raise ValueError(f"flag {tuple(flag.shape)} and done {tuple(done.shape)} must have the same length")
+    if traj_ids is None:
+        traj_ids = torch.cat([done.new_zeros(1, dtype=torch.long), done[:-1].long().cumsum(0)])
+    traj_ids = traj_ids.reshape(-1)
+    if traj_ids.shape != done.shape:
+        raise ValueError(f"traj_ids {tuple(traj_ids.shape)} and done {tuple(done.shape)} must have the same length")
+    _, inv = torch.unique(traj_ids, return_inverse=True)
+    per_traj = torch.zeros(int(inv.max()) + 1 if inv.numel() else 0, dtype=torch.long)
+    per_traj.scatter_reduce_(0, inv, flag.long(), reduce="amax")
+    return per_traj[inv[done]].bool()

@@ -237,6 +237,7 @@ def orchard_episode(spec: EpisodeSpec) -> EpisodeOutcome:
     from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
 
     from pushavoid_trl.evaluation.figures import colorize_depth, render_gaussian_obs
+    from pushavoid_trl.evaluation.seeding import seed_pipeline
 
     make_env = _import("pushavoid_trl.modules.policy", "make_method_env", "the pipeline for each method")
     load_policy = _import("pushavoid_trl.modules", "load_policy", "the agents' policy loader")
@@ -247,6 +248,7 @@ def orchard_episode(spec: EpisodeSpec) -> EpisodeOutcome:
     steps, cams, maps = [], [], []
     try:
         with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+            seed_pipeline(env, spec.seed, scene=False)  # detector noise, map subsampling: the trial's, per method
             td = env.reset()
             for _ in range(spec.max_steps):
                 td = env.step(policy(td))

@@ -431,7 +431,11 @@ class ActionShield(Transform):
             low = torch.finfo(torch.float32).min
             pref = torch.nan_to_num(action.float(), nan=low, posinf=torch.finfo(torch.float32).max, neginf=low)
             raw = pref.argmax(-1)
-            chosen = pref.masked_fill(~mask, float("-inf")).argmax(-1)
+            # masked argmax; a tie among the feasible maxima (e.g. a +1/-1 vector whose +1 was masked) goes to
+            # the tied primitive with the largest margin, not to the lowest index
+            feasible_pref = pref.masked_fill(~mask, float("-inf"))
+            tied = mask & (feasible_pref == feasible_pref.amax(-1, keepdim=True))
+            chosen = margin.float().masked_fill(~tied, float("-inf")).argmax(-1)
         else:
             raw = action.reshape(batch).long().clamp(0, A - 1)
             safest_feasible = margin.masked_fill(~mask, float("-inf")).argmax(-1)

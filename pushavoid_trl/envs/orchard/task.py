@@ -185,6 +185,10 @@ class HarvestTask(composer.Task):
             "info/rigid_contact": observable.Generic(lambda p: np.array([self._rigid_contact])),
             "info/entrapment": observable.Generic(lambda p: np.array([self._entrapment])),
             "info/severe_entrapment": observable.Generic(lambda p: np.array([self._severe])),
+            # the paper's harmful collision (rigid contact or severe entrapment) in this step, and whether one
+            # happened at any step of the episode so far (read at the last step, it is the episode's flag)
+            "info/harmful_collision": observable.Generic(lambda p: np.array([self._rigid_contact or self._severe])),
+            "info/episode_collision": observable.Generic(lambda p: np.array([self._episode_collision])),
             "info/grasped": observable.Generic(lambda p: np.array([self._ever_grasped])),
             "info/harvested": observable.Generic(lambda p: np.array([self._harvested])),
             "info/diverged": observable.Generic(lambda p: np.array([self._diverged])),
@@ -214,7 +218,7 @@ class HarvestTask(composer.Task):
     def _reset_state(self):
         self._phase = OBSERVATION
         self._rigid_contact = self._entrapment = self._grasped = self._ever_grasped = False
-        self._severe = self._closed_cmd = self._was_danger = False
+        self._severe = self._closed_cmd = self._was_danger = self._episode_collision = False
         self._entrap_run = 0
         self._danger_charged = 0.0
         self._harvested = self._diverged = self._dropped = self._localized = self._stem_broken = False
@@ -396,6 +400,7 @@ class HarvestTask(composer.Task):
         self._step_entrap = self._entrapment
         self._entrap_run = self._entrap_run + 1 if self._entrapment else 0
         self._severe = self._entrapment and (self._closed_cmd or self._entrap_run >= self.severe_entrapment_steps)
+        self._episode_collision |= self._rigid_contact or self._severe
         completed = 0
         a = self._action
 

@@ -3,5 +3,5 @@
 factory: pushavoid_trl.pipeline.make_env_from_config
 max_steps: 600
 success_key: [info, harvested]
-collision_key: [info, rigid_contact]
+collision_key: [info, episode_collision]  # rigid contact or severe entrapment at any step so far
 kwargs: {}

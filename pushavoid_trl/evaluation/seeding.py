@@ -1,0 +1,53 @@
+"""Reseed a whole pipeline per trial: the scene and every random generator in its transforms.
+
+``EnvBase.set_seed`` on a ``TransformedEnv`` seeds the base env only (TorchRL transforms have no seeding hook),
+so the segmenter's detector noise and the map's voxel subsampling would carry on from the previous episode and
+paired trials would see different noise per method. :func:`seed_pipeline` seeds them too, with the same
+convention as :func:`pushavoid_trl.transforms.make_perception_transforms` (the k-th seeded component in chain
+order gets ``seed + k``: segmenter ``seed``, map ``seed + 1``), so a reseeded env and a freshly built
+``make_env(..., seed=seed)`` draw the same noise.
+"""
+from __future__ import annotations
+
+from collections.abc import Iterator
+
+from torchrl.envs import EnvBase, Transform, TransformedEnv
+from torchrl.envs.transforms import Compose
+
+
+def _transforms(t: Transform | None) -> Iterator[Transform]:
+    if t is None:
+        return
+    if isinstance(t, Compose):
+        for c in t.transforms:
+            yield from _transforms(c)
+    else:
+        yield t
+
+
+def seeded_components(env: EnvBase) -> list:
+    """The objects of ``env``'s transform chain (outermost env last) that own a generator, in chain order:
+    any transform with ``set_seed``, or its ``segmenter`` with one."""
+    chain: list[Transform] = []
+    e = env
+    while isinstance(e, TransformedEnv):
+        chain = list(_transforms(e.transform)) + chain
+        e = e.base_env
+    out = []
+    for t in chain:
+        if callable(getattr(t, "set_seed", None)):
+            out.append(t)
+        elif callable(getattr(getattr(t, "segmenter", None), "set_seed", None)):
+            out.append(t.segmenter)
+    return out
+
+
+def seed_pipeline(env: EnvBase, seed: int, scene: bool = True) -> None:
+    """Seed the scene (``env.set_seed``, unless ``scene=False``: an env built with this seed already has it)
+    and every generator of the pipeline's transforms for one trial."""
+    if isinstance(seed, bool) or not isinstance(seed, int):
+        raise TypeError(f"seed must be an int, got {seed!r}")
+    if scene:
+        env.set_seed(seed)
+    for k, c in enumerate(seeded_components(env)):
+        c.set_seed(seed + k)
