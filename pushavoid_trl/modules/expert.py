@@ -44,8 +44,9 @@ and ``z``):
 Waypoints are connected by 0.01 m Cartesian primitives (the env's differential IK executes them): each
 step takes the primitive that best reduces the error to the current waypoint. The expert writes both forms
 of its action: the primitive index (``action_key``, for the raw env) and the preference vector
-(``pref_key``: +1 for the chosen primitive, -1 elsewhere), so that its data trains the preference actor
-directly.
+(``pref_key``, :func:`graded_preference`: +1 for the chosen primitive, every other Cartesian primitive graded by
+how far one step along it advances the current waypoint, -1 for the unchosen gripper commands), so that its
+data trains the preference actor directly and a shield that masks its first choice falls to its second.
 """
 from __future__ import annotations
 
@@ -59,7 +60,7 @@ from tensordict.nn import TensorDictModuleBase
 
 from pushavoid_trl.envs.orchard import scenarios as sc
 from pushavoid_trl.envs.orchard.task import BIN_POS, GRASPING, PLACING
-from pushavoid_trl.kinematics import CLOSE, OPEN, PRIMITIVE_DIRECTIONS, ArmKinematics
+from pushavoid_trl.kinematics import CLOSE, OPEN, PRIMITIVE_DIRECTIONS, STEP, ArmKinematics
 
 PAPER_PREGRASP_OFFSET = (0.45, 0.4)  # (back along the approach axis, below), paper section 2.4, metres
 PALM_RADIUS = 0.065  # the gripper's widest part (palm disc), as in ArmKinematics.capsules
@@ -76,6 +77,7 @@ class ExpertConfig:
     max_replans: int = 2  # blocked on the way in: back off and plan another path, at most this often
     recover_back: float = 0.12  # how far to back off along the approach axis (m)
     guide_sweep: bool = False  # rise to the guide point's height instead of sweep_overshoot (measured worse)
+    open_at_sweep: bool = False  # open at the top of the sweep and settle onto the axis open
     max_close_steps: int = 12  # closes at the fruit without a grasp: re-open and retry
     rigid_margin: float = 0.01  # required capsule clearance to rigid geometry (m): covers the 0.01 m staircase
     lift_back: float = 0.095  # TCP depth (m before the fruit) of the lift: the closed bundle's tip stays in
@@ -112,13 +114,32 @@ def preference_vector(index: torch.Tensor, n: int = 8) -> torch.Tensor:
     return torch.nn.functional.one_hot(index.long(), n).float() * 2.0 - 1.0
 
 
+MOTION_SCALE = 0.8  # graded motion preferences lie in [-0.8, 0.8]: below the chosen primitive's +1
+
+
+def graded_preference(index: int, error: np.ndarray | None, n: int = 8) -> torch.Tensor:
+    """The expert's ranking of the primitives (float32 (n,)): +1 for its choice; each other Cartesian
+    primitive ``k`` gets ``MOTION_SCALE * (|e| - |e - STEP d_k|) / STEP``, how far one step along it advances
+    the current target (``error`` = target - TCP), so that a shield that masks the first choice executes the
+    next-best move; the gripper primitives it did not choose get -1 (they do not advance a motion). With no
+    motion target (``error`` None) every other entry is -1 and the shield breaks the tie by margin."""
+    pref = torch.full((n,), -1.0)
+    if error is not None:
+        e = torch.as_tensor(np.asarray(error, dtype=np.float64))
+        step = PRIMITIVE_DIRECTIONS[:OPEN].double() * STEP
+        gain = (e.norm() - (e[None] - step).norm(dim=-1)) / STEP
+        pref[:OPEN] = (MOTION_SCALE * gain.clamp(-1.0, 1.0)).float()
+    pref[int(index)] = 1.0
+    return pref
+
+
 class PushAndGraspExpert(TensorDictModuleBase):
     """Privileged push-and-grasp demonstrator for one (unbatched) :class:`OrchardEnv`.
 
     Args:
         env: the raw orchard env (possibly the base env of a ``TransformedEnv``); read for privileged geometry.
         action_key: where the primitive index goes (``"action"`` for the raw env).
-        pref_key: where the preference vector (+1 chosen / -1 elsewhere) goes; e.g. ``"expert_action"``, or
+        pref_key: where the graded preference vector (+1 chosen, the rest ranked) goes; e.g. ``"expert_action"``, or
             ``"action"`` with ``action_key="expert_index"`` when the env expects the preference vector.
         config: :class:`ExpertConfig`.
     """
@@ -257,12 +278,20 @@ class PushAndGraspExpert(TensorDictModuleBase):
             pts.append(fruit - d_rise * h + (e_final + overshoot) * z)
             grip.append("closed")
             labels.append("sweep")
-        pts.append(fruit - d_rise * h + e_final * z)
-        grip.append("closed")
-        labels.append("axis")
-        pts.append(pts[-1])
-        grip.append("open")
-        labels.append("open")
+        if overshoot > 0 and self.cfg.open_at_sweep:
+            pts.append(pts[-1])  # open under the lifted branch, then settle onto the axis open
+            grip.append("open")
+            labels.append("open")
+            pts.append(fruit - d_rise * h + e_final * z)
+            grip.append("open")
+            labels.append("axis")
+        else:
+            pts.append(fruit - d_rise * h + e_final * z)
+            grip.append("closed")
+            labels.append("axis")
+            pts.append(pts[-1])
+            grip.append("open")
+            labels.append("open")
         grasp = fruit + e_final * z
         retreat = [grasp - d_rise * h, pts[2], pts[0]]
         return pts, grip, labels, grasp, retreat
@@ -336,8 +365,9 @@ class PushAndGraspExpert(TensorDictModuleBase):
         self._place = None
         self._planned = False
 
-    @staticmethod
-    def _greedy(error: np.ndarray) -> int:
+    def _greedy(self, error: np.ndarray) -> int:
+        """The primitive along the largest error axis; remembers the error for the preference ranking."""
+        self._last_err = np.asarray(error, dtype=np.float64).copy()
         axis = int(np.argmax(np.abs(error)))
         return axis * 2 + int(error[axis] < 0)
 
@@ -460,8 +490,10 @@ class PushAndGraspExpert(TensorDictModuleBase):
         fruit = td["info", "fruit_pos"].reshape(3).double().numpy()
         phase = int(td["task", "phase"].reshape(()))
         closure = float(td["gripper", "state"].reshape(()))
+        self._last_err = None
         a = self.act(tcp, fruit, phase, closure)
+        err = self._last_err if a < OPEN else None
         index = torch.tensor(a, dtype=torch.int64).reshape(td.batch_size)
         td.set(self.action_key, index)
-        td.set(self.pref_key, preference_vector(index))
+        td.set(self.pref_key, graded_preference(a, err).reshape(*td.batch_size, 8))
         return td
