@@ -68,7 +68,8 @@ def test_record_validation_names_the_episode():
         group_records([rec()], ("algo",))
 
 
-def _rollout(t=8, harvest_at=5, done_at=6, rigid_at=None, entrap_at=None, fruit_seen_at=2, planning=0.0):
+def _rollout(t=8, harvest_at=5, done_at=6, rigid_at=None, entrap_at=None, fruit_seen_at=2, planning=0.0,
+             severe_at=None):
     n = 16
     sim_time = torch.arange(1, t + 1, dtype=torch.float32)[:, None] * 0.05
     grasped = torch.zeros(t, 1, dtype=torch.bool)
@@ -82,6 +83,9 @@ def _rollout(t=8, harvest_at=5, done_at=6, rigid_at=None, entrap_at=None, fruit_
         rigid[rigid_at] = True
     if entrap_at is not None:
         entrap[entrap_at] = True
+    severe = torch.zeros(t, 1, dtype=torch.bool)
+    if severe_at is not None:
+        severe[severe_at] = entrap[severe_at] = True  # a severe entrapment is an entrapment
     done = torch.zeros(t, 1, dtype=torch.bool)
     done[done_at] = True
     sem = torch.zeros(t, n, 4)
@@ -90,7 +94,8 @@ def _rollout(t=8, harvest_at=5, done_at=6, rigid_at=None, entrap_at=None, fruit_
     valid[:, :4] = True
     if fruit_seen_at is not None:
         sem[fruit_seen_at:, 2, :] = torch.tensor([0.0, 0.8, 0.2, 0.0])
-    info = dict(grasped=grasped, harvested=harvested, rigid_contact=rigid, entrapment=entrap, sim_time=sim_time)
+    info = dict(grasped=grasped, harvested=harvested, rigid_contact=rigid, entrapment=entrap,
+                severe_entrapment=severe, sim_time=sim_time)
     planner = torch.zeros(t, 1)
     planner[0] = planning
     nxt = TensorDict(
@@ -110,10 +115,16 @@ def test_record_from_rollout_reads_the_info_keys():
 
 
 def test_record_from_rollout_collisions_failures_and_done_cut():
-    # entrapment counts as harmful; a failure runs to done, and steps after done are ignored
-    r = record_from_rollout(_rollout(harvest_at=None, done_at=4, entrap_at=2), method="td3", scenario="s", seed=0)
+    # severe entrapment counts as harmful; a failure runs to done, and steps after done are ignored
+    r = record_from_rollout(_rollout(harvest_at=None, done_at=4, severe_at=2), method="td3", scenario="s", seed=0)
     assert (r.harvested, r.harmful_collision, r.steps) == (False, True, 5)
     assert r.time_s == pytest.approx(5 * 0.05)
+    # a short (benign) entrapment is not a harmful collision (paper section 3.3: benign pushes do not count)
+    r = record_from_rollout(_rollout(entrap_at=2), method="td3", scenario="s", seed=0)
+    assert r.harvested and not r.harmful_collision
+    # rigid contact at any step before the harvest is harmful, not only at the last step
+    r = record_from_rollout(_rollout(rigid_at=1), method="td3", scenario="s", seed=0)
+    assert r.harvested and r.harmful_collision
     # a rigid contact after the episode's done is not this episode's
     r = record_from_rollout(_rollout(harvest_at=None, done_at=4, rigid_at=6), method="td3", scenario="s", seed=0)
     assert not r.harmful_collision
@@ -134,3 +145,17 @@ def test_record_from_rollout_localized_key_and_errors():
         record_from_rollout(td, method="a", scenario="s", seed=0, localized_key=("info", "localized"))
     with pytest.raises(ValueError, match="batch shape"):
         record_from_rollout(_rollout().unsqueeze(0), method="a", scenario="s", seed=0)
+
+
+def test_episode_any_covers_every_step_of_each_episode():
+    from pushavoid_trl.evaluation.metrics import episode_any
+
+    # two envs' trajectories interleaved in one flat batch; trajectory 7 collides at its first step only
+    flag = torch.tensor([1, 0, 0, 0, 0, 1, 0], dtype=torch.bool)
+    done = torch.tensor([0, 0, 1, 0, 1, 0, 1], dtype=torch.bool)
+    traj = torch.tensor([7, 8, 7, 8, 8, 9, 9])
+    assert episode_any(flag, done, traj).tolist() == [True, False, True]
+    # without ids: one env's consecutive steps, cut after each done
+    assert episode_any(flag, done).tolist() == [True, False, True]
+    with pytest.raises(ValueError, match="same length"):
+        episode_any(flag, done[:3])

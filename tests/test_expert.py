@@ -12,7 +12,10 @@ import pytest
 import torch
 
 from pushavoid_trl.envs import make_orchard_env
-from pushavoid_trl.modules.expert import ExpertConfig, PushAndGraspExpert, preference_vector
+from pushavoid_trl.kinematics import CLOSE, OPEN
+from pushavoid_trl.modules.expert import (
+    MOTION_SCALE, ExpertConfig, PushAndGraspExpert, graded_preference, preference_vector,
+)
 from pushavoid_trl.modules.pilot import ScriptedPilot
 
 SEEDS = range(10)
@@ -45,8 +48,9 @@ def _check_both_forms(td):
     pref = td["expert_action"]
     assert index.dtype == torch.int64 and index.shape == ()
     assert pref.shape == (8,) and pref.dtype == torch.float32
-    assert set(pref.tolist()) <= {-1.0, 1.0} and int((pref == 1).sum()) == 1
-    assert int(pref.argmax()) == int(index)
+    # a ranking, not +1/-1: the choice alone at +1, every other entry in [-1, 0.8]
+    assert int((pref == 1).sum()) == 1 and int(pref.argmax()) == int(index)
+    assert (pref[torch.arange(8) != index] <= MOTION_SCALE + 1e-6).all() and (pref >= -1).all()
 
 
 @pytest.fixture(scope="module")
@@ -79,6 +83,21 @@ def test_preference_vector_argmax_is_the_index():
     assert torch.equal(pref.argmax(-1), idx)
     assert torch.equal((pref == 1).sum(-1), torch.ones(8, dtype=torch.long))
     assert set(pref.unique().tolist()) == {-1.0, 1.0}
+
+
+def test_graded_preference_ranks_primitives_by_progress_towards_the_target():
+    err = np.array([0.05, -0.02, 0.0])  # target mostly along +x, a little along -y
+    pref = graded_preference(0, err)
+    assert int(pref.argmax()) == 0 and float(pref[0]) == 1.0
+    # masked +x, the next-best is -y (3), then the moves that do not help, then the ones that go backwards
+    order = torch.argsort(pref[1:6], descending=True) + 1
+    assert int(order[0]) == 3
+    assert float(pref[4]) == pytest.approx(float(pref[5]))  # up and down: equally useless
+    assert float(pref[3]) > float(pref[4]) > float(pref[2]) > float(pref[1])
+    assert float(pref[OPEN]) == float(pref[CLOSE]) == -1.0  # unchosen gripper commands do not advance a motion
+    # a gripper command: +1 there, every other primitive -1 (the shield breaks that tie by margin)
+    g = graded_preference(CLOSE, None)
+    assert float(g[CLOSE]) == 1.0 and set(g[torch.arange(8) != CLOSE].tolist()) == {-1.0}
 
 
 def test_keys_are_configurable_and_must_differ():

@@ -130,7 +130,9 @@ def test_entrapment_fires_when_a_branch_lies_between_the_fingers(env):
     physics.forward()
     td = _step(env, 6)
     assert bool(td["next", "info", "entrapment"])
-    assert task.reward_terms["r_danger"] == -task.reward_cfg.sigma_danger
+    # an entrapment onset: sigma_danger for the onset plus the per-step charge
+    r = task.reward_cfg
+    assert task.reward_terms["r_danger"] == pytest.approx(-(r.sigma_danger + r.danger_step))
     env.reset()
 
 
