@@ -43,8 +43,11 @@ def run_episode(env, policy, seed: int, max_steps: int = 600) -> dict:
             if bool(nxt["done"]) or steps >= max_steps:
                 break
             td = nxt
-    return {"harvested": bool(nxt["info", "harvested"]), "steps": steps, "entrapment": ent, "severe": sev,
-            "rigid": rig, "sim_time": float(nxt["info", "sim_time"]), "wall": time.perf_counter() - t0}
+    out = {"harvested": bool(nxt["info", "harvested"]), "steps": steps, "entrapment": ent, "severe": sev,
+           "rigid": rig, "sim_time": float(nxt["info", "sim_time"]), "wall": time.perf_counter() - t0}
+    if isinstance(policy, PushAndGraspExpert):  # the planned path's clearance to rigid geometry (m)
+        out["clearance"] = float(policy.plan_info.get("clearance", float("nan")))
+    return out
 
 
 def summarise(rows: list[dict]) -> dict:

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import time
 from collections.abc import Iterable
 
@@ -78,8 +79,10 @@ def run_episode(env, policy, seed: int, max_steps: int = 600) -> dict:
             "steps": len(flags["entrapment"]), "terms": terms, **flags}
 
 
-def replay_return(ep: dict, old: RewardConfig, new: RewardConfig) -> float:
-    """The return an episode recorded under ``old`` would have had under ``new`` (same trajectory)."""
+def replay_return(ep: dict, old: RewardConfig, new: RewardConfig, per_step: float | None = None) -> float:
+    """The return an episode recorded under ``old`` would have had under ``new`` (same trajectory: no policy
+    here reads the reward). ``per_step`` replaces the danger charge by that much per step in danger (the old,
+    literal reading of sigma_danger, which ``RewardConfig`` no longer expresses)."""
     t = ep["terms"]
     n = len(t["r_time"])
     scale = lambda k, a, b: np.asarray(t[k]) * (b / a if a else 0.0)  # noqa: E731
@@ -89,10 +92,41 @@ def replay_return(ep: dict, old: RewardConfig, new: RewardConfig) -> float:
     charged, prev = 0.0, False
     for e, r in zip(ep["entrapment"], ep["rigid_contact"]):
         d = bool(e or r)
-        c = new.danger(d, prev, charged)
+        c = (per_step * d) if per_step is not None else new.danger(d, prev, charged)
         charged += c
         prev = d
     return float(total - charged)
+
+
+# the danger charges compared in docs/learning_signal.md (same trajectories, returns replayed)
+CANDIDATES = {
+    "5 per step (the old charge)": (RewardConfig(), 5.0),
+    "onset 5 + 0.25/step, no cap": (RewardConfig(danger_cap=math.inf), None),
+    "onset 5 + 0.25/step, cap 20 (default)": (RewardConfig(), None),
+    "onset 5 + 1/step, cap 20": (RewardConfig(danger_step=1.0), None),
+    "onset 5 + 0.25/step, cap 40": (RewardConfig(danger_cap=40.0), None),
+}
+
+
+def compare(episodes: Iterable[dict], recorded: RewardConfig) -> str:
+    """Replay every dumped episode under each candidate danger charge and check the two properties."""
+    eps = list(episodes)
+    worst = max((abs(replay_return(e, recorded, recorded) - e["return"]) for e in eps), default=0.0)
+    if worst > 1e-3:  # the replay must reproduce the recorded returns before it says anything about others
+        raise ValueError(f"replay differs from the recorded returns by {worst:.4f}: dump not from {recorded}")
+    lines = ["| danger charge | expert mean | min harvested expert | max non-harvested idle/random/pilot | "
+             "expert - idle | mean harvested pilot |", "|---|---|---|---|---|---|"]
+    for name, (cfg, per_step) in CANDIDATES.items():
+        r = {id(e): replay_return(e, recorded, cfg, per_step) for e in eps}
+        ex = [r[id(e)] for e in eps if e["policy"] == "expert"]
+        hx = [r[id(e)] for e in eps if e["policy"] == "expert" and e["harvested"]]
+        other = [r[id(e)] for e in eps if e["policy"] != "expert" and not e["harvested"]]
+        idle = [r[id(e)] for e in eps if e["policy"] == "idle"]
+        hp = [r[id(e)] for e in eps if e["policy"] == "pilot" and e["harvested"]]
+        f = lambda xs, fn: f"{fn(xs):.1f}" if xs else "-"  # noqa: E731
+        lines.append(f"| {name} | {f(ex, np.mean)} | {f(hx, min)} | {f(other, max)} | "
+                     f"{np.mean(ex) - np.mean(idle):.1f} | {f(hp, np.mean)} |")
+    return "\n".join(lines)
 
 
 def table(episodes: Iterable[dict]) -> str:
@@ -130,11 +164,16 @@ def main() -> None:
     ap.add_argument("--policies", nargs="+", default=list(POLICIES), choices=POLICIES)
     ap.add_argument("--dump", help="append one JSON line per episode to this file")
     ap.add_argument("--table", help="print the table of a dump file and exit (no simulation)")
+    ap.add_argument("--compare", action="store_true",
+                    help="with --table: also replay the dumped episodes under the candidate danger charges")
     args = ap.parse_args()
     torch.set_num_threads(1)
     if args.table:
         with open(args.table) as f:
-            print(table(json.loads(line) for line in f if line.strip()))
+            eps = [json.loads(line) for line in f if line.strip()]
+        print(table(eps))
+        if args.compare:  # the dump was recorded under the default RewardConfig
+            print("\n" + compare(eps, RewardConfig()))
         return
     episodes = []
     t0 = time.perf_counter()

@@ -78,11 +78,9 @@ class ExpertConfig:
     recover_back: float = 0.12  # how far to back off along the approach axis (m)
     guide_sweep: bool = False  # rise to the guide point's height instead of sweep_overshoot (measured worse)
     open_at_sweep: bool = False  # open at the top of the sweep and settle onto the axis open
+    open_below: bool = False  # open under the branches and rise into them open
     max_close_steps: int = 12  # closes at the fruit without a grasp: re-open and retry
     rigid_margin: float = 0.01  # required capsule clearance to rigid geometry (m): covers the 0.01 m staircase
-    shield_block_steps: int = 3  # the shield masked this many choices in a row: re-plan with a wider margin
-    shield_margin_step: float = 0.02  # how much wider (m) each such re-plan asks the clearance to be
-    max_margin: float = 0.07  # at most this clearance (m)
     lift_back: float = 0.095  # TCP depth (m before the fruit) of the lift: the closed bundle's tip stays in
                               # front of the fruit (0.035 m finger reach + 0.009 m finger radius + 0.045 m fruit)
 
@@ -277,11 +275,23 @@ class PushAndGraspExpert(TensorDictModuleBase):
         pts = [tcp + e_pass * z, fruit - a * h + e_pass * z, fruit - d_rise * h + e_pass * z]
         grip = ["closed", "closed", "closed"]
         labels = ["descend", "pregrasp", "under" if e_pass < 0 else "pass"]
-        if overshoot > 0:
+        if overshoot > 0 and not (e_pass < 0 and self.cfg.open_below):
             pts.append(fruit - d_rise * h + (e_final + overshoot) * z)
             grip.append("closed")
             labels.append("sweep")
-        if overshoot > 0 and self.cfg.open_at_sweep:
+        if e_pass < 0 and self.cfg.open_below:
+            # open under the branches, then rise open: the top finger, the gripper's highest point, lifts them
+            pts.append(pts[-1])
+            grip.append("open")
+            labels.append("open")
+            if overshoot > 0:
+                pts.append(fruit - d_rise * h + (e_final + overshoot) * z)
+                grip.append("open")
+                labels.append("sweep")
+            pts.append(fruit - d_rise * h + e_final * z)
+            grip.append("open")
+            labels.append("axis")
+        elif overshoot > 0 and self.cfg.open_at_sweep:
             pts.append(pts[-1])  # open under the lifted branch, then settle onto the axis open
             grip.append("open")
             labels.append("open")
@@ -343,7 +353,7 @@ class PushAndGraspExpert(TensorDictModuleBase):
         clear = self.path_clearance(np.concatenate(all_pts), np.concatenate(all_cl))
         mins = np.array([clear[o:o + n].min() for o, n in spans])
         cost = np.array([2 * abs(c[2]) + abs(c[0] - default[0]) + 0.1 * abs(default[1] - c[1]) for c in cands])
-        ok = mins >= self._margin
+        ok = mins >= cfg.rigid_margin
         best = int(np.argmin(np.where(ok, cost, np.inf))) if ok.any() else int(np.argmax(mins))
         pts, grip, labels, grasp, retreat = built[best]
         self.waypoints = list(zip(pts, grip, labels))
@@ -355,8 +365,6 @@ class PushAndGraspExpert(TensorDictModuleBase):
     # --------------------------------------------------------------------------------------- control
     def _reset_episode(self):
         self._scene = self._task.scene
-        self._margin = self.cfg.rigid_margin
-        self._blocked = 0
         self._wp = 0
         self._replans = 0
         self._excluded: set = set()
@@ -497,22 +505,6 @@ class PushAndGraspExpert(TensorDictModuleBase):
         closure = float(td["gripper", "state"].reshape(()))
         self._last_err = None
         a = self.act(tcp, fruit, phase, closure)
-        mask = td.get("action_mask", None)  # present behind the pipeline's shield
-        en_route = phase < GRASPING and self._recover is None and self._wp < len(self.waypoints) - 2
-        if mask is not None and en_route:  # still on the way to the branches: a new path is cheap
-            self._blocked = 0 if bool(mask.reshape(-1)[a]) else self._blocked + 1
-            if self._blocked >= self.cfg.shield_block_steps and self._margin < self.cfg.max_margin - 1e-9:
-                # the shield's look-ahead (perceived map, k-sigma margin) is stricter than our 1 cm: keep further
-                # from the rigid geometry, from where we are, rather than oscillate against the mask
-                self._margin = min(self._margin + self.cfg.shield_margin_step, self.cfg.max_margin)
-                self._blocked = 0
-                self.plan(tcp, fruit)
-                self._wp = -1
-                self._next_wp()
-                self._recover = None
-                self._open_tries = self._closes = 0
-                self._last_err = None
-                a = self.act(tcp, fruit, phase, closure)
         err = self._last_err if a < OPEN else None
         index = torch.tensor(a, dtype=torch.int64).reshape(td.batch_size)
         td.set(self.action_key, index)
