@@ -108,7 +108,7 @@ def collect(cfg) -> dict:
             if scenario not in envs:
                 if cfg.pipeline == "full":
                     # perception and shield on: the stored observation is the 425-d state the actor sees, and
-                    # the expert's +1/-1 preference vector is the action that the shield executes
+                    # the expert's graded preference vector is the action that the shield executes
                     envs[scenario] = pushavoid_trl.make_env(scenario, seed=cfg.seed, max_steps=cfg.max_steps,
                                                             shield=True, action="preference")
                     experts[scenario] = PushAndGraspExpert(envs[scenario], action_key="expert_index",

@@ -77,8 +77,8 @@ class ExpertConfig:
     max_replans: int = 2  # blocked on the way in: back off and plan another path, at most this often
     recover_back: float = 0.12  # how far to back off along the approach axis (m)
     guide_sweep: bool = False  # rise to the guide point's height instead of sweep_overshoot (measured worse)
-    open_at_sweep: bool = False  # open at the top of the sweep and settle onto the axis open
-    open_below: bool = False  # open under the branches and rise into them open
+    open_at_sweep: bool = False  # open at the top of the sweep, settle onto the axis open (measured worse)
+    open_below: bool = False  # open under the branches and rise into them open (measured worse)
     max_close_steps: int = 12  # closes at the fruit without a grasp: re-open and retry
     rigid_margin: float = 0.01  # required capsule clearance to rigid geometry (m): covers the 0.01 m staircase
     lift_back: float = 0.095  # TCP depth (m before the fruit) of the lift: the closed bundle's tip stays in
