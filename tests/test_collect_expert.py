@@ -39,7 +39,8 @@ def test_full_pipeline_collection_stores_the_425_observation_and_the_preference_
     data = rb[:]
     assert data["observation"].shape[1:] == (425,) and torch.isfinite(data["observation"]).all()
     a = data["action"]
-    assert a.shape[1:] == (8,) and set(a.unique().tolist()) <= {-1.0, 1.0}
+    # the expert's graded preference vector: its choice alone at +1, the rest ranked in [-1, 0.8]
+    assert a.shape[1:] == (8,) and (a >= -1).all() and ((a == 1).sum(-1) == 1).all()
     assert (a.argmax(-1) == data["expert_index"].reshape(-1)).all()
     assert "camera" not in data.keys() and "gaussians" not in data.keys()
 
