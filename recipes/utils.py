@@ -37,6 +37,8 @@ from pushavoid_trl.checkpoint import git_revision, latest_checkpoint, load_check
 from pushavoid_trl.checkpoint import save_checkpoint, set_rng_state  # noqa: F401
 from pushavoid_trl.distributed import ray_init_config
 from pushavoid_trl.pipeline import REPLAY_EXCLUDED_KEYS
+from pushavoid_trl.evaluation.metrics import episode_any
+from pushavoid_trl.evaluation.seeding import seed_pipeline
 
 ALGOS = LEARNED
 COLLECTORS = ("single", "multi", "ray")
@@ -272,10 +274,11 @@ def episode_stats(batch: TensorDictBase, cfg: DictConfig) -> dict[str, list[floa
         return stats
     stats["return"] = batch.get(("next", "episode_reward")).reshape(batch.shape)[done].tolist()
     stats["length"] = batch.get(("next", "step_count")).reshape(batch.shape)[done].float().tolist()
+    traj = batch.get(("collector", "traj_ids"), default=None)
     for name, key in (("success", cfg.env.success_key), ("collision", cfg.env.collision_key)):
         flag = _flag(batch, list(key))
-        if flag is not None:
-            stats[name] = flag[done].float().tolist()
+        if flag is not None:  # any step of the episode, not only its last one
+            stats[name] = episode_any(flag, done, traj).float().tolist()
     return stats
 
 
@@ -286,7 +289,7 @@ def evaluate(cfg: DictConfig, env: EnvBase, policy: nn.Module) -> dict[str, floa
     returns, successes, collisions, lengths = [], [], [], []
     with set_exploration_type(ExplorationType.DETERMINISTIC):
         for i in range(int(cfg.eval.episodes)):
-            env.set_seed(base + i)
+            seed_pipeline(env, base + i)  # the scene and the detector/map noise: the same trial every time
             td = env.rollout(int(cfg.env.max_steps), policy, break_when_any_done=True)
             returns.append(td.get(("next", "reward")).sum().item())
             lengths.append(float(td.shape[-1]))
