@@ -107,7 +107,7 @@ def make_orchard_env(scenario: str, seed: int, **kw):
     return ToyOrchardEnv(scenario, seed, **kw)
 
 
-def load_policy(method: str, *, env, checkpoint, seed):
+def load_policy(method: str, *, env, checkpoint, seed, planner=None):
     if method != "rrt_connect":
         raise ValueError(f"toy loader has no {method!r}")
     planner = RRTConnectPlanner(capsules, [-0.6] * 3 + [-3.2], [0.6] * 3 + [3.2], time_limit_s=2.0)

@@ -20,7 +20,9 @@ import numpy as np
 
 from pushavoid_trl.evaluation.metrics import TIME_BASES, EpisodeRecord, fruit_seen, record_from_rollout
 
-METHODS = ("ae_td3", "td3", "dqn", "rrt_connect", "expert", "ddpg", "sac")
+# rrt_connect_push: the earlier RRT baseline (planned pre-grasp, straight final approach), an extra; not default
+METHODS = ("ae_td3", "td3", "dqn", "rrt_connect", "expert", "ddpg", "sac", "rrt_connect_push")
+RRT_METHODS = ("rrt_connect", "rrt_connect_push")  # these take the config's ``planner.<method>`` block
 LEARNED = ("ae_td3", "td3", "dqn", "ddpg", "sac")  # these load a checkpoint
 SCENARIOS = ("single_flexible", "multi_flexible", "rigid", "hybrid")
 
@@ -35,6 +37,7 @@ class EpisodeSpec:
     checkpoint: str | None
     record_video: bool
     options: Mapping = field(default_factory=dict)  # the config's ``episode`` block, passed through
+    planner: Mapping = field(default_factory=dict)  # RRT methods: the config's ``planner.<method>`` block
 
 
 @dataclass
@@ -42,6 +45,7 @@ class EpisodeOutcome:
     record: EpisodeRecord
     camera_frames: list | None = None  # (H, W, 3) uint8 images (e.g. figures.colorize_depth), one per step
     map_frames: list | None = None  # (h, w, 3) uint8 map renders (figures.render_gaussian_obs), one per step
+    planner: dict | None = None  # RRT methods: failed, reason, n_plans at the episode's end (planner.csv)
 
 
 EpisodeFn = Callable[[EpisodeSpec], EpisodeOutcome]
@@ -97,7 +101,8 @@ def make_specs(cfg: Mapping) -> list[EpisodeSpec]:
             for m in cfg["methods"]:
                 ckpt = overrides.get(m) or (str(ckpt_dir / f"{m}.pt") if m in LEARNED else None)
                 specs.append(EpisodeSpec(m, s, i, seed, int(cfg["max_steps"]), ckpt,
-                                         bool(cfg.get("video", True)) and i == 0, dict(cfg.get("episode") or {})))
+                                         bool(cfg.get("video", True)) and i == 0, dict(cfg.get("episode") or {}),
+                                         dict((cfg.get("planner") or {}).get(m) or {}) if m in RRT_METHODS else {}))
     return specs
 
 
@@ -193,6 +198,14 @@ def run_evaluation(cfg: Mapping, run_dir: str | Path, episode_fn: EpisodeFn | No
     records = [o.record for o in outcomes]
     methods, scenarios = list(cfg["methods"]), list(cfg["scenarios"])
     paths = {"records.csv": write_records(records, run_dir / "records.csv")}
+    rows = [dict(method=s.method, scenario=s.scenario, trial=s.trial, seed=s.seed, **o.planner)
+            for s, o in zip(specs, outcomes) if o.planner is not None]
+    if rows:  # why each RRT episode ended: no path versus a path and a missed grasp (docs/rrt_connect.md)
+        with open(run_dir / "planner.csv", "w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=list(rows[0]))
+            w.writeheader()
+            w.writerows(rows)
+        paths["planner.csv"] = run_dir / "planner.csv"
     kw = dict(methods=methods, reference=cfg["reference"], alpha=float(cfg.get("alpha", 0.05)),
               time_basis=cfg["time_basis"])
     paths |= write_tables(records, run_dir, scenarios=scenarios, **kw)
@@ -243,7 +256,8 @@ def orchard_episode(spec: EpisodeSpec) -> EpisodeOutcome:
     if spec.checkpoint is not None and not Path(spec.checkpoint).is_file():
         raise FileNotFoundError(f"{spec.method}: checkpoint {spec.checkpoint} does not exist")
     env = make_env(spec.method, spec.scenario, spec.seed, **dict(spec.options))
-    policy = load_policy(spec.method, env=env, checkpoint=spec.checkpoint, seed=spec.seed)
+    extra = {"planner": dict(spec.planner)} if spec.method in RRT_METHODS else {}
+    policy = load_policy(spec.method, env=env, checkpoint=spec.checkpoint, seed=spec.seed, **extra)
     steps, cams, maps = [], [], []
     try:
         with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
@@ -267,6 +281,17 @@ def orchard_episode(spec: EpisodeSpec) -> EpisodeOutcome:
                 td = step_mdp(td)
     finally:
         env.close()
-    record = record_from_rollout(torch.stack(steps), method=spec.method, scenario=spec.scenario,
+    rollout = torch.stack(steps)
+    record = record_from_rollout(rollout, method=spec.method, scenario=spec.scenario,
                                  seed=spec.seed, localized_key=("eval", "localized"))
-    return EpisodeOutcome(record, cams or None, maps or None)
+    info = None
+    if ("planner", "reason") in rollout.keys(True):
+        from pushavoid_trl.planners.rrt_connect import REASONS
+
+        last = rollout[-1]["planner"]
+        info = dict(failed=bool(last["failed"].any()), reason=REASONS[int(last["reason"].reshape(-1)[0])] or "none",
+                    n_plans=int(last["n_plans"].reshape(-1)[0]), planning_s=float(rollout["planner", "time_s"].sum()))
+        if "blockers" in last.keys():  # Gaussians blocking the goal set, per map class (a diagnostic)
+            info |= dict(zip(("block_other", "block_fruit", "block_flexible", "block_rigid"),
+                             (int(v) for v in last["blockers"].reshape(-1)[:4])))
+    return EpisodeOutcome(record, cams or None, maps or None, info)

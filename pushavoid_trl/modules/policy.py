@@ -21,10 +21,11 @@ METHOD_ENV = {
     "sac": dict(shield=False, action="preference"),
     "dqn": dict(shield=False, action="index"),
     "rrt_connect": dict(shield=False, action="preference"),
+    "rrt_connect_push": dict(shield=False, action="preference"),
     "expert": dict(shield=True, action="preference"),
 }
 
-__all__ = ["LEARNED", "METHOD_ENV", "build_actor", "load_actor", "load_policy", "make_method_env"]
+__all__ = ["LEARNED", "METHOD_ENV", "PRIVILEGED_METHODS", "RRT_METHODS", "build_actor", "load_actor", "load_policy", "make_method_env"]
 
 
 def make_method_env(method: str, scenario: str, seed: int, **options: Any) -> EnvBase:
@@ -36,73 +37,58 @@ def make_method_env(method: str, scenario: str, seed: int, **options: Any) -> En
     return make_env(scenario, seed, **{**METHOD_ENV[method], **options})
 
 
-def _rrt_connect_policy(env: EnvBase, seed: int) -> TensorDictModuleBase:
-    """RRT-Connect to the pre-grasp configuration over the robot's own Gaussian map, every Gaussian an obstacle.
+# The two RRT-Connect baselines and the defaults of each (``planner.<method>`` in recipes/conf/evaluate.yaml
+# overrides them key by key). ``rrt_connect`` is the paper's; ``rrt_connect_push`` the earlier, labelled extra.
+RRT_METHODS = ("rrt_connect", "rrt_connect_push")
+RRT_DEFAULTS: dict[str, dict[str, Any]] = {
+    "rrt_connect": dict(variant="whole"),
+    # the earlier baseline's planner: bounding spheres at 3 sigma, no clearance, 4-D, one plan, 2 s cap
+    "rrt_connect_push": dict(variant="push", obstacle_model="sphere", k_sigma=3.0, clearance_m=0.0,
+                             resolution=0.005, replan_budget=1, plan_wall_limit_s=2.0),
+}
+# Methods that read privileged state by design: the scripted expert (a demonstrator for AE-TD3's buffer and a
+# reference, never a baseline). tests/test_privileged_state.py proves every other method runs without it.
+PRIVILEGED_METHODS = ("expert",)
 
-    The goal (the fruit, hence the pre-grasp pose) is the simulator's fruit position: generous to the baseline,
-    whose failures then come from planning around the map, not from localisation. The fruit's own Gaussians
-    are the target, not obstacles (no planner could reach a goal it must avoid); every other Gaussian,
-    flexible or rigid, is an obstacle. The goal is the collision-free pre-grasp pose nearest the fruit among
-    standoffs of 0.12-0.38 m on the approach ray and lateral/vertical offsets of up to 8 cm from it; from there
-    the policy approaches the fruit in a straight line (see ``RRTConnectPolicy``)."""
+
+def _rrt_connect_policy(env: EnvBase, seed: int, method: str = "rrt_connect",
+                        planner: dict[str, Any] | None = None) -> TensorDictModuleBase:
+    """RRT-Connect over the robot's own Gaussian map, to the fruit centre the map gives (``ProprioState``'s
+    estimate), every Gaussian but the target fruit's an obstacle (see ``planners.rrt_connect.GraspRRTPolicy``).
+
+    ``planner`` is the method's config block (``RRTConfig`` keys) over :data:`RRT_DEFAULTS`. The policy never
+    holds the env's task: ``goal_source="simulator"`` (a diagnostic that reproduces the old privileged goal)
+    is the only option that reads the scene, and it is refused unless asked for.
+    """
     import numpy as np
 
     from pushavoid_trl.envs.orchard.task import BIN_POS
     from pushavoid_trl.kinematics import ArmKinematics
     from pushavoid_trl.perception.classes import FRUIT
-    from pushavoid_trl.planners.rrt_connect import RRTConnectPlanner, RRTConnectPolicy
+    from pushavoid_trl.planners.rrt_connect import GraspRRTPolicy, RRTConfig, RRTConnectPlanner
 
-    task = env.base_env.task if hasattr(env, "base_env") else env.task
+    if method not in RRT_METHODS:
+        raise ValueError(f"unknown RRT method {method!r}; expected one of {RRT_METHODS}")
+    cfg = RRTConfig.from_mapping({**RRT_DEFAULTS[method], **dict(planner or {})})
     kin = ArmKinematics()
+    rrt = RRTConnectPlanner(lambda q: kin.capsules(q, 0.0), kin.lower.numpy(), kin.upper.numpy(),
+                            k_sigma=cfg.k_sigma, resolution=cfg.resolution, time_limit_s=cfg.plan_wall_limit_s,
+                            obstacle_model=cfg.obstacle_model, clearance=cfg.clearance_m,
+                            max_checks=cfg.max_checks_per_plan, fixed_wrist=cfg.variant == "whole")
 
-    class _FreshEpisode(TensorDictModuleBase):
-        """A new plan per episode: the scene (and its fruit) is only known once the env has reset."""
+    def ik(tcp: np.ndarray, wrist: float) -> np.ndarray:
+        """Closed-form TCP -> joints for the RPPR arm (the TCP sits on the wrist's roll axis)."""
+        q = np.stack([kin.observation_configuration(p, standoff=0.0) for p in np.asarray(tcp).reshape(-1, 3)])
+        q[:, 3] = wrist
+        return q
 
-        in_keys = [("arm", "ee_pos")]
-        out_keys = ["action"]
-
-        def __init__(self):
-            super().__init__()
-            self._scene, self._inner = None, None
-
-        def forward(self, td):
-            if task.scene is not self._scene:
-                self._scene = task.scene
-                fruit = np.asarray(task.scene.fruit, float)
-                planner = RRTConnectPlanner(lambda q: kin.capsules(q, 0.0), kin.lower.numpy(), kin.upper.numpy())
-                g = td.get("gaussians")
-                obstacles = g.copy().set("valid", g.get("valid") & (g.get("sem").argmax(-1) != FRUIT))
-                goal = self._free_pregrasp(planner, obstacles, fruit)
-                self._inner = RRTConnectPolicy(lambda q: kin.ee_pose(q)[..., :3, 3], fruit, BIN_POS + [0, 0, 0.6],
-                                               planner=planner, goal_config=goal, seed=seed, output="preference")
-                plan_td = td.copy()  # shallow: only the map's valid mask differs, for the planner
-                plan_td.set("gaussians", obstacles)
-                out = self._inner(plan_td)
-                td.update(out.select(*self._inner.out_keys, strict=False))
-                return td
-            return self._inner(td)
-
-        @staticmethod
-        def _free_pregrasp(planner, obstacles, fruit: np.ndarray) -> np.ndarray:
-            mean, bound = planner.obstacles(obstacles)
-            horiz = np.append(fruit[:2] / np.linalg.norm(fruit[:2]), 0.0)
-            side = np.array([-horiz[1], horiz[0], 0.0])
-            cands, dists = [], []
-            for standoff in np.arange(0.12, 0.381, 0.02):
-                for dy in (0.0, -0.04, 0.04, -0.08, 0.08):
-                    for dz in (0.0, -0.04, 0.04, -0.08, 0.08):
-                        p = fruit - horiz * standoff + side * dy + np.array([0.0, 0.0, dz])
-                        cands.append(kin.observation_configuration(p + horiz * standoff, standoff=standoff))
-                        dists.append(np.linalg.norm(p - fruit))
-            q = torch.tensor(np.stack(cands), dtype=torch.float32)
-            free = ~planner.collides(q, mean, bound)
-            if not bool(free.any()):
-                return cands[0]  # nothing is free: RRT-Connect will report the failure itself
-            order = np.argsort(np.where(free.numpy(), np.asarray(dists), np.inf))
-            return cands[int(order[0])]
-
-    return _FreshEpisode()
-
+    true_fruit = None
+    if cfg.goal_source == "simulator":
+        task = env.base_env.task if hasattr(env, "base_env") else env.task
+        true_fruit = lambda: np.asarray(task.scene.fruit, float)  # noqa: E731  (diagnostic only)
+    return GraspRRTPolicy(rrt, lambda q: kin.ee_pose(q)[..., :3, 3], ik, BIN_POS + np.array([0.0, 0.0, 0.6]),
+                          config=cfg, seed=seed, output=METHOD_ENV[method]["action"], fruit_class=FRUIT,
+                          true_fruit=true_fruit)
 
 
 def build_actor(algo: str, obs_dim: int, action_spec, model_cfg: dict[str, Any], *, action_mask: bool = False):
@@ -133,15 +119,16 @@ def load_actor(checkpoint: str | Path, env: EnvBase) -> tuple[TensorDictModuleBa
     return actor, saved
 
 
-def load_policy(method: str, *, env: EnvBase, checkpoint: str | Path | None, seed: int = 0) -> TensorDictModuleBase:
+def load_policy(method: str, *, env: EnvBase, checkpoint: str | Path | None, seed: int = 0,
+                planner: dict[str, Any] | None = None) -> TensorDictModuleBase:
     """The evaluator's hook (``pushavoid_trl.evaluation.runner.orchard_episode``) for learned methods.
 
     The evaluator runs it under ``ExplorationType.DETERMINISTIC``: the TD3-family actors have no
     noise in them, SAC takes its TanhNormal's deterministic action, DQN is greedy. ``seed`` is unused:
-    a deterministic actor has nothing to seed.
+    a deterministic actor has nothing to seed. ``planner`` is the RRT methods' config block (``RRTConfig`` keys).
     """
-    if method == "rrt_connect":
-        return _rrt_connect_policy(env, seed)
+    if method in RRT_METHODS:
+        return _rrt_connect_policy(env, seed, method, planner)
     if method == "expert":
         from pushavoid_trl.modules.expert import PushAndGraspExpert
 

@@ -1,5 +1,5 @@
 # Evaluation protocol of paper section 3.3: every method on the same paired scenes, 20 trials per scenario.
-methods: [ae_td3, td3, dqn, rrt_connect]      # also: expert, ddpg, sac
+methods: [ae_td3, td3, dqn, rrt_connect]      # also: expert, ddpg, sac, rrt_connect_push (extra baseline)
 scenarios: [single_flexible, multi_flexible, rigid, hybrid]
 trials: 20
 seed: 0                                        # trial i of a scenario gets the same scene for every method
@@ -16,6 +16,16 @@ checkpoints_dir: assets/checkpoints            # <dir>/<method>.pt for the learn
 checkpoints: {}                                # per-method override, e.g. checkpoints.td3=/path/td3.pt
 episode_fn: pushavoid_trl.evaluation.runner:orchard_episode
 episode: {}                                    # extra keyword arguments for make_orchard_env
+planner:                                       # RRT-Connect baselines (planners.rrt_connect.RRTConfig; docs/rrt_connect.md)
+  rrt_connect:                                 # the paper's: perceived goal, whole path to the grasp pose planned
+    replan_budget: 5                           # plans per episode, the first included
+    time_budget_s: 10.0                        # charged planning seconds per episode
+    time_charge: fixed                         # fixed (plan_cost_s per plan, deterministic) | wall (measured)
+    plan_cost_s: 0.5
+    max_checks_per_plan: 20000                 # each solve's deterministic budget (state-validity checks)
+  rrt_connect_push:                            # extra, labelled: planned pre-grasp, straight final approach
+    time_charge: fixed
+    plan_cost_s: 0.5
 run_dir: null                                  # default: Hydra's run folder below
 
 hydra:
