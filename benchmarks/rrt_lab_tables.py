@@ -11,7 +11,7 @@ from collections import Counter
 from pathlib import Path
 
 from pushavoid_trl.evaluation.metrics import EpisodeRecord
-from pushavoid_trl.evaluation.tables import pooled_table, scenario_table
+from pushavoid_trl.evaluation.tables import scenario_table
 
 PAPER_RRT = dict(harvest=53.8, collision=27.9, time=14.83)  # Table 4 / Figure 12, lab pooled
 SCENARIOS = ("single_flexible", "multi_flexible", "rigid", "hybrid")
@@ -43,9 +43,8 @@ def main(root: Path) -> str:
     recs, plans = load(root)
     scen = [s for s in SCENARIOS if any(r.scenario == s for r in recs)]
     methods = [m for m in METHODS if any(r.method == m for r in recs)]
-    pooled = pooled_table(recs, methods=methods, reference=methods[0], alpha=0.05, time_basis="localized")
-    t3 = scenario_table(recs, methods, scen, "localized")
-    lines = [f"# RRT-Connect baselines, lab scenarios {scen}, {len(recs) // max(len(methods), 1)} paired trials each method",
+    t3 = scenario_table(recs, methods, scen, "localized")  # the evaluator's own Table 3 (Wilson CIs)
+    lines = [f"# RRT-Connect baselines, lab scenarios {scen}, {len(recs) // max(len(methods), 1)} paired episodes per method",
              "", "## Pooled (beside the paper's RRT row)", "",
              "| method | n | harvest % | grasp % | harmful collision % (of harvests) | time s (localized) |",
              "|---|---|---|---|---|---|",
@@ -97,9 +96,7 @@ def main(root: Path) -> str:
             lines.append(f"| {m} | of the goal_in_collision: blocked by flexible Gaussians only | {fl_only} | | |")
     out = "\n".join(lines) + "\n"
     (root / "summary.md").write_text(out)
-    with open(root / "table3.md", "w") as f:
-        f.write(t3.to_markdown() if hasattr(t3, "to_markdown") else str(t3))
-    del pooled
+    t3.to_csv(root / "table3.csv")
     return out
 
 
