@@ -6,6 +6,8 @@ simulator's fruit and branches) raises if touched while the policy runs. The met
 afterwards (the record is built from them). The scripted expert is the one method that reads the scene by
 design (``PRIVILEGED_METHODS``): the same guard must catch it, which shows the guard works.
 """
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
@@ -15,6 +17,7 @@ pytest.importorskip("mujoco")
 from pushavoid_trl.evaluation import runner  # noqa: E402
 from pushavoid_trl.modules import policy as policy_mod  # noqa: E402
 
+ROOT = Path(__file__).resolve().parents[1]
 STEPS = 6  # enough for every policy to act (RRT: look, plan, follow); the guard is on every call
 
 
@@ -60,8 +63,8 @@ def _guarded_loader(calls: list):
 EVALUATED = [m for m in runner.METHODS if m not in policy_mod.PRIVILEGED_METHODS]
 
 
-def _spec(method, tmp=None):
-    ckpt = f"assets/checkpoints/{method}.pt" if method in runner.LEARNED else None
+def _spec(method):
+    ckpt = str(ROOT / "assets" / "checkpoints" / f"{method}.pt") if method in runner.LEARNED else None
     return runner.EpisodeSpec(method, "hybrid", 0, runner.paired_seed(0, "hybrid", 1), STEPS, ckpt, False, {}, {})
 
 
@@ -71,7 +74,7 @@ def test_registry_lists_every_method_the_pipeline_knows():
     # the default evaluation holds no privileged method
     import yaml
 
-    with open("recipes/conf/evaluate.yaml") as f:
+    with open(ROOT / "recipes" / "conf" / "evaluate.yaml") as f:
         default = yaml.safe_load(f)["methods"]
     assert not set(default) & set(policy_mod.PRIVILEGED_METHODS) and "rrt_connect_push" not in default
 
