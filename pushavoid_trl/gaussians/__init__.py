@@ -1,4 +1,4 @@
-"""The semantic Gaussian map: construction and fusion (map), splatting (render), queries (geometry)."""
+"""The semantic Gaussian map: construction and fusion (map), splatting (render), queries (geometry), PLY export (ply)."""
 from pushavoid_trl.gaussians.geometry import estimate_fruit_center, min_distance_to_class
 from pushavoid_trl.gaussians.map import (
     MAP_KEYS,
@@ -8,6 +8,7 @@ from pushavoid_trl.gaussians.map import (
     sigma_axial,
     update_map,
 )
+from pushavoid_trl.gaussians.ply import export_ply, read_ply
 from pushavoid_trl.gaussians.render import RenderConfig, pool_render, render_gaussians
 
 __all__ = [
@@ -16,9 +17,11 @@ __all__ = [
     "RenderConfig",
     "empty_map",
     "estimate_fruit_center",
+    "export_ply",
     "min_distance_to_class",
     "one_shot_covariance",
     "pool_render",
+    "read_ply",
     "render_gaussians",
     "sigma_axial",
     "update_map",
