@@ -12,7 +12,10 @@ from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 
 from _fake_episodes import fake_episode
+from pushavoid_trl.evaluation.figures import video_extension
 from pushavoid_trl.evaluation.runner import check_config, make_specs, run_evaluation
+from pushavoid_trl.evaluation.video import ThirdPersonCamera, ThirdPersonUnavailable, read_video
+from pushavoid_trl.gaussians import read_ply
 
 ROOT = Path(__file__).resolve().parents[1]
 CONF = ROOT / "recipes" / "conf"
@@ -44,7 +47,8 @@ def test_one_trial_smoke_writes_every_file(tmp_path, capsys):
     cfg = config("trials=1")
     paths = run_evaluation(cfg, tmp_path, episode_fn=fake_episode)
     expected = {"records.csv", "figure12.png"} | {f"{n}.{e}" for n in ("table3", "pooled") for e in ("md", "csv", "tex")}
-    expected |= {f"videos/{m}_{s}.gif" for m in cfg["methods"] for s in cfg["scenarios"]}
+    ext = video_extension()  # .mp4 with imageio-ffmpeg (a dependency), .gif without
+    expected |= {f"videos/{m}_{s}{ext}" for m in cfg["methods"] for s in cfg["scenarios"]}
     assert set(paths) == expected
     for name in expected:
         assert (tmp_path / name).stat().st_size > 0, name
@@ -101,10 +105,16 @@ def test_real_episode_loop_on_a_toy_env(tmp_path, monkeypatch):
     monkeypatch.setitem(sys.modules, "pushavoid_trl.modules.policy", envs)
     monkeypatch.setitem(sys.modules, "pushavoid_trl.modules", mods)
     cfg = config("trials=1", "methods=[rrt_connect]", "reference=rrt_connect", "scenarios=[rigid]", "max_steps=400")
-    paths = run_evaluation(cfg, tmp_path)
+    monkeypatch.setattr(ThirdPersonCamera, "_warned", set())
+    with pytest.warns(ThirdPersonUnavailable, match="no task.render_overview") as caught:
+        paths = run_evaluation(cfg, tmp_path)
+    assert sum(issubclass(w.category, ThirdPersonUnavailable) for w in caught) == 1
     (row,) = list(csv.DictReader(open(tmp_path / "records.csv")))
     assert row["localized"] == row["grasped"] == row["harvested"] == "True"
     assert float(row["planning_s"]) == 0.25
     steps = int(row["steps"])
     assert 100 < steps < 400 and float(row["time_s"]) == pytest.approx(steps * _toy_orchard.DT + 0.25)
-    assert "videos/rrt_connect_rigid.gif" in paths
+    frames = read_video(paths[f"videos/rrt_connect_rigid{video_extension()}"])
+    assert frames.shape[0] == int(row["steps"])  # one frame per step: depth and map panels, overlay, no 3rd person
+    back = read_ply(paths["videos/rrt_connect_rigid_map.ply"])
+    assert len(back) == len(_toy_orchard._gaussians())  # the final map, every Gaussian of it

@@ -1,8 +1,9 @@
-"""Figure 12 (four metric panels with CI error bars) and the side-by-side episode video.
+"""Figure 12 (four metric panels with CI error bars), the map figure and the frames of the episode video.
 
-Video: the simulator's camera frame on the left, the Gaussian map's render on the right. GIF through
-imageio's pillow plugin is always available; MP4 needs the ``imageio-ffmpeg`` plugin, which is not installed
-in the project's environment, so ``video_extension()`` picks GIF unless that plugin imports.
+The episode video itself (third-person view, depth, map render, overlay) is :mod:`.video`; the panels it
+uses (``colorize_depth``, ``render_gaussian_obs``) and the older two-panel ``write_episode_video`` (for
+episode functions that return frames) are here. ``video_extension()`` picks MP4 when ``imageio-ffmpeg`` (a
+project dependency) imports, else GIF through pillow.
 """
 from __future__ import annotations
 
@@ -169,4 +170,72 @@ def write_episode_video(
         iio.imwrite(path, frames, extension=".mp4", fps=fps)
     else:
         raise ValueError(f"video path {path}: suffix must be .gif or .mp4")
+    return path
+
+
+# --------------------------------------------------------------------------------------------------
+# The map as ellipses
+# --------------------------------------------------------------------------------------------------
+
+# (name, horizontal axis, vertical axis, depth axis, nearer = larger depth coordinate?)
+MAP_VIEWS = {
+    "top": ("top (x-y, looking down)", 0, 1, 2, True),
+    "front": ("front (y-z, as the robot looks along +x)", 1, 2, 0, False),
+    "side": ("side (x-z)", 0, 2, 1, False),
+}
+
+
+def map_figure(map_td, path: str | Path, views: Sequence[str] = ("top", "front"), n_sigma: float = 2.0,
+               dpi: int = 120, title: str | None = None) -> Path:
+    """The semantic Gaussian map as ellipses, coloured by most probable class, one panel per view.
+
+    Each valid Gaussian is the ``n_sigma`` ellipse of its covariance marginalised onto the view plane (the
+    2x2 block of the two axes shown), face alpha from its opacity, drawn far to near. ``map_td`` is one
+    unbatched map (``gaussians/*``, or a tensordict holding it under ``gaussians``, or :func:`read_ply`'s)."""
+    from matplotlib.collections import EllipseCollection
+    from matplotlib.patches import Patch
+
+    from pushavoid_trl.gaussians.ply import CLASS_RGB as PLY_RGB, _map_arrays
+    from pushavoid_trl.perception.classes import NAMES
+
+    bad = [v for v in views if v not in MAP_VIEWS]
+    if bad or not views:
+        raise ValueError(f"map_figure: views {list(views)}; expected some of {sorted(MAP_VIEWS)}")
+    g = _map_arrays(map_td)
+    n = len(g["mean"])
+    cls = g["sem"].argmax(-1) if n else np.zeros(0, int)
+    fig, axes = plt.subplots(1, len(views), figsize=(5.2 * len(views), 5.0), constrained_layout=True, squeeze=False)
+    for ax, view in zip(axes[0], views):
+        label, i, j, k, near_is_high = MAP_VIEWS[view]
+        ax.set_title(label, fontsize=10)
+        ax.set_xlabel("xyz"[i] + " (m)")
+        ax.set_ylabel("xyz"[j] + " (m)")
+        ax.set_aspect("equal")
+        ax.set_facecolor("white")
+        ax.grid(alpha=0.3)
+        if n == 0:
+            ax.text(0.5, 0.5, "empty map", ha="center", va="center", transform=ax.transAxes)
+            continue
+        c2 = g["cov"][:, [i, j]][:, :, [i, j]]
+        var, vec = np.linalg.eigh(c2)  # ascending: column 1 is the major axis
+        var = np.clip(var, 0.0, None)
+        angle = np.degrees(np.arctan2(vec[:, 1, 1], vec[:, 0, 1]))
+        order = np.argsort(g["mean"][:, k] if near_is_high else -g["mean"][:, k])  # far first, near on top
+        rgba = np.concatenate([PLY_RGB[cls], np.clip(0.15 + 0.6 * g["opacity"], 0, 1)[:, None]], -1)
+        ec = EllipseCollection(2 * n_sigma * np.sqrt(var[order, 1]), 2 * n_sigma * np.sqrt(var[order, 0]),
+                               angle[order], units="xy", offsets=g["mean"][order][:, [i, j]],
+                               offset_transform=ax.transData, facecolors=rgba[order], edgecolors="none")
+        ax.add_collection(ec)
+        lo, hi = g["mean"][:, [i, j]].min(0), g["mean"][:, [i, j]].max(0)
+        pad = 0.05 * max(float((hi - lo).max()), 0.1)
+        ax.set_xlim(lo[0] - pad, hi[0] + pad)
+        ax.set_ylim(lo[1] - pad, hi[1] + pad)
+    counts = np.bincount(cls, minlength=len(NAMES)) if n else np.zeros(len(NAMES), int)
+    handles = [Patch(color=PLY_RGB[c], label=f"{NAMES[c]} ({counts[c]})") for c in range(len(NAMES))]
+    fig.legend(handles=handles, loc="outside lower center", ncols=len(NAMES), fontsize=9)
+    fig.suptitle(title or f"semantic Gaussian map: {n} Gaussians, {n_sigma:g}-sigma ellipses", fontsize=11)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=dpi)
+    plt.close(fig)
     return path

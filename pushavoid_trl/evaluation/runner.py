@@ -35,6 +35,7 @@ class EpisodeSpec:
     checkpoint: str | None
     record_video: bool
     options: Mapping = field(default_factory=dict)  # the config's ``episode`` block, passed through
+    video_fps: float = 10.0
 
 
 @dataclass
@@ -42,6 +43,13 @@ class EpisodeOutcome:
     record: EpisodeRecord
     camera_frames: list | None = None  # (H, W, 3) uint8 images (e.g. figures.colorize_depth), one per step
     map_frames: list | None = None  # (h, w, 3) uint8 map renders (figures.render_gaussian_obs), one per step
+    # orchard_episode's video: the encoded file (evaluation.video, bytes travel back from any worker), its
+    # suffix, why the third-person view is missing (None if it is there), and the last step's map (valid
+    # Gaussians only) that run_evaluation saves as PLY beside the video
+    video: bytes | None = None
+    video_suffix: str | None = None
+    video_note: str | None = None
+    final_map: object | None = None
 
 
 EpisodeFn = Callable[[EpisodeSpec], EpisodeOutcome]
@@ -97,7 +105,8 @@ def make_specs(cfg: Mapping) -> list[EpisodeSpec]:
             for m in cfg["methods"]:
                 ckpt = overrides.get(m) or (str(ckpt_dir / f"{m}.pt") if m in LEARNED else None)
                 specs.append(EpisodeSpec(m, s, i, seed, int(cfg["max_steps"]), ckpt,
-                                         bool(cfg.get("video", True)) and i == 0, dict(cfg.get("episode") or {})))
+                                         bool(cfg.get("video", True)) and i == 0, dict(cfg.get("episode") or {}),
+                                         float(cfg.get("video_fps", 10))))
     return specs
 
 
@@ -162,7 +171,7 @@ def run_evaluation(cfg: Mapping, run_dir: str | Path, episode_fn: EpisodeFn | No
     """
     from tqdm.auto import tqdm
 
-    from pushavoid_trl.evaluation.figures import figure12, video_extension, write_episode_video
+    from pushavoid_trl.evaluation.figures import figure12
     from pushavoid_trl.evaluation.tables import pooled_table, scenario_table, write_tables
 
     check_config(cfg)
@@ -199,12 +208,41 @@ def run_evaluation(cfg: Mapping, run_dir: str | Path, episode_fn: EpisodeFn | No
     t3 = scenario_table(records, methods, scenarios, cfg["time_basis"])
     pooled = pooled_table(records, **kw)
     paths["figure12.png"] = figure12(t3, pooled, run_dir / "figure12.png", methods, scenarios)
-    ext = video_extension()
+    paths |= _write_episode_files(specs, outcomes, run_dir, fps=float(cfg.get("video_fps", 10)))
+    return paths
+
+
+def _write_episode_files(specs: Sequence[EpisodeSpec], outcomes: Sequence[EpisodeOutcome], run_dir: Path,
+                         fps: float) -> dict[str, Path]:
+    """``videos/<method>_<scenario>.{mp4,gif}`` and ``videos/<method>_<scenario>_map.ply`` (the final map) of
+    every video episode; one warning for all episodes whose third-person view was skipped."""
+    import os
+
+    from pushavoid_trl.evaluation.figures import video_extension, write_episode_video
+    from pushavoid_trl.evaluation.video import warn_once
+    from pushavoid_trl.gaussians.ply import export_ply
+
+    paths, notes = {}, []
     for spec, out in zip(specs, outcomes):
-        if spec.record_video and out.camera_frames:
-            name = f"videos/{spec.method}_{spec.scenario}{ext}"
-            paths[name] = write_episode_video(out.camera_frames, out.map_frames, run_dir / name,
-                                              fps=float(cfg.get("video_fps", 10)))
+        if not spec.record_video:
+            continue
+        stem = f"videos/{spec.method}_{spec.scenario}"
+        if out.video is not None:
+            name = stem + str(out.video_suffix)
+            target, tmp = run_dir / name, run_dir / f"{stem}.part{out.video_suffix}"
+            target.parent.mkdir(parents=True, exist_ok=True)
+            tmp.write_bytes(out.video)
+            os.replace(tmp, target)  # a complete file or none
+            paths[name] = target
+        elif out.camera_frames:  # an episode function that returns frames (two-panel video)
+            name = stem + video_extension()
+            paths[name] = write_episode_video(out.camera_frames, out.map_frames, run_dir / name, fps=fps)
+        if out.final_map is not None:
+            paths[stem + "_map.ply"] = export_ply(out.final_map, run_dir / f"{stem}_map.ply")
+        if out.video_note and out.video_note not in notes:
+            notes.append(out.video_note)
+    for note in notes:
+        warn_once(note)
     return paths
 
 
@@ -232,11 +270,14 @@ def orchard_episode(spec: EpisodeSpec) -> EpisodeOutcome:
     checkpoints; RRT-Connect and the expert built for the episode). The episode ends at the env's done, at
     ``max_steps``, or when the policy writes ``planner/done``.
     """
+    import tempfile
+
     import torch
     from tensordict import TensorDict
     from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
 
-    from pushavoid_trl.evaluation.figures import colorize_depth, render_gaussian_obs
+    from pushavoid_trl.evaluation.video import EpisodeRecorder, video_extension
+    from pushavoid_trl.gaussians.ply import valid_gaussians
 
     make_env = _import("pushavoid_trl.modules.policy", "make_method_env", "the pipeline for each method")
     load_policy = _import("pushavoid_trl.modules", "load_policy", "the agents' policy loader")
@@ -244,7 +285,11 @@ def orchard_episode(spec: EpisodeSpec) -> EpisodeOutcome:
         raise FileNotFoundError(f"{spec.method}: checkpoint {spec.checkpoint} does not exist")
     env = make_env(spec.method, spec.scenario, spec.seed, **dict(spec.options))
     policy = load_policy(spec.method, env=env, checkpoint=spec.checkpoint, seed=spec.seed)
-    steps, cams, maps = [], [], []
+    steps, video, nxt = [], {}, None
+    tmp = tempfile.TemporaryDirectory(prefix="episode_video_") if spec.record_video else None
+    recorder = (EpisodeRecorder(env, Path(tmp.name) / f"episode{video_extension()}", method=spec.method,
+                                scenario=spec.scenario, fps=spec.video_fps,
+                                warn=False) if spec.record_video else None)
     try:
         with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
             td = env.reset()
@@ -259,14 +304,21 @@ def orchard_episode(spec: EpisodeSpec) -> EpisodeOutcome:
                 if ("planner", "time_s") in td.keys(True):
                     keep["planner"] = td["planner"].clone()
                 steps.append(keep)
-                if spec.record_video:
-                    cams.append(colorize_depth(nxt["camera", "depth"].cpu().numpy()))
-                    maps.append(render_gaussian_obs(nxt["gaussian_obs"].cpu().numpy()))
+                if recorder is not None:
+                    recorder.add(td, nxt, len(steps))
                 if bool(nxt["done"].any()) or bool(td.get(("planner", "done"), torch.zeros(1)).any()):
                     break
                 td = step_mdp(td)
+        if recorder is not None:
+            path = recorder.close()
+            video = dict(video=path.read_bytes() if path else None, video_suffix=path.suffix if path else None,
+                         video_note=recorder.reason,
+                         final_map=valid_gaussians(nxt["gaussians"]) if nxt is not None else None)
     finally:
+        if recorder is not None:
+            recorder.abort()
+            tmp.cleanup()
         env.close()
     record = record_from_rollout(torch.stack(steps), method=spec.method, scenario=spec.scenario,
                                  seed=spec.seed, localized_key=("eval", "localized"))
-    return EpisodeOutcome(record, cams or None, maps or None)
+    return EpisodeOutcome(record, **video)

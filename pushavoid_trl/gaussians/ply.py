@@ -26,7 +26,7 @@ from tensordict import TensorDict, TensorDictBase
 
 from pushavoid_trl.perception.classes import NAMES, NUM_CLASSES
 
-__all__ = ["CLASS_RGB", "SH_C0", "export_ply", "read_ply"]
+__all__ = ["CLASS_RGB", "SH_C0", "export_ply", "read_ply", "valid_gaussians"]
 
 SH_C0 = 0.28209479177387814  # Y_0^0: a viewer shows colour 0.5 + SH_C0 * f_dc
 # Class colours (background, fruit, flexible, rigid), RGB in [0, 1]; fruit/flexible/rigid are the video's.
@@ -69,6 +69,21 @@ def _map_arrays(map_td: TensorDictBase) -> dict[str, np.ndarray]:
         if bad.any():
             raise ValueError(f"export_ply: map '{k}' is not finite at Gaussian slot(s) {out['index'][bad][:5].tolist()}")
     return out
+
+
+def valid_gaussians(map_td: TensorDictBase) -> TensorDict:
+    """The valid Gaussians of one unbatched map as a compact ``(n,)`` TensorDict (mean, cov, sem, opacity, hits):
+    a small copy to keep or send between processes instead of the padded map."""
+    if "gaussians" in map_td.keys():
+        map_td = map_td.get("gaussians")
+    mean = map_td.get("mean")
+    if mean.ndim != 2:
+        raise ValueError(f"valid_gaussians: map 'mean' must be (N, 3) (one unbatched map), got {tuple(mean.shape)}")
+    n = mean.shape[0]
+    valid = map_td.get("valid").reshape(n) if "valid" in map_td.keys() else torch.ones(n, dtype=torch.bool)
+    keep = {k: map_td.get(k)[valid].detach().cpu().clone()
+            for k in ("mean", "cov", "sem", "opacity", "hits") if k in map_td.keys()}
+    return TensorDict(keep, batch_size=[int(valid.sum())])
 
 
 def _principal_axes(cov: np.ndarray, index: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
