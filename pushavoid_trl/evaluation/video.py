@@ -61,7 +61,8 @@ class ThirdPersonUnavailable(UserWarning):
 @dataclass(frozen=True)
 class FrameInfo:
     """What the overlay prints for one step. ``mask`` is the shield's mask the step was chosen under (True =
-    feasible), ``primitive`` the executed index, ``phase`` the task phase the step was taken in."""
+    feasible; None: no shield, or a disabled one, as for the unshielded baselines), ``primitive`` the executed
+    index, ``phase`` the task phase the step was taken in, ``reward`` the step's reward."""
 
     method: str
     scenario: str
@@ -91,6 +92,9 @@ def frame_info(td, nxt, *, method: str, scenario: str, step: int) -> FrameInfo:
         prim = a if a is not None and not a.is_floating_point() and a.numel() == 1 else None
     prim = None if prim is None else int(prim.reshape(-1)[0])
     mask = _get(td, "action_mask")
+    count = _get(td, ("shield", "recompute_count"))
+    if count is not None and int(count.reshape(-1)[0]) == 0:
+        mask = None  # a disabled shield computes nothing (count stays 0; an enabled one counts its reset): all-True
     mask = None if mask is None else tuple(bool(b) for b in mask.reshape(-1).tolist())
     reward = _get(nxt, "reward")
     over = _get(nxt, ("shield", "overridden"))
@@ -125,7 +129,7 @@ def _overlay(width: int, info: FrameInfo) -> np.ndarray:
     phase = info.phase if info.phase is not None else "-"
     _put(panel, f"{info.method} | {info.scenario} | step {info.step} | phase {phase} | reward {info.reward:+.3f}",
          (8, 22), 0.55)
-    _put(panel, "shield mask" if info.mask is not None else "no mask", (8, 58), 0.45, (200, 200, 200))
+    _put(panel, "shield mask" if info.mask is not None else "shield off", (8, 58), 0.45, (200, 200, 200))
     bw, x0, y0 = 52, 100, 38
     for i, name in enumerate(PRIMITIVES):
         x = x0 + i * (bw + 4)
