@@ -24,7 +24,7 @@ RUN_DEFAULTS := trials=5 workers=2
 run: setup
 	OMP_NUM_THREADS=1 $(PY) recipes/evaluate.py $(RUN_DEFAULTS) $(ARGS)
 
-# One rendered episode of the scripted pilot (the world's smoke test).
+# One rendered episode of the scripted pilot (the world's smoke test): video, map PLY and map figure in runs/pilot/.
 pilot: setup
 	$(PY) -m pushavoid_trl.run $(ARGS)
 

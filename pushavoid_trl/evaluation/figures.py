@@ -177,11 +177,11 @@ def write_episode_video(
 # The map as ellipses
 # --------------------------------------------------------------------------------------------------
 
-# (name, horizontal axis, vertical axis, depth axis, nearer = larger depth coordinate?)
+# (title, horizontal axis, vertical axis, depth axis, nearer = larger depth coordinate?, flip horizontal?)
 MAP_VIEWS = {
-    "top": ("top (x-y, looking down)", 0, 1, 2, True),
-    "front": ("front (y-z, as the robot looks along +x)", 1, 2, 0, False),
-    "side": ("side (x-z)", 0, 2, 1, False),
+    "top": ("top (x-y, looking down)", 0, 1, 2, True, False),
+    "front": ("front (y-z, looking along +x as the robot does)", 1, 2, 0, False, True),  # +y is on the left
+    "side": ("side (x-z, looking along +y)", 0, 2, 1, False, False),
 }
 
 
@@ -206,7 +206,7 @@ def map_figure(map_td, path: str | Path, views: Sequence[str] = ("top", "front")
     cls = g["sem"].argmax(-1) if n else np.zeros(0, int)
     fig, axes = plt.subplots(1, len(views), figsize=(5.2 * len(views), 5.0), constrained_layout=True, squeeze=False)
     for ax, view in zip(axes[0], views):
-        label, i, j, k, near_is_high = MAP_VIEWS[view]
+        label, i, j, k, near_is_high, flip = MAP_VIEWS[view]
         ax.set_title(label, fontsize=10)
         ax.set_xlabel("xyz"[i] + " (m)")
         ax.set_ylabel("xyz"[j] + " (m)")
@@ -230,6 +230,8 @@ def map_figure(map_td, path: str | Path, views: Sequence[str] = ("top", "front")
         pad = 0.05 * max(float((hi - lo).max()), 0.1)
         ax.set_xlim(lo[0] - pad, hi[0] + pad)
         ax.set_ylim(lo[1] - pad, hi[1] + pad)
+        if flip:
+            ax.invert_xaxis()
     counts = np.bincount(cls, minlength=len(NAMES)) if n else np.zeros(len(NAMES), int)
     handles = [Patch(color=PLY_RGB[c], label=f"{NAMES[c]} ({counts[c]})") for c in range(len(NAMES))]
     fig.legend(handles=handles, loc="outside lower center", ncols=len(NAMES), fontsize=9)

@@ -118,7 +118,7 @@ def export_ply(map_td: TensorDictBase, path: str | Path) -> Path:
     g = _map_arrays(map_td)
     n = len(g["mean"])
     var, rot = _principal_axes(g["cov"], g["index"])
-    quat = Rotation.from_matrix(rot).as_quat(scalar_first=True) if n else np.zeros((0, 4))
+    quat = np.roll(Rotation.from_matrix(rot).as_quat(), 1, axis=-1) if n else np.zeros((0, 4))  # xyzw -> wxyz
     cls = g["sem"].argmax(-1) if n else np.zeros(0, np.int64)
     p = np.clip(g["opacity"], OPACITY_EPS, 1.0 - OPACITY_EPS)
     fields = [(name, "f4") for name in _STANDARD] + [(name, "f4") for name in _SEM_FIELDS]
@@ -169,7 +169,7 @@ def read_ply(path: str | Path) -> TensorDict:
     s = np.exp(np.stack([v[f"scale_{c}"] for c in range(3)], -1).astype(np.float64)).reshape(n, 3)
     q = np.stack([v[f"rot_{c}"] for c in range(4)], -1).astype(np.float64).reshape(n, 4)
     if n:
-        R = Rotation.from_quat(q, scalar_first=True).as_matrix()  # normalises q, as the viewers do
+        R = Rotation.from_quat(np.roll(q, -1, axis=-1)).as_matrix()  # wxyz -> xyzw; normalises q, as viewers do
         cov = R @ (s[:, :, None] ** 2 * R.transpose(0, 2, 1))
     else:
         cov = np.zeros((0, 3, 3))
