@@ -2,14 +2,14 @@
 
 One frame per step (:func:`compose_frame`)::
 
-    +------------------------+-----------------------+------------------+
-    | third-person RGB       | eye-in-hand depth     | map render       |
-    | (fixed camera, 320x240)| (64x40, 5x, near=light)| (10x10, 24x)    |
-    +------------------------+-----------------------+------------------+
-    | method | scenario | step | phase | reward                            |
-    | shield mask over the 8 primitives (green = feasible, red = masked),  |
-    | the executed primitive outlined                                      |
-    +---------------------------------------------------------------------+
+    +-------------------------+-------------------------+------------------+
+    | third-person RGB        | eye-in-hand depth       | map render       |
+    | (fixed camera, 320x240) | (64x40 at 6x, near=light)| (10x10 at 24x)  |
+    +-------------------------+-------------------------+------------------+
+    | method | scenario | step | phase | reward                              |
+    | shield mask over the 8 primitives (green = feasible, red = masked,     |
+    | grey = shield off), the executed primitive outlined                    |
+    +------------------------------------------------------------------------+
 
 The third-person view is ``HarvestTask.render_overview`` (the ``overview`` camera beside the row, which sees
 the arm, the branches, the fruit and the bin). It is RGB and needs OpenGL (EGL here). Without it the video
@@ -41,7 +41,10 @@ __all__ = [
     "ThirdPersonUnavailable",
     "compose_frame",
     "frame_info",
+    "read_video",
+    "save_still",
     "video_extension",
+    "warn_once",
 ]
 
 PRIMITIVES = ("+x", "-x", "+y", "-y", "+z", "-z", "open", "close")  # docs/interfaces.md, action index order
