@@ -77,6 +77,14 @@ def test_ply_accepts_the_pipeline_tensordict_holding_the_map(tmp_path):
     assert len(PlyData.read(str(export_ply(root, tmp_path / "m.ply")))["vertex"].data) == 5
 
 
+def test_sh_degree_3_adds_zero_higher_order_coefficients(tmp_path):
+    v = PlyData.read(str(export_ply(random_map(4, 4), tmp_path / "m.ply", sh_degree=3)))["vertex"].data
+    rest = [f for f in v.dtype.names if f.startswith("f_rest_")]
+    assert len(rest) == 45 and all((v[f] == 0).all() for f in rest)
+    with pytest.raises(ValueError, match="sh_degree"):
+        export_ply(random_map(4, 4), tmp_path / "x.ply", sh_degree=4)
+
+
 def test_empty_map_writes_an_empty_but_valid_ply(tmp_path):
     path = export_ply(empty_map((), 16), tmp_path / "empty.ply")
     data = PlyData.read(str(path))

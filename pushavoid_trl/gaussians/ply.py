@@ -6,7 +6,8 @@ the degree-0 spherical-harmonic colour ``f_dc_0..2``, ``opacity`` as a logit, ``
 the standard deviations along the principal axes and ``rot_0..3`` the unit quaternion (w, x, y, z) of those
 axes, so that ``Sigma = R diag(exp(scale))^2 R^T``. Viewers that know these names (SuperSplat, the INRIA
 SIBR viewer, antimatter15/splat) show the map with each Gaussian in its class colour; the higher-order SH
-coefficients ``f_rest_*`` are left out (degree 0: the map has no view-dependent colour).
+coefficients ``f_rest_*`` are left out by default (degree 0: the map has no view-dependent colour;
+``sh_degree=3`` writes them as zeros for loaders that need them).
 
 The map's own semantics ride along as extra properties that viewers ignore: ``sem_background``,
 ``sem_fruit``, ``sem_flexible``, ``sem_rigid`` (the soft class probabilities), ``class_id`` (their argmax)
@@ -104,8 +105,11 @@ def _principal_axes(cov: np.ndarray, index: np.ndarray) -> tuple[np.ndarray, np.
     return var, rot
 
 
-def export_ply(map_td: TensorDictBase, path: str | Path) -> Path:
+def export_ply(map_td: TensorDictBase, path: str | Path, sh_degree: int = 0) -> Path:
     """Write the valid Gaussians of ``map_td`` as a 3DGS PLY (binary little-endian) at ``path``.
+
+    ``sh_degree`` > 0 (at most 3) adds the ``3 * ((d + 1)^2 - 1)`` higher-order coefficients ``f_rest_*``, all
+    zero, for loaders that insist on a fixed degree (the reference ``GaussianModel.load_ply`` asserts degree 3).
 
     ``map_td`` is one unbatched map (``gaussians/*`` of one env, or a tensordict that holds it under
     ``gaussians``). An empty map gives a valid file with zero vertices. A non-finite value, a non-symmetric or
@@ -115,13 +119,17 @@ def export_ply(map_td: TensorDictBase, path: str | Path) -> Path:
     from plyfile import PlyData, PlyElement
     from scipy.spatial.transform import Rotation
 
+    if sh_degree not in (0, 1, 2, 3):
+        raise ValueError(f"export_ply: sh_degree must be 0..3, got {sh_degree!r}")
     g = _map_arrays(map_td)
     n = len(g["mean"])
     var, rot = _principal_axes(g["cov"], g["index"])
     quat = np.roll(Rotation.from_matrix(rot).as_quat(), 1, axis=-1) if n else np.zeros((0, 4))  # xyzw -> wxyz
     cls = g["sem"].argmax(-1) if n else np.zeros(0, np.int64)
     p = np.clip(g["opacity"], OPACITY_EPS, 1.0 - OPACITY_EPS)
-    fields = [(name, "f4") for name in _STANDARD] + [(name, "f4") for name in _SEM_FIELDS]
+    n_rest = 3 * ((sh_degree + 1) ** 2 - 1)
+    fields = [(name, "f4") for name in _STANDARD] + [(f"f_rest_{i}", "f4") for i in range(n_rest)]
+    fields += [(name, "f4") for name in _SEM_FIELDS]
     fields += [("class_id", "u1"), ("hits", "i4")]
     v = np.zeros(n, dtype=fields)
     v["x"], v["y"], v["z"] = g["mean"].T
@@ -135,7 +143,7 @@ def export_ply(map_td: TensorDictBase, path: str | Path) -> Path:
         v[name] = g["sem"][:, c]
     v["class_id"] = cls
     v["hits"] = np.clip(g["hits"], 0, np.iinfo(np.int32).max)
-    comments = ["pushavoid_trl semantic Gaussian map (3DGS layout, SH degree 0, colour = class)",
+    comments = [f"pushavoid_trl semantic Gaussian map (3DGS layout, SH degree {sh_degree}, colour = class)",
                 "classes: " + " ".join(f"{i}={name}" for i, name in enumerate(NAMES))]
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
