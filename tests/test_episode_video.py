@@ -128,3 +128,24 @@ def test_third_person_camera_sees_the_scene(one_torch_thread):
         td = env.step(td.set("action", torch.tensor(0)))["next"]  # +x: the arm reaches towards the tree
     assert np.abs(cam().astype(int) - first.astype(int)).mean() > 0.5
     env.close()
+
+
+def test_with_opengl_off_the_camera_warns_once_and_gives_no_frame():
+    """A real process with ``MUJOCO_GL=off`` (dm_control loads no GL backend; the eye-in-hand camera is off)."""
+    import os
+    import subprocess
+    import sys
+
+    code = (
+        "import warnings; warnings.simplefilter('always')\n"
+        "from pushavoid_trl.envs import make_orchard_env\n"
+        "from pushavoid_trl.evaluation.video import ThirdPersonCamera\n"
+        "env = make_orchard_env('rigid', seed=0, render_camera=False); env.reset()\n"
+        "cam = ThirdPersonCamera(env)\n"
+        "print('frames', cam(), cam(), cam.available)\n"
+    )
+    env = {**os.environ, "MUJOCO_GL": "off", "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1"}
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert "frames None None False" in out.stdout
+    assert out.stderr.count("ThirdPersonUnavailable: third-person view skipped: RGB rendering needs OpenGL") == 1
