@@ -104,3 +104,10 @@ def test_the_guard_catches_a_privileged_reader(monkeypatch):
                               planner={"goal_source": "simulator"})
     with pytest.raises(PrivilegedAccess, match="scene.fruit"):
         runner.orchard_episode(spec)
+
+
+def test_the_expert_runs_through_the_evaluator_shielded():
+    """``methods=[expert]`` in the evaluator: the expert's graded preferences go to the shield as ``action``."""
+    torch.set_num_threads(1)
+    out = runner.orchard_episode(_spec("expert"))
+    assert out.record.method == "expert" and out.record.steps == STEPS

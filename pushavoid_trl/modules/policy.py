@@ -124,7 +124,9 @@ def load_policy(method: str, *, env: EnvBase, checkpoint: str | Path | None, see
     if method == "expert":
         from pushavoid_trl.modules.expert import PushAndGraspExpert
 
-        return PushAndGraspExpert(env)
+        # the shielded env takes a preference vector: the expert's graded preferences go in ``action``, its own
+        # primitive choice aside (``expert_index``), so the shield, not the expert, has the last word
+        return PushAndGraspExpert(env, action_key="expert_index", pref_key="action")
     if method not in LEARNED:
         raise ValueError(f"unknown method {method!r}; expected one of {sorted(METHOD_ENV)}")
     if checkpoint is None:
