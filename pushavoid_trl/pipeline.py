@@ -24,6 +24,7 @@ def make_env(
     action: Literal["preference", "index"] = "preference",
     shield_options: dict | None = None,
     max_steps: int = 600,
+    num_envs: int | None = None,
     **overrides: Any,
 ) -> TransformedEnv:
     """Raw orchard env (``make_orchard_env(scenario, seed, **overrides)``) + SemanticProbabilities,
@@ -37,15 +38,26 @@ def make_env(
     unshielded baselines. ``noise`` / ``map_cfg`` / ``render_cfg`` configure perception
     (``SegmenterNoise.off()`` for exact classes); every other keyword goes to the env and an unknown one
     raises there. The segmenter and the map are seeded from ``seed``.
+
+    ``num_envs=N`` builds N envs in this process (:class:`~pushavoid_trl.envs.torchrl_env.BatchedOrchardEnv`),
+    batch size ``(N,)``: env i is seeded ``seed + i`` (physics, segmenter and map alike, so it follows the
+    trajectory of ``make_env(scenario, seed + i)``), and perception, map, render, proprio and shield run once
+    over the batch. ``None`` (default) is one env of batch size ``()``.
     """
-    from pushavoid_trl.envs.torchrl_env import make_orchard_env  # the env stack is heavy; import late
+    from pushavoid_trl.envs.torchrl_env import make_batched_orchard_env, make_orchard_env  # heavy; import late
     from pushavoid_trl.transforms.orchard_shield import make_orchard_shield
 
     if action not in ("preference", "index"):
         raise ValueError(f"action must be 'preference' or 'index', got {action!r}")
-    base = make_orchard_env(scenario=scenario, seed=seed, max_steps=max_steps, **overrides)
+    if num_envs is None:
+        base = make_orchard_env(scenario=scenario, seed=seed, max_steps=max_steps, **overrides)
+    else:
+        if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
+            raise ValueError(f"num_envs must be a positive int (or None for one unbatched env), got {num_envs!r}")
+        base = make_batched_orchard_env(num_envs, scenario=scenario, seed=seed, max_steps=max_steps, **overrides)
     env = TransformedEnv(base)
-    for t in make_perception_transforms(base.geom_classes, map_cfg, render_cfg, noise=noise, seed=seed):
+    for t in make_perception_transforms(base.geom_classes, map_cfg, render_cfg, noise=noise, seed=seed,
+                                        num_envs=num_envs):
         env.append_transform(t)
     env.append_transform(make_orchard_shield(enabled=shield, action_mode=action, **(shield_options or {})))
     if action == "index" and shield:
@@ -58,12 +70,16 @@ def make_env(
 
 def make_env_from_config(cfg) -> TransformedEnv:
     """The recipes' env factory (``env.factory``): one mapping with ``scenario``, ``seed``, ``shield``,
-    ``action_space`` (``continuous`` = preference vector, ``discrete`` = primitive index), ``max_steps`` and
-    ``kwargs`` (passed to :func:`make_env`)."""
+    ``action_space`` (``continuous`` = preference vector, ``discrete`` = primitive index), ``max_steps``,
+    ``kwargs`` (passed to :func:`make_env`) and optionally ``num_envs`` (a batched env, see :func:`make_env`)."""
     space = str(cfg["action_space"])
     if space not in ("continuous", "discrete"):
         raise ValueError(f"env action_space must be 'continuous' or 'discrete', got {space!r}")
     kwargs = dict(cfg.get("kwargs") or {})
+    num_envs = cfg.get("num_envs", None)
     return make_env(str(cfg["scenario"]), int(cfg["seed"]), shield=bool(cfg["shield"]),
                     action="preference" if space == "continuous" else "index",
-                    max_steps=int(cfg["max_steps"]), **kwargs)
+                    max_steps=int(cfg["max_steps"]), num_envs=None if num_envs is None else int(num_envs), **kwargs)
+
+
+make_env_from_config.supports_num_envs = True  # recipes pass collector.envs_per_worker as ``num_envs``

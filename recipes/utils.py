@@ -202,6 +202,9 @@ def make_env_fn(cfg: DictConfig, seed: int) -> Callable[[], EnvBase]:
     n = int(cfg.collector.envs_per_worker)
     if n == 1:
         return functools.partial(make_env, env_config(cfg, seed))
+    if getattr(resolve_factory(str(cfg.env.factory)), "supports_num_envs", False):
+        # the orchard pipeline batches its n envs in this process (env i seeded seed + i)
+        return functools.partial(make_env, {**env_config(cfg, seed), "num_envs": n})
     return functools.partial(_make_parallel_env, [env_config(cfg, seed + i) for i in range(n)])
 
 

@@ -11,10 +11,12 @@ import torch
 from dm_control import composer
 from tensordict import TensorDictBase
 from torchrl.data import Categorical, Composite, Unbounded
+from torchrl.envs import EnvBase
 from torchrl.envs.libs.dm_control import DMControlWrapper
 
 from pushavoid_trl.envs.orchard.scenarios import SCENARIOS
 from pushavoid_trl.envs.orchard.task import HarvestTask, RewardConfig
+from pushavoid_trl.kinematics import OPEN
 
 CONTROL_TIMESTEP = 0.05
 MAX_STEPS = 600
@@ -120,3 +122,88 @@ def make_orchard_env(scenario: str = "random", seed: int = 0, max_steps: int = M
         raise_exception_on_physics_error=False,
     )
     return OrchardEnv(env=env, device=device)
+
+
+class BatchedOrchardEnv(EnvBase):
+    """N orchard envs in one process, batch size ``(N,)``: the transforms above it (perception, map, render,
+    proprio, shield) then run once over all N, and the arm primitives' IK is one batched pytorch-kinematics
+    call per step. Env i is seeded ``seed + i``; episodes reset independently (``_reset`` mask).
+
+    Hand-written rather than torchrl's ``SerialEnv``: SerialEnv steps each sub-env through its full
+    ``step()`` (spec checks, shared-buffer copies: ~1 ms of plumbing per sub-env here), cannot solve the N
+    IK problems in one call, and seeds sub-env i from a hash chain, not ``seed + i``.
+    """
+
+    def __init__(self, envs: list[OrchardEnv]):
+        if not envs:
+            raise ValueError("BatchedOrchardEnv needs at least one env")
+        n = len(envs)
+        super().__init__(device=envs[0].device, batch_size=torch.Size([n]))
+        self.envs = list(envs)
+        e0 = self.envs[0]
+        self.full_observation_spec = e0.full_observation_spec.expand(n).clone()
+        self.full_action_spec = e0.full_action_spec.expand(n).clone()
+        self.full_reward_spec = e0.full_reward_spec.expand(n).clone()
+        self.full_done_spec = e0.full_done_spec.expand(n).clone()
+        self._last: list[TensorDictBase | None] = [None] * n
+
+    @property
+    def num_envs(self) -> int:
+        return len(self.envs)
+
+    @property
+    def geom_classes(self) -> torch.Tensor:
+        return self.envs[0].geom_classes  # one model topology for every scenario and seed
+
+    def _set_seed(self, seed: int | None) -> None:
+        if seed is None:
+            return None
+        for i, env in enumerate(self.envs):
+            env._set_seed(int(seed) + i)
+        self._last = [None] * self.num_envs
+
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        mask = None if tensordict is None else tensordict.get("_reset", None)
+        mask = None if mask is None else mask.reshape(self.num_envs, -1).any(-1).tolist()
+        obs_keys = list(self.envs[0].full_observation_spec.keys(True, True))
+        out = []
+        for i, env in enumerate(self.envs):
+            if mask is None or mask[i] or self._last[i] is None:
+                self._last[i] = env._reset().select(*obs_keys)
+            # an env that is not reset shows its latest observation; neither is done (a done env is reset)
+            td = self._last[i].select(*obs_keys)
+            for key, spec in self.envs[0].full_done_spec.items(True, True):
+                td.set(key, spec.zero())
+            out.append(td)
+        return torch.stack(out, 0)
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        action = tensordict.get("action")
+        if action.shape[: 1] != (self.num_envs,):
+            raise ValueError(f"action must have batch shape ({self.num_envs},), got shape {tuple(action.shape)}")
+        prims = [env.read_action(action[i]) for i, env in enumerate(self.envs)]  # validates each
+        # one IK call for every env that moves its arm this step
+        arm = [i for i, a in enumerate(prims) if 0 <= int(a) < OPEN]
+        if arm:
+            reqs = [self.envs[i].task.ik_request(self.envs[i].physics, int(prims[i])) for i in arm]
+            q = self.envs[0].task.kin.ik_step(torch.stack([r[0] for r in reqs]), torch.stack([r[1] for r in reqs]))
+            for k, i in enumerate(arm):
+                self.envs[i].task.set_ik_solution(q[k])
+        out = []
+        for i, env in enumerate(self.envs):
+            td = env._step(tensordict[i].select("action"))
+            self._last[i] = td.select(*td.keys())  # a shallow copy: the stacked output is new memory anyway
+            out.append(td)
+        return torch.stack(out, 0)
+
+    def close(self, *, raise_if_closed: bool = True) -> None:
+        for env in self.envs:
+            env.close()
+        super().close()
+
+
+def make_batched_orchard_env(num_envs: int, scenario: str = "random", seed: int = 0, **kwargs) -> BatchedOrchardEnv:
+    """``num_envs`` raw orchard envs (env i: ``make_orchard_env(scenario, seed + i, **kwargs)``) in one process."""
+    if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
+        raise ValueError(f"num_envs must be a positive int, got {num_envs!r}")
+    return BatchedOrchardEnv([make_orchard_env(scenario, seed + i, **kwargs) for i in range(num_envs)])

@@ -250,13 +250,14 @@ def update_map(
     pose: torch.Tensor,
     K: torch.Tensor,
     cfg: GaussianMapConfig,
-    generator: torch.Generator | None = None,
+    generator: torch.Generator | list[torch.Generator] | None = None,
 ) -> TensorDict:
     """One frame of Algorithm A1 (+ pruning and eviction) for every env of the batch.
 
     gmap: map TensorDict with batch dims ``L`` (see :func:`empty_map`); depth (*L, H, W);
     sem_probs (*L, H, W, 4); pose (*L, 4, 4) world<-camera (OpenCV); K (*L, 3, 3).
-    Returns a new map TensorDict (the input is not modified).
+    Returns a new map TensorDict (the input is not modified). ``generator`` may be a list of one generator per
+    env (flattened batch order): env b then subsamples exactly as a single-env update with ``generator[b]``.
     """
     lead = gmap.batch_size
     H, W = depth.shape[-2:]
@@ -320,7 +321,14 @@ def update_map(
         vsem = torch.zeros(V, NUM_CLASSES, dtype=f64, device=dev).index_add_(0, inv, sem_p) / cnt[:, None]
         vfoot = torch.zeros(V, dtype=f64, device=dev).index_add_(0, inv, foot_p) / cnt
         # seeded random subset of at most K voxels per env
-        prio = torch.rand(V, generator=generator, device=dev, dtype=f64)
+        if isinstance(generator, (list, tuple)):
+            if len(generator) != B:
+                raise ValueError(f"update_map: {len(generator)} generators for a batch of {B} envs")
+            # voxels are sorted env-major (the env index leads the key): env b's draws come from its generator
+            n_b = torch.bincount(vb, minlength=B).tolist()
+            prio = torch.cat([torch.rand(n, generator=g, device=dev, dtype=f64) for n, g in zip(n_b, generator)])
+        else:
+            prio = torch.rand(V, generator=generator, device=dev, dtype=f64)
         order = torch.argsort(vb.to(f64) * 2.0 + (1.0 - prio))
         vb_sorted = vb[order]
         env_count = torch.bincount(vb, minlength=B)

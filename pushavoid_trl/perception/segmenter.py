@@ -71,7 +71,8 @@ class SimSegmenter(Segmenter):
     ``self.generator``, seeded at construction and by :meth:`set_seed`.
     """
 
-    def __init__(self, geom_classes: torch.Tensor, noise: SegmenterNoise | None = None, seed: int = 0) -> None:
+    def __init__(self, geom_classes: torch.Tensor, noise: SegmenterNoise | None = None, seed: int = 0,
+                 num_envs: int | None = None) -> None:
         geom_classes = torch.as_tensor(geom_classes, dtype=torch.int64)
         if geom_classes.ndim != 1:
             raise ValueError(f"geom_classes must be 1-D (ngeom,), got shape {tuple(geom_classes.shape)}")
@@ -81,10 +82,25 @@ class SimSegmenter(Segmenter):
         self.table = torch.cat([torch.tensor([BACKGROUND]), geom_classes])
         self.noise = noise if noise is not None else SegmenterNoise()
         self.generator = torch.Generator()
+        # a batch of num_envs envs: env i draws from its own generator seeded seed + i, so that env i of a
+        # batched env sees the same noise as a single env seeded seed + i
+        self.generators = None if num_envs is None else [torch.Generator() for _ in range(int(num_envs))]
         self.set_seed(seed)
 
     def set_seed(self, seed: int) -> None:
         self.generator.manual_seed(int(seed))
+        for i, g in enumerate(self.generators or ()):
+            g.manual_seed(int(seed) + i)
+
+    def _draw(self, fn, shape: tuple[int, ...], envs: list[int] | None) -> torch.Tensor:
+        """``fn(shape, generator=...)``; batched, one draw per env of the leading dim from that env's generator."""
+        if self.generators is None:
+            return fn(shape, generator=self.generator)
+        envs = list(range(len(self.generators))) if envs is None else envs
+        if len(shape) == 0 or shape[0] != len(envs):
+            raise ValueError(f"a segmenter of {len(self.generators)} envs got a batch of shape {tuple(shape)} "
+                             f"for envs {envs}")
+        return torch.stack([fn(tuple(shape[1:]), generator=self.generators[i]) for i in envs])
 
     def classes(self, ids: torch.Tensor) -> torch.Tensor:
         ids = ids.long()
@@ -92,28 +108,29 @@ class SimSegmenter(Segmenter):
         idx = torch.where((ids >= 0) & (ids < n), ids + 1, torch.zeros_like(ids))
         return self.table.to(ids.device)[idx]
 
-    def __call__(self, depth: torch.Tensor, rgb: torch.Tensor | None, ids: torch.Tensor) -> torch.Tensor:
+    def __call__(self, depth: torch.Tensor, rgb: torch.Tensor | None, ids: torch.Tensor,
+                 envs: list[int] | None = None) -> torch.Tensor:
+        """``envs``: which envs of a batched segmenter the leading dim holds (default: all, in order)."""
         del rgb  # the simulator's ids are the ground truth; rgb is for a learned segmenter
         if ids.shape != depth.shape:
             raise ValueError(f"segmentation ids {tuple(ids.shape)} and depth {tuple(depth.shape)} must match")
         cls = self.classes(ids)
         probs = F.one_hot(cls, NUM_CLASSES).to(torch.float32)
         nz = self.noise
-        g = self.generator
         lead = cls.shape[:-2]
         if nz.fruit_drop_prob > 0:
-            drop = torch.rand(lead, generator=g) < nz.fruit_drop_prob
+            drop = self._draw(torch.rand, tuple(lead), envs) < nz.fruit_drop_prob
             fruit = probs[..., FRUIT : FRUIT + 1] * drop[..., None, None, None]
             probs = probs.clone()
             probs[..., BACKGROUND : BACKGROUND + 1] += fruit
             probs[..., FRUIT : FRUIT + 1] -= fruit
         if nz.flip_prob > 0:
-            flip = (torch.rand(cls.shape, generator=g) < nz.flip_prob)[..., None]
+            flip = (self._draw(torch.rand, tuple(cls.shape), envs) < nz.flip_prob)[..., None]
             swapped = probs.clone()
             swapped[..., FLEXIBLE], swapped[..., RIGID] = probs[..., RIGID], probs[..., FLEXIBLE]
             probs = torch.where(flip, swapped, probs)
         if nz.confusion > 0:
-            c = torch.rand((*lead, 2), generator=g) * nz.confusion  # per frame: flex->rigid, rigid->flex
+            c = self._draw(torch.rand, (*lead, 2), envs) * nz.confusion  # per frame: flex->rigid, rigid->flex
             c_fr = c[..., 0, None, None]
             c_rf = c[..., 1, None, None]
             pf, pr = probs[..., FLEXIBLE], probs[..., RIGID]
@@ -124,12 +141,12 @@ class SimSegmenter(Segmenter):
             probs = _gaussian_blur_hw(probs, nz.boundary_blur)
         return probs / probs.sum(-1, keepdim=True).clamp_min(1e-12)
 
-    def corrupt_depth(self, depth: torch.Tensor) -> torch.Tensor:
+    def corrupt_depth(self, depth: torch.Tensor, envs: list[int] | None = None) -> torch.Tensor:
         s = self.noise.depth_noise_scale
         if s == 0:
             return depth
         sigma = s * (self.noise.eta * depth * depth + self.noise.beta)
-        noisy = depth + sigma * torch.randn(depth.shape, generator=self.generator).to(depth)
+        noisy = depth + sigma * self._draw(torch.randn, tuple(depth.shape), envs).to(depth)
         # "no return" (0) and invalid values stay what they were; noise never makes depth negative
         ok = torch.isfinite(depth) & (depth > 0)
         return torch.where(ok, noisy.clamp_min(1e-4), depth)

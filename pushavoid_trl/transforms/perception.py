@@ -107,7 +107,7 @@ class SemanticProbabilities(Transform):
         self.depth_key, self.segmentation_key, self.out_key, self.rgb_key = depth_key, segmentation_key, out_key, rgb_key
         self.corrupt_depth = corrupt_depth
 
-    def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
+    def _call(self, next_tensordict: TensorDictBase, envs: list[int] | None = None) -> TensorDictBase:
         depth = _get(next_tensordict, self.depth_key, type(self).__name__)
         seg = _get(next_tensordict, self.segmentation_key, type(self).__name__)
         # a depth in integer millimetres or a boolean mask would otherwise be read as metres, silently
@@ -121,16 +121,45 @@ class SemanticProbabilities(Transform):
                             f"got dtype {seg.dtype}")
         rgb = _get(next_tensordict, self.rgb_key, type(self).__name__) if self.rgb_key is not None else None
         ids = _geom_ids(seg, depth.shape, self.segmentation_key)
-        probs = self.segmenter(depth, rgb, ids)
+        # a segmenter with one generator per env (batched env) is told which envs the batch holds
+        kw = {} if getattr(self.segmenter, "generators", None) is None else {"envs": envs}
+        probs = self.segmenter(depth, rgb, ids, **kw)
         next_tensordict.set(self.out_key, probs.to(torch.float32))
         if self.corrupt_depth:
-            next_tensordict.set(self.depth_key, self.segmenter.corrupt_depth(depth))
+            next_tensordict.set(self.depth_key, self.segmenter.corrupt_depth(depth, **kw))
         return next_tensordict
 
-    forward = _call
+    def forward(self, next_tensordict: TensorDictBase) -> TensorDictBase:
+        return self._call(next_tensordict)
+
+    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
+        out = self._call(next_tensordict)
+        if getattr(self.segmenter, "generators", None) is not None:
+            self._last = out.select(*self.out_keys).clone()  # for partial resets
+        return out
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
-        return self._call(tensordict_reset)
+        bs = tensordict_reset.batch_size
+        mask = _reset_mask(tensordict, bs)
+        last = getattr(self, "_last", None)
+        if (mask is None or bool(mask.all()) or not len(bs) or last is None or last.batch_size != bs
+                or getattr(self.segmenter, "generators", None) is None):
+            out = self._call(tensordict_reset)
+        else:
+            # partial reset of a batched env: only the reset envs draw noise (as their single env would);
+            # the others keep this step's frame
+            idx = mask.nonzero(as_tuple=True)[0]
+            out = tensordict_reset
+            if idx.numel():
+                sub = self._call(tensordict_reset[idx].select(*self.in_keys).clone(), envs=idx.tolist())
+                merged = last.clone()
+                merged[idx] = sub.select(*self.out_keys)
+            else:
+                merged = last
+            out.update(merged)
+        if getattr(self.segmenter, "generators", None) is not None:
+            self._last = out.select(*self.out_keys).clone()
+        return out
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
         dspec = observation_spec[self.depth_key]
@@ -160,6 +189,7 @@ class GaussianMap(Transform):
         intrinsics_key: NestedKey = ("camera", "intrinsics"),
         map_key: NestedKey = "gaussians",
         seed: int = 0,
+        num_envs: int | None = None,
     ) -> None:
         mk = (map_key,) if isinstance(map_key, str) else tuple(map_key)
         super().__init__(
@@ -172,12 +202,16 @@ class GaussianMap(Transform):
         )
         self.map_key = mk
         self.generator = torch.Generator()
+        # batched env: env i subsamples with its own generator seeded seed + i (as a single env seeded so)
+        self.generators = None if num_envs is None else [torch.Generator() for _ in range(int(num_envs))]
         self.set_seed(seed)
         self.map: TensorDictBase | None = None
 
     def set_seed(self, seed: int) -> None:
         """Seeds the voxel subsampling (the only random choice of the update)."""
         self.generator.manual_seed(int(seed))
+        for i, g in enumerate(self.generators or ()):
+            g.manual_seed(int(seed) + i)
 
     def _inputs(self, td: TensorDictBase):
         who = type(self).__name__
@@ -190,9 +224,13 @@ class GaussianMap(Transform):
             raise ValueError(f"'{_key_str(self.intrinsics_key)}' must be finite (…, 3, 3) with fx, fy > 0, got shape {tuple(K.shape)}")
         return depth, probs, pose, K
 
-    def _update(self, td: TensorDictBase, prior: TensorDictBase) -> TensorDictBase:
+    def _update(self, td: TensorDictBase, prior: TensorDictBase, envs: list[int] | None = None) -> TensorDictBase:
         depth, probs, pose, K = self._inputs(td)
-        return update_map(prior, depth.float(), probs.float(), pose.float(), K.float(), self.cfg, self.generator)
+        if self.generators is None:
+            gen = self.generator
+        else:
+            gen = [self.generators[i] for i in (range(len(self.generators)) if envs is None else envs)]
+        return update_map(prior, depth.float(), probs.float(), pose.float(), K.float(), self.cfg, gen)
 
     def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
         bs = next_tensordict.batch_size
@@ -219,10 +257,16 @@ class GaussianMap(Transform):
         fresh = empty_map(bs, self.cfg.capacity, device=tensordict_reset.device)
         if self.map is None or self.map.batch_size != bs or mask is None or bool(mask.all()):
             self.map = self._update(tensordict_reset, fresh)
+        elif not len(bs):
+            self.map = self._update(tensordict_reset, fresh) if bool(mask) else self.map
         else:
-            # partial reset: only the flagged envs restart; the others keep their map untouched
-            new = self._update(tensordict_reset, fresh)
-            self.map = torch.where(mask, new, self.map) if len(bs) else (new if bool(mask) else self.map)
+            # partial reset: only the flagged envs restart (and draw subsampling noise); the others keep
+            # their map untouched
+            idx = mask.nonzero(as_tuple=True)[0]
+            if idx.numel():
+                new = self._update(tensordict_reset[idx], fresh[idx], envs=idx.tolist())
+                self.map = self.map.clone()
+                self.map[idx] = new
         tensordict_reset.set(self.map_key, self.map)
         return tensordict_reset
 
@@ -395,17 +439,19 @@ def make_perception_transforms(
     noise: SegmenterNoise | None = None,
     seed: int = 0,
     observation_key: NestedKey = "observation",
+    num_envs: int | None = None,
 ) -> list[Transform]:
     """The perception chain with the interfaces.md keys: append these to the raw env, in order.
 
     ``noise=None`` uses the mild :class:`SegmenterNoise` defaults; ``SegmenterNoise.off()`` gives
     exact one-hot classes and clean depth. The segmenter and the map draw from separate generators
-    seeded from ``seed``.
+    seeded from ``seed``; with ``num_envs`` (a batched env of batch size (num_envs,)) env i draws from its own,
+    seeded as a single env of seed ``seed + i`` would be.
     """
     flat_key = "gaussian_obs_flat"  # scratch key, removed at the end of the chain
     return [
-        SemanticProbabilities(SimSegmenter(geom_classes, noise, seed=seed)),
-        GaussianMap(map_cfg, seed=seed + 1),
+        SemanticProbabilities(SimSegmenter(geom_classes, noise, seed=seed, num_envs=num_envs)),
+        GaussianMap(map_cfg, seed=seed + 1, num_envs=num_envs),
         GaussianRender(render_cfg),
         ProprioState(),
         FlattenObservation(-3, -1, in_keys=["gaussian_obs"], out_keys=[flat_key]),

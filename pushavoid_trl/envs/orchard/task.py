@@ -187,6 +187,7 @@ class HarvestTask(composer.Task):
         self._reward = 0.0
         self._reward_terms: dict[str, float] = {}
         self.scene: sc.Scene | None = None
+        self._q_next: torch.Tensor | None = None
 
     def after_compile(self, physics, random_state):
         m = physics.model
@@ -317,17 +318,31 @@ class HarvestTask(composer.Task):
         self._suppress.enter_context(physics.suppress_physics_errors())
         self._step_rigid = self._step_entrap = False
         if a < OPEN:
-            q_meas = physics.bind(self.arm.joints).qpos.copy()
-            # integrate on the commanded configuration, re-synchronising when the arm is held back (contact),
-            # so that the commanded target never runs away from a blocked arm
-            if np.max(np.abs(q_meas - self._q_cmd) * np.array([0.8, 1.0, 1.0, 0.0])) > 0.005:
-                self._q_cmd = q_meas
-            dx = (PRIMITIVE_DIRECTIONS[a] * STEP).double()
-            q_new = self.kin.ik_step(torch.as_tensor(self._q_cmd, dtype=torch.float32), dx.float())
+            q_new, self._q_next = self._q_next, None
+            if q_new is None:
+                q0, dx = self.ik_request(physics, a)
+                q_new = self.kin.ik_step(q0, dx)
             self._q_cmd = q_new.double().numpy()
             physics.bind(self.arm.actuators).ctrl = self._q_cmd
         else:
             self.gripper.set_command(physics, closed=(a == CLOSE))
+
+    def ik_request(self, physics, action: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """(q (4,), dx (3,)) float32: the IK step that arm primitive ``action`` (0..5) asks for this step.
+
+        Integrates on the commanded configuration, re-synchronising it with the measured one when the arm is
+        held back (contact), so that the commanded target never runs away from a blocked arm. A batched env
+        solves the requests of all its envs in one ``ik_step`` call and hands each result to
+        :meth:`set_ik_solution` before stepping."""
+        q_meas = physics.bind(self.arm.joints).qpos.copy()
+        if np.max(np.abs(q_meas - self._q_cmd) * np.array([0.8, 1.0, 1.0, 0.0])) > 0.005:
+            self._q_cmd = q_meas
+        dx = (PRIMITIVE_DIRECTIONS[int(action)] * STEP).float()
+        return torch.as_tensor(self._q_cmd, dtype=torch.float32), dx
+
+    def set_ik_solution(self, q: torch.Tensor) -> None:
+        """The joint target of the next arm primitive, solved outside (one batched IK call for many envs)."""
+        self._q_next = q
 
     def after_substep(self, physics, random_state):
         d = physics.data

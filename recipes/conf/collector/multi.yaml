@@ -1,3 +1,3 @@
 type: multi           # torchrl MultiSyncCollector, one process per worker
 num_workers: 2
-envs_per_worker: 1    # > 1: each worker steps a ParallelEnv of this many envs
+envs_per_worker: 1    # > 1: each worker steps this many envs batched in its process

@@ -1,3 +1,3 @@
 type: single          # torchrl Collector in this process
 num_workers: 1
-envs_per_worker: 1    # > 1: a ParallelEnv of this many envs
+envs_per_worker: 1    # > 1: this many envs batched in one process (make_env num_envs)

@@ -1,0 +1,67 @@
+"""Ray-cast camera (mj_multiRay) against the EGL renderer: depth error, geom-id agreement and time per frame.
+
+Needs a GL backend for the reference image: ``MUJOCO_GL=egl .venv/bin/python benchmarks/camera.py [--steps 30]``.
+"""
+from __future__ import annotations
+
+import argparse
+import platform
+import subprocess
+import time
+
+import numpy as np
+import torch
+
+from pushavoid_trl.envs import make_orchard_env
+
+
+def cpu_name() -> str:
+    try:
+        out = subprocess.run(["lscpu"], capture_output=True, text=True).stdout
+        return next(line.split(":", 1)[1].strip() for line in out.splitlines() if line.startswith("Model name"))
+    except Exception:  # noqa: BLE001 - lscpu missing (macOS): fall back
+        return platform.processor() or "unknown CPU"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--steps", type=int, default=30)
+    ap.add_argument("--reps", type=int, default=50)
+    args = ap.parse_args()
+    torch.set_num_threads(1)
+    print(f"CPU: {cpu_name()}")
+    print("| scenario, seed | depth error median / p95 | same geom id | ray-cast | EGL depth + seg |")
+    print("|---|---|---|---|---|")
+    for scen, seed in (("hybrid", 3), ("random", 11), ("rigid", 0)):
+        env = make_orchard_env(scen, seed=seed)
+        cam = env.task.camera
+        g = torch.Generator().manual_seed(0)
+        td = env.reset()
+        errs, same = [], []
+        for _ in range(args.steps):
+            td["action"] = torch.randint(0, 6, (), generator=g)
+            td = env.step(td)["next"]
+            d_ray, id_ray = cam.raycast(env.physics)
+            d_gl, id_gl = cam.render_depth(env.physics), cam.render_segmentation(env.physics)
+            both = (d_ray > 0) & (d_gl > 0)
+            errs.append(np.abs(d_ray - d_gl)[both])
+            same.append((id_ray == id_gl).mean())
+            if bool(td["done"]):
+                td = env.reset()
+        e = np.concatenate(errs)
+        t0 = time.perf_counter()
+        for _ in range(args.reps):
+            cam.raycast(env.physics)
+        t_ray = (time.perf_counter() - t0) / args.reps
+        t0 = time.perf_counter()
+        for _ in range(args.reps):
+            cam.render_depth(env.physics)
+            cam.render_segmentation(env.physics)
+        t_gl = (time.perf_counter() - t0) / args.reps
+        print(f"| {scen}, {seed} | {1e3 * np.median(e):.2f} mm / {1e3 * np.percentile(e, 95):.2f} mm | "
+              f"{100 * np.mean(same):.2f} % | {1e3 * t_ray:.2f} ms | {1e3 * t_gl:.2f} ms |")
+        env.close()
+
+
+if __name__ == "__main__":
+    main()
