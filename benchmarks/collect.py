@@ -1,9 +1,13 @@
 """Collected frames per second of the full pipeline (env, perception, map, render, shield, policy).
 
-Measured in one run: 1 worker (``Collector``), 2 workers (``MultiSyncCollector`` over 2 env processes, and
-``Collector`` over a 2-worker ``ParallelEnv`` with perception batched in the parent), and ``RayCollector``
-with 2 local workers, each printed with its ratio against 1 worker. Then a per-stage profile of one env step.
-Run: ``.venv/bin/python benchmarks/collect.py [--frames 400]``
+Measured in one run, each printed with its ratio against the first line (issue 11 target in brackets):
+
+- 1 worker, ``--num-envs`` envs batched in its process (``Collector`` over ``make_env(num_envs=N)``);
+- 2 workers x N envs (``MultiSyncCollector``, each worker process one batched env) [>= 1.8x];
+- 1 worker, 1 env (for reference), and optionally ``RayCollector`` with 2 local actors x N envs (``--ray``).
+
+The CPU name and core count are printed: 2 workers can only reach 2x on a machine with 2 free cores.
+Run: ``.venv/bin/python benchmarks/collect.py [--frames 800] [--num-envs 8]``
 """
 from __future__ import annotations
 
@@ -16,10 +20,8 @@ import time
 
 import torch
 from torchrl.collectors import Collector, MultiSyncCollector
-from torchrl.envs import ParallelEnv, TransformedEnv
 
 import pushavoid_trl
-from pushavoid_trl.envs import make_orchard_env
 from pushavoid_trl.modules.random_policy import RandomPolicy
 
 
@@ -37,17 +39,6 @@ def fps_of(collector, frames_per_batch: int) -> float:
     dt = time.perf_counter() - t0
     collector.shutdown()
     return n / dt
-
-
-def parent_batched_env(scenario: str, n: int):
-    """Physics in n worker processes, perception + shield batched over the n envs in the parent."""
-    full = pushavoid_trl.make_env(scenario, seed=0)
-    raw = ParallelEnv(n, [functools.partial(make_orchard_env, scenario, seed=s) for s in range(n)])
-    env = TransformedEnv(raw)
-    for t in full.transform:
-        env.append_transform(t.clone())
-    full.close()
-    return env
 
 
 def profile_stages(scenario: str, steps: int) -> None:
@@ -89,54 +80,57 @@ def profile_stages(scenario: str, steps: int) -> None:
 
 
 def main() -> None:
+    from env_step import cpu_name  # benchmarks/ is on sys.path when run as a script
+
     ap = argparse.ArgumentParser()
-    ap.add_argument("--frames", type=int, default=400, help="timed frames per configuration")
-    ap.add_argument("--fpb", type=int, default=40, help="frames per batch")
+    ap.add_argument("--frames", type=int, default=800, help="timed frames per configuration")
+    ap.add_argument("--num-envs", type=int, default=8, help="envs batched in each worker")
     ap.add_argument("--scenario", default="random")
-    ap.add_argument("--skip-ray", action="store_true")
+    ap.add_argument("--ray", action="store_true", help="also time RayCollector (2 local actors)")
+    ap.add_argument("--no-profile", action="store_true")
     args = ap.parse_args()
     torch.set_num_threads(1)
-    total = args.frames + args.fpb
-    make = functools.partial(pushavoid_trl.make_env, args.scenario, seed=0)
-    probe = make()
+    n = args.num_envs
+    fpb = 10 * n  # ten batched steps per batch
+    total = args.frames + fpb
+    make = functools.partial(pushavoid_trl.make_env, args.scenario, seed=0, num_envs=n)
+    make2 = functools.partial(pushavoid_trl.make_env, args.scenario, seed=n, num_envs=n)
+    probe = pushavoid_trl.make_env(args.scenario, seed=0)
     policy = _policy_for(probe)
     probe.close()
+    factory = functools.partial(RandomPolicy, policy.mode, seed=0)
     results = {}
-    results["1 worker (Collector)"] = fps_of(Collector(make, policy, frames_per_batch=args.fpb, total_frames=total), args.fpb)
-    results["2 workers (MultiSyncCollector, per-worker perception)"] = fps_of(
-        MultiSyncCollector([make, functools.partial(pushavoid_trl.make_env, args.scenario, seed=1)],
-                           # a parameter-free policy has no weights to share: build it in each worker instead
-                           policy_factory=functools.partial(RandomPolicy, policy.mode, seed=0),
-                           frames_per_batch=args.fpb, total_frames=total), args.fpb)
-    results["2 workers (ParallelEnv, perception batched in parent)"] = fps_of(
-        Collector(parent_batched_env(args.scenario, 2), policy, frames_per_batch=args.fpb, total_frames=total), args.fpb)
-    if not args.skip_ray:
+    results[f"1 worker x {n} envs (Collector, batched env)"] = fps_of(
+        Collector(make, policy, frames_per_batch=fpb, total_frames=total), fpb)
+    results[f"2 workers x {n} envs (MultiSyncCollector)"] = fps_of(
+        # a parameter-free policy has no weights to share: build it in each worker instead
+        MultiSyncCollector([make, make2], policy_factory=factory, frames_per_batch=2 * fpb,
+                           total_frames=total), 2 * fpb)
+    results["1 worker x 1 env (Collector)"] = fps_of(
+        Collector(functools.partial(pushavoid_trl.make_env, args.scenario, seed=0), policy,
+                  frames_per_batch=fpb // n * 4, total_frames=args.frames // 4 + fpb // n * 4), fpb // n * 4)
+    if args.ray:
         try:
             import ray
             from torchrl.collectors.distributed import RayCollector
 
             repo = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-            rc = RayCollector([make, functools.partial(pushavoid_trl.make_env, args.scenario, seed=1)], policy,
-                              frames_per_batch=args.fpb, total_frames=total, num_collectors=2,
+            rc = RayCollector([make, make2], policy, frames_per_batch=fpb, total_frames=total, num_collectors=2,
                               ray_init_config={"num_cpus": 2, "include_dashboard": False, "ignore_reinit_error": True,
                                                "runtime_env": {"env_vars": {**{k: os.environ[k] for k in ("MUJOCO_GL",) if k in os.environ},
                                                                             "PYTHONPATH": repo}}},
                               remote_configs={"num_cpus": 1})
-            it = iter(rc)
-            next(it)
-            n, t0 = 0, time.perf_counter()
-            for b in it:
-                n += b.numel()
-            results["2 workers (RayCollector, local Ray)"] = n / (time.perf_counter() - t0)
-            rc.shutdown()
+            results[f"2 actors x {n} envs (RayCollector, local Ray)"] = fps_of(rc, fpb)
             ray.shutdown()
         except ImportError:
             print("ray not installed: skipping RayCollector (pip install -e .[distributed])")
-    base = results["1 worker (Collector)"]
-    print(f"collected frames/s, scenario={args.scenario}, {os.cpu_count()} cores:")
+    first = next(iter(results.values()))
+    print(f"collected frames/s, scenario={args.scenario}, CPU: {cpu_name()}, {os.cpu_count()} cores, "
+          f"torch threads 1:")
     for k, v in results.items():
-        print(f"  {k:55s} {v:7.1f} fps   x{v / base:.2f} vs 1 worker")
-    profile_stages(args.scenario, 100)
+        print(f"  {k:50s} {v:7.1f} fps   x{v / first:.2f} vs 1 worker x {n} envs")
+    if not args.no_profile:
+        profile_stages(args.scenario, 100)
 
 
 if __name__ == "__main__":

@@ -1,88 +1,166 @@
-"""Env steps per second, and one env step's wall time against raw ``mj_step`` of the same 25 substeps.
+"""Env steps against raw physics, as ratios measured in one run, plus the per-stage profile of the full pipeline.
 
-Both are measured in the same run on the same compiled model. The goal (issue: orchard world) is an env
-overhead of at most 2x raw physics without camera rendering. Prints a per-stage profile of the rest.
-Run: ``.venv/bin/python benchmarks/env_step.py [--steps 400]``
+Reported (issue 11 targets in brackets), each against raw ``mujoco.mj_step`` x 25 substeps (one control step)
+of the same compiled model, timed in rounds interleaved with the env under test so that a change in machine
+load hits both alike:
+
+- full pipeline (``pushavoid_trl.make_env``: ray-cast camera, perception, map, render, proprio, shield), per
+  env-step, with ``num_envs`` envs batched in one process [<= 8x] and with one env;
+- base env without camera (``make_orchard_env(render_camera=False)``), one env and ``num_envs`` batched
+  [<= 2x].
+
+Run: ``.venv/bin/python benchmarks/env_step.py [--num-envs 8] [--steps 30] [--rounds 5]``
 """
 from __future__ import annotations
 
 import argparse
 import cProfile
+import inspect
+import os
+import platform
 import pstats
+import subprocess
 import time
 
 import mujoco
-import numpy as np
 import torch
-from tensordict import TensorDict
 
-from pushavoid_trl.envs import make_orchard_env
-
-STAGES = {
-    "physics (mj_step)": ("engine.py:", "step"),
-    "differential IK (pytorch-kinematics)": ("kinematics.py:", "ik_step"),
-    "camera render (depth+seg)": ("entities.py:", "cache_frame"),
-    "entrapment (mj_geomDistance)": ("task.py:", "_check_entrapment"),
-    "contacts scan (after_substep)": ("task.py:", "after_substep"),
-    "composer observation updater": ("updater.py:", "update"),
-    "torchrl wrapper (read_obs/specs)": ("torchrl_env.py:", "read_obs"),
-}
+import pushavoid_trl
+from pushavoid_trl.envs.torchrl_env import make_batched_orchard_env, make_orchard_env
 
 
-def time_env(env, steps: int, seed: int = 0) -> float:
-    g = torch.Generator().manual_seed(seed)
-    td = env.reset()
-    t0 = time.perf_counter()
-    for _ in range(steps):
-        td["action"] = torch.randint(0, 6, (), generator=g)
-        td = env.step(td)["next"]
-        if bool(td["done"]):
-            td = env.reset()
-    return (time.perf_counter() - t0) / steps
+def cpu_name() -> str:
+    """``lscpu`` model name (every figure names the CPU it ran on)."""
+    try:
+        out = subprocess.run(["lscpu"], capture_output=True, text=True).stdout
+        return next(line.split(":", 1)[1].strip() for line in out.splitlines() if line.startswith("Model name"))
+    except Exception:  # noqa: BLE001 - no lscpu (macOS)
+        return platform.processor() or "unknown CPU"
 
 
-def time_raw(env, steps: int) -> float:
-    model = env.physics.model.ptr
-    data = mujoco.MjData(model)
-    mujoco.mj_copyData(data, model, env.physics.data.ptr)
-    n_sub = int(round(env.task.control_timestep / env.task.physics_timestep))
-    t0 = time.perf_counter()
-    for _ in range(steps):
-        mujoco.mj_step(model, data, nstep=n_sub)
-    return (time.perf_counter() - t0) / steps
+class Stepper:
+    """Steps an env (single or batched) with seeded random actions, resetting finished episodes."""
+
+    def __init__(self, env, seed: int = 0):
+        self.env = env
+        self.g = torch.Generator().manual_seed(seed)
+        spec = env.full_action_spec[env.action_key]
+        self.pref = spec.dtype.is_floating_point
+        self.n = max(1, env.batch_size.numel())
+        self.td = env.reset()
+
+    def __call__(self, steps: int) -> float:
+        """Seconds per env-step (a batched step counts num_envs env-steps)."""
+        shape = tuple(self.env.batch_size)
+        t0 = time.perf_counter()
+        for _ in range(steps):
+            if self.pref:
+                self.td["action"] = torch.rand(*shape, 8, generator=self.g) * 2 - 1
+            else:
+                self.td["action"] = torch.randint(0, 6, shape, generator=self.g)
+            _, self.td = self.env.step_and_maybe_reset(self.td)
+        return (time.perf_counter() - t0) / (steps * self.n)
 
 
-def profile(env, steps: int) -> None:
+class RawPhysics:
+    """``mj_step`` x n_sub on a copy of an env's model and state: the floor any env step is compared to."""
+
+    def __init__(self, orchard_env):
+        self.model = orchard_env.physics.model.ptr
+        self.data = mujoco.MjData(self.model)
+        mujoco.mj_copyData(self.data, self.model, orchard_env.physics.data.ptr)
+        self.n_sub = int(round(orchard_env.task.control_timestep / orchard_env.task.physics_timestep))
+
+    def __call__(self, steps: int) -> float:
+        t0 = time.perf_counter()
+        for _ in range(steps):
+            mujoco.mj_step(self.model, self.data, nstep=self.n_sub)
+        return (time.perf_counter() - t0) / steps
+
+
+def interleaved(envs: dict[str, Stepper], raw: RawPhysics, steps: int, rounds: int) -> dict[str, float]:
+    """Total time per env-step of each env, and of raw physics, over ``rounds`` interleaved rounds."""
+    tot = {k: 0.0 for k in envs} | {"raw": 0.0}
+    for _ in range(rounds):
+        tot["raw"] += raw(steps * 4)
+        for k, st in envs.items():
+            tot[k] += st(steps)
+    return {k: v / rounds for k, v in tot.items()}
+
+
+def stage_profile(stepper: Stepper, steps: int) -> list[tuple[str, float]]:
+    """cProfile of ``steps`` steps: cumulative ms per env-step of each stage."""
+    from pushavoid_trl.transforms import perception as P
+    from pushavoid_trl.transforms import shield as S
+
     pr = cProfile.Profile()
     pr.enable()
-    total = time.perf_counter()
-    time_env(env, steps, seed=1)
-    total = time.perf_counter() - total
+    t = stepper(steps)
     pr.disable()
     stats = pstats.Stats(pr).stats
-    print(f"  per-stage (cumulative, ms per env step; total {1e3 * total / steps:.2f} ms under the profiler):")
-    for label, (file, fn) in STAGES.items():
-        cum = sum(v[3] for k, v in stats.items() if k[0].endswith(file[:-1]) and k[2] == fn)
-        print(f"    {label:40s} {1e3 * cum / steps:7.3f}")
+    n = steps * stepper.n
+
+    def cum(file_suffix: str, fn: str, line: int | None = None) -> float:
+        return 1e3 * sum(v[3] for k, v in stats.items()
+                         if k[0].endswith(file_suffix) and k[2] == fn and (line is None or k[1] == line)) / n
+
+    def method(cls, name: str) -> float:
+        fn = getattr(cls, name)
+        return cum(os.path.basename(inspect.getsourcefile(fn)), fn.__name__, inspect.getsourcelines(fn)[1])
+
+    rows = [
+        ("physics (dm_control substeps, mj_step)", cum("engine.py", "step")),
+        ("IK (pytorch-kinematics, batched)", cum("kinematics.py", "ik_step")),
+        ("camera (ray-cast depth + ids)", cum("entities.py", "cache_frame")),
+        ("entrapment (mj_geomDistance)", cum("task.py", "_check_entrapment")),
+        ("contact scan (after_substep)", cum("task.py", "after_substep")),
+        ("composer observation updater", cum("updater.py", "update")),
+        ("torchrl wrapper (read_obs)", cum("torchrl_env.py", "read_obs")),
+        ("SemanticProbabilities (segmenter)", method(P.SemanticProbabilities, "_call")),
+        ("GaussianMap (map update)", method(P.GaussianMap, "_call")),
+        ("GaussianRender (splat render)", method(P.GaussianRender, "_call")),
+        ("ProprioState (map queries)", method(P.ProprioState, "_call")),
+        ("ActionShield (look-ahead mask)", method(S.ActionShield, "_step") + method(S.ActionShield, "_inv_call")),
+    ]
+    rows.append(("total under the profiler", 1e3 * t))
+    return rows
 
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--steps", type=int, default=400)
-    ap.add_argument("--scenario", default="hybrid")
+    ap.add_argument("--num-envs", type=int, default=8)
+    ap.add_argument("--steps", type=int, default=30, help="steps per env per round")
+    ap.add_argument("--rounds", type=int, default=5)
+    ap.add_argument("--scenario", default="random")
+    ap.add_argument("--no-profile", action="store_true")
     args = ap.parse_args()
     torch.set_num_threads(1)
-    for render in (False, True):
-        env = make_orchard_env(args.scenario, seed=0, render_camera=render)
-        time_env(env, 20)  # warm-up
-        t_env = time_env(env, args.steps)
-        t_raw = time_raw(env, args.steps)
-        tag = "with camera (64x40 depth+seg)" if render else "without camera rendering"
-        print(f"[{tag}] env step {1e3 * t_env:.3f} ms ({1 / t_env:.0f} steps/s); raw mj_step x25 "
-              f"{1e3 * t_raw:.3f} ms ({1 / t_raw:.0f}/s, {25 / t_raw:.0f} substeps/s); "
-              f"overhead ratio env/raw = {t_env / t_raw:.2f}x")
-        profile(env, args.steps // 2)
-        env.close()
+    n = args.num_envs
+    print(f"CPU: {cpu_name()}; torch threads 1; scenario {args.scenario}; num_envs {n}")
+    full_b = pushavoid_trl.make_env(args.scenario, seed=0, num_envs=n)
+    full_1 = pushavoid_trl.make_env(args.scenario, seed=0)
+    base_1 = make_orchard_env(args.scenario, seed=0, render_camera=False)
+    base_b = make_batched_orchard_env(n, args.scenario, seed=0, render_camera=False)
+    steppers = {
+        f"full pipeline, {n} envs batched": Stepper(full_b),
+        "full pipeline, 1 env": Stepper(full_1),
+        "base env without camera, 1 env": Stepper(base_1),
+        f"base env without camera, {n} envs batched": Stepper(base_b),
+    }
+    raw = RawPhysics(base_1)
+    interleaved(steppers, raw, 3, 1)  # warm-up
+    t = interleaved(steppers, raw, args.steps, args.rounds)
+    print(f"raw mj_step x{raw.n_sub}: {1e3 * t['raw']:.3f} ms per control step")
+    for k in steppers:
+        print(f"{k:45s} {1e3 * t[k]:8.3f} ms per env-step ({1 / t[k]:6.1f} env-steps/s)  "
+              f"ratio to raw physics {t[k] / t['raw']:5.2f}x")
+    if not args.no_profile:
+        print(f"per-stage profile, full pipeline, {n} envs batched (cProfile, cumulative ms per env-step):")
+        print("| stage | ms per env-step |\n|---|---|")
+        for label, ms in stage_profile(steppers[f"full pipeline, {n} envs batched"], args.steps):
+            print(f"| {label} | {ms:.2f} |")
+    for st in steppers.values():
+        st.env.close()
 
 
 if __name__ == "__main__":

@@ -341,6 +341,32 @@ class GaussianRender(Transform):
         return observation_spec
 
 
+def _compact_valid(mean: torch.Tensor, sem: torch.Tensor, opacity: torch.Tensor, valid: torch.Tensor):
+    """The valid slots of (…, N, ·) map tensors gathered to the front of (…, K, ·), K = the most valid slots of
+    any env (padding invalid). The queries then touch a few hundred Gaussians instead of all 16,384 slots; an
+    invalid slot weighs nothing in them, so the result is the same up to float summation order."""
+    lead, n = valid.shape[:-1], valid.shape[-1]
+    b = max(1, int(lead.numel()))
+    v = valid.reshape(b, n)
+    counts = v.sum(1)
+    k = max(1, int(counts.max())) if n else 0
+    if n == 0 or k >= n:
+        return mean, sem, opacity, valid
+    eb, en = v.nonzero(as_tuple=True)
+    rank = torch.arange(eb.numel(), device=v.device) - (torch.cumsum(counts, 0) - counts).index_select(0, eb)
+    idx = torch.zeros(b, k, dtype=torch.long, device=v.device)
+    idx[eb, rank] = en
+    vk = torch.zeros(b, k, dtype=torch.bool, device=v.device)
+    vk[eb, rank] = True
+    flat = (idx + torch.arange(b, device=v.device)[:, None] * n).reshape(-1)
+
+    def gather(x: torch.Tensor) -> torch.Tensor:
+        tail = x.shape[len(lead) + 1:]
+        return x.reshape(b * n, *tail).index_select(0, flat).reshape(*lead, k, *tail)
+
+    return gather(mean), gather(sem), gather(opacity), vk.reshape(*lead, k)
+
+
 class ProprioState(Transform):
     """-> ``proprio`` (…, 25), slots in :data:`PROPRIO_SLOTS`:
 
@@ -395,7 +421,7 @@ class ProprioState(Transform):
         phase = _get(next_tensordict, self.phase_key, who).long()
         if phase.shape[-1] != 1 or (phase < 0).any() or (phase >= self.num_phases).any():
             raise ValueError(f"{who}: '{_key_str(self.phase_key)}' must be (…, 1) in [0, {self.num_phases}), got {phase.flatten()[:8].tolist()}")
-        mean, sem, op, valid = g["mean"], g["sem"], g["opacity"], g["valid"]
+        mean, sem, op, valid = _compact_valid(g["mean"], g["sem"], g["opacity"], g["valid"])
         fruit, seen = estimate_fruit_center(mean, sem, op, valid, self.fruit_radius_range)
         ee = parts["ee_pos"]
         d = min_distance_to_classes(ee, mean, sem, op, valid, (RIGID, FLEXIBLE), self.d_max)
