@@ -9,6 +9,9 @@ load hits both alike:
 - base env without camera (``make_orchard_env(render_camera=False)``), one env and ``num_envs`` batched
   [<= 2x].
 
+Raw physics is timed from the states the batched full pipeline's envs are in at that moment (copied into a
+spare ``MjData``), so both sides step the same contacts.
+
 Run: ``.venv/bin/python benchmarks/env_step.py [--num-envs 8] [--steps 30] [--rounds 5]``
 """
 from __future__ import annotations
@@ -63,26 +66,33 @@ class Stepper:
 
 
 class RawPhysics:
-    """``mj_step`` x n_sub on a copy of an env's model and state: the floor any env step is compared to."""
+    """``mj_step`` x n_sub from the very states that the given envs are in (each on its own compiled model,
+    since scenes resize geoms): the floor any env step is compared to. Physics cost depends on the state
+    (contacts, constraints), so a fixed resting state would understate it; only ``mj_step`` is timed."""
 
-    def __init__(self, orchard_env):
-        self.model = orchard_env.physics.model.ptr
-        self.data = mujoco.MjData(self.model)
-        mujoco.mj_copyData(self.data, self.model, orchard_env.physics.data.ptr)
-        self.n_sub = int(round(orchard_env.task.control_timestep / orchard_env.task.physics_timestep))
+    def __init__(self, orchard_envs: list):
+        self.envs = orchard_envs
+        self.datas = [mujoco.MjData(e.physics.model.ptr) for e in orchard_envs]
+        e0 = orchard_envs[0]
+        self.n_sub = int(round(e0.task.control_timestep / e0.task.physics_timestep))
 
     def __call__(self, steps: int) -> float:
-        t0 = time.perf_counter()
-        for _ in range(steps):
-            mujoco.mj_step(self.model, self.data, nstep=self.n_sub)
-        return (time.perf_counter() - t0) / steps
+        total = 0.0
+        for k in range(steps):
+            j = k % len(self.envs)
+            model = self.envs[j].physics.model.ptr
+            mujoco.mj_copyData(self.datas[j], model, self.envs[j].physics.data.ptr)
+            t0 = time.perf_counter()
+            mujoco.mj_step(model, self.datas[j], nstep=self.n_sub)
+            total += time.perf_counter() - t0
+        return total / steps
 
 
 def interleaved(envs: dict[str, Stepper], raw: RawPhysics, steps: int, rounds: int) -> dict[str, float]:
     """Total time per env-step of each env, and of raw physics, over ``rounds`` interleaved rounds."""
     tot = {k: 0.0 for k in envs} | {"raw": 0.0}
     for _ in range(rounds):
-        tot["raw"] += raw(steps * 4)
+        tot["raw"] += raw(steps * 2)
         for k, st in envs.items():
             tot[k] += st(steps)
     return {k: v / rounds for k, v in tot.items()}
@@ -147,10 +157,10 @@ def main() -> None:
         "base env without camera, 1 env": Stepper(base_1),
         f"base env without camera, {n} envs batched": Stepper(base_b),
     }
-    raw = RawPhysics(base_1)
+    raw = RawPhysics(full_b.base_env.envs)  # the states the batched full pipeline visits
     interleaved(steppers, raw, 3, 1)  # warm-up
     t = interleaved(steppers, raw, args.steps, args.rounds)
-    print(f"raw mj_step x{raw.n_sub}: {1e3 * t['raw']:.3f} ms per control step")
+    print(f"raw mj_step x{raw.n_sub} (from the envs' states): {1e3 * t['raw']:.3f} ms per control step")
     for k in steppers:
         print(f"{k:45s} {1e3 * t[k]:8.3f} ms per env-step ({1 / t[k]:6.1f} env-steps/s)  "
               f"ratio to raw physics {t[k] / t['raw']:5.2f}x")
