@@ -32,13 +32,12 @@ from torchrl.record.loggers import Logger, get_logger
 from torchrl.weight_update import SharedMemWeightSyncScheme
 
 from pushavoid_trl.algorithms import LEARNED, ConfigError, get_algorithm
-# re-exported: the recipes' and tests' checkpoint API (the code lives in the library)
-from pushavoid_trl.checkpoint import git_revision, latest_checkpoint, load_checkpoint, rng_state  # noqa: F401
-from pushavoid_trl.checkpoint import save_checkpoint, set_rng_state  # noqa: F401
+from pushavoid_trl.checkpoint import (git_revision, latest_checkpoint, load_checkpoint, rng_state,  # noqa: F401
+                                      save_checkpoint, set_rng_state)  # re-exported: the recipes' checkpoint API
 from pushavoid_trl.distributed import ray_init_config
-from pushavoid_trl.pipeline import REPLAY_EXCLUDED_KEYS
 from pushavoid_trl.evaluation.metrics import episode_any
 from pushavoid_trl.evaluation.seeding import seed_pipeline
+from pushavoid_trl.pipeline import REPLAY_EXCLUDED_KEYS
 
 ALGOS = LEARNED
 COLLECTORS = ("single", "multi", "ray")
