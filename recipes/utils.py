@@ -32,8 +32,6 @@ from torchrl.record.loggers import Logger, get_logger
 from torchrl.weight_update import SharedMemWeightSyncScheme
 
 from pushavoid_trl.algorithms import LEARNED, ConfigError, get_algorithm
-from pushavoid_trl.checkpoint import (git_revision, latest_checkpoint, load_checkpoint, rng_state,  # noqa: F401
-                                      save_checkpoint, set_rng_state)  # re-exported: the recipes' checkpoint API
 from pushavoid_trl.distributed import ray_init_config
 from pushavoid_trl.evaluation.metrics import episode_any
 from pushavoid_trl.evaluation.seeding import seed_pipeline
@@ -225,9 +223,7 @@ def make_collector(cfg: DictConfig, policy: nn.Module, *, seed: int, total_frame
 
 def make_ray_collector(cfg: DictConfig, policy: nn.Module, *, seed: int, **common) -> Collector:
     """torchrl's ``RayCollector``: ``collector.num_workers`` Ray actors, each a ``Collector`` over its env(s).
-
-    ``collector.address`` null starts a local Ray instance (sized to the workers); otherwise it joins that
-    cluster, so the same recipe runs on a laptop and on a real cluster."""
+    ``collector.address`` null starts a local Ray instance; otherwise it joins that cluster."""
     try:
         import ray  # noqa: F401
         from torchrl.collectors.distributed import RayCollector

@@ -10,7 +10,7 @@ import pytest
 pytest.importorskip("dm_control")
 
 from recipes.train import train  # noqa: E402
-from recipes.utils import latest_checkpoint  # noqa: E402
+from pushavoid_trl.checkpoint import latest_checkpoint  # noqa: E402
 from tests.toy_env import compose  # noqa: E402
 
 

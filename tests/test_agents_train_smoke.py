@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from recipes.train import train
-from recipes.utils import latest_checkpoint
+from pushavoid_trl.checkpoint import latest_checkpoint
 from tests.toy_env import compose, toy_overrides, write_expert_buffer
 
 

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from recipes.utils import latest_checkpoint
+from pushavoid_trl.checkpoint import latest_checkpoint
 from tests.toy_env import toy_overrides, write_expert_buffer
 
 ROOT = Path(__file__).resolve().parents[1]
