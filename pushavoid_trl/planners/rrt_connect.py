@@ -342,6 +342,18 @@ class RRTConnectPlanner:
 # --------------------------------------------------------------------------------------------------
 
 
+def write_primitive(tensordict, action: int, output: str) -> None:
+    """Write primitive ``action`` as the env's action: an index (``output="index"``, DQN-style envs) or a
+    preference vector with +1 on it and -1 elsewhere (the shielded/preference envs)."""
+    bs = tensordict.batch_size
+    if output == "index":
+        tensordict.set("action", torch.full(bs, action, dtype=torch.int64))
+    else:
+        pref = -torch.ones(*bs, 8)
+        pref[..., action] = 1.0
+        tensordict.set("action", pref)
+
+
 def ee_waypoints(path: np.ndarray, fk: FkFn, step: float = 0.01, dq: float = 0.002) -> np.ndarray:
     """Joint path (K,4) -> end-effector waypoints (M,3) about ``step`` apart along the FK image of the path.
 
@@ -577,12 +589,7 @@ class RRTConnectPolicy(TensorDictModuleBase):
         action = self.next_action(ee, grip)
         st.history.append(action)
         bs = tensordict.batch_size
-        if self.output == "index":
-            tensordict.set("action", torch.full(bs, action, dtype=torch.int64))
-        else:
-            pref = -torch.ones(*bs, 8)
-            pref[..., action] = 1.0
-            tensordict.set("action", pref)
+        write_primitive(tensordict, action, self.output)
         tensordict.set(("planner", "time_s"), torch.full((*bs, 1), charge, dtype=torch.float32))
         tensordict.set(("planner", "failed"), torch.full((*bs, 1), st.stage == _Stage.FAILED))
         tensordict.set(("planner", "done"), torch.full((*bs, 1), st.stage in (_Stage.DONE, _Stage.FAILED)))
@@ -995,12 +1002,7 @@ class GraspRRTPolicy(TensorDictModuleBase):
         self._step_charge = 0.0
         action = self.next_action(tensordict)
         bs = tensordict.batch_size
-        if self.output == "index":
-            tensordict.set("action", torch.full(bs, action, dtype=torch.int64))
-        else:
-            pref = -torch.ones(*bs, 8)
-            pref[..., action] = 1.0
-            tensordict.set("action", pref)
+        write_primitive(tensordict, action, self.output)
         failed = self.stage == _G.FAILED
         tensordict.set(("planner", "time_s"), torch.full((*bs, 1), self._step_charge, dtype=torch.float32))
         tensordict.set(("planner", "failed"), torch.full((*bs, 1), failed))
