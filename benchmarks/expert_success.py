@@ -106,6 +106,8 @@ def main() -> None:
     ap.add_argument("--no-baseline", action="store_true", help="do not run the scripted pilot")
     ap.add_argument("--out", help="append one JSON line per episode to this file")
     ap.add_argument("--table", help="print the table and the targets of an --out file and exit")
+    ap.add_argument("--shield", default="{}", help="JSON dict of make_env shield_options (full pipeline), "
+                    "e.g. '{\"horizon\": 1}', for measuring shield variants")
     args = ap.parse_args()
     torch.set_num_threads(1)
     if args.table:
@@ -124,7 +126,8 @@ def main() -> None:
     table, all_rows = [], []
     for name in args.scenarios:
         if args.pipeline == "full":
-            env = pushavoid_trl.make_env(name, seed=0, shield=True, action="preference")
+            env = pushavoid_trl.make_env(name, seed=0, shield=True, action="preference",
+                                         shield_options=json.loads(args.shield))
             policies = {"expert": PushAndGraspExpert(env, action_key="expert_index", pref_key="action")}
         else:
             env = make_orchard_env(name, seed=0, render_camera=not args.no_camera)
@@ -134,7 +137,7 @@ def main() -> None:
         for label, policy in policies.items():
             rows = []
             for s in seeds:
-                r = {"scenario": name, "policy": label, "seed": s, "pipeline": args.pipeline,
+                r = {"scenario": name, "policy": label, "seed": s, "pipeline": args.pipeline, "shield": args.shield,
                      **run_episode(env, policy, s)}
                 rows.append(r)
                 print(json.dumps(r), flush=True)

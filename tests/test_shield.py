@@ -145,6 +145,24 @@ def test_phase_change_forces_recompute():
     assert recomputed == [False, False, True, False, True]
 
 
+def test_cache_break_actions_force_a_recompute_after_those_primitives():
+    # the orchard breaks the cache after open/close: they move the fingers, which the pose criteria do not see
+    env = make_env({"cache_max_steps": 100, "cache_break_actions": (6,)}, map_seed=6, start_jitter=0.0)
+    td = env.reset()
+    recomputed = []
+    for a in [6, 6, 7, 7, 6]:
+        pref = torch.full((8,), -1.0)
+        pref[a] = 1.0
+        td["action"] = pref
+        td = env.step(td)
+        recomputed.append(bool(td["next", "shield", "recomputed"]))
+        td = step_mdp(td)
+    # open: recompute (a break action) twice; close (phase flips): recompute, close again: cached; open: recompute
+    assert recomputed == [True, True, True, False, True]
+    with pytest.raises(ValueError, match="cache_break_actions"):
+        make_shield(cache_break_actions=(8,))
+
+
 def test_stale_cache_expires_after_max_steps():
     env = make_env({"cache_max_steps": 10}, map_seed=6, start_jitter=0.0)
     td = env.reset()

@@ -53,35 +53,61 @@ class ArmPrimitivePredictor:
 
 
 class ArmCapsuleModel:
-    """``configs (..., 5) -> (a, b (..., 5, 3), radius (5,))``: the 3 fingers, palm and forearm of ArmKinematics."""
+    """``configs (..., 5) -> (a, b (..., 5, 3), radius (5,))``: the 3 fingers, palm and forearm of ArmKinematics.
 
-    def __init__(self, kin: ArmKinematics) -> None:
-        self.kin = kin
+    ``pad`` (m) grows every radius: a clearance for the perceived map's error (its Gaussians' envelope can fall
+    short of the real branch surface by a millimetre or so), kept whatever the cache has used up.
+    """
+
+    def __init__(self, kin: ArmKinematics, pad: float = 0.0) -> None:
+        if not pad >= 0:
+            raise ValueError(f"capsule pad must be >= 0 m, got {pad}")
+        self.kin, self.pad = kin, float(pad)
 
     def __call__(self, configs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        return self.kin.capsules(configs[..., :4], configs[..., 4])
+        a, b, r = self.kin.capsules(configs[..., :4], configs[..., 4])
+        return a, b, r + self.pad
+
+
+ORCHARD_CACHE_MARGIN = 0.003  # m: capsule inflation = the ee displacement a served mask may be reused over
+ORCHARD_CAPSULE_PAD = 0.005  # m: clearance kept for the perceived map's error (see docs/shield.md)
 
 
 def make_orchard_shield(
     kin: ArmKinematics | None = None,
-    horizon: int = 3,
+    horizon: int = 2,
     cls: type[ActionShield] = ActionShield,
     physics_lookahead=None,
+    capsule_pad: float = ORCHARD_CAPSULE_PAD,
     **kwargs,
 ) -> ActionShield:
     """An ``ActionShield`` for the orchard env (keys of docs/interfaces.md). ``kwargs`` go to ``ActionShield``.
 
-    Defaults differ from the generic ones in two places: ``selection="swept"``, because the forearm capsule
-    reaches 0.55 m behind the wrist, beyond any sensible radius around the end-effector; and
-    ``cache_margin=0.02``: masks are computed with the capsules inflated by the cache's displacement bound,
-    so that a mask reused under the paper's four criteria (|dx| <= 2 cm, |dtheta| <= 5 deg, <= 10 steps,
-    same phase) still holds where the arm has moved since. With the literal cache (margin 0) a seeded
-    fruit-seeking walk in ``hybrid`` touched a rigid branch on 3 of 300 steps, right after a gripper
-    primitive; with the margin it touched none and no step was left with every primitive masked.
-    And ``min_hits=2``: an obstacle must have been observed twice, so that one mislabelled pixel of the default
-    detector noise (a one-hit "rigid" Gaussian on a flexible branch) does not mask a push. With it off, the
-    shield overrode the push-and-grasp expert on 318 of 600 steps of ``random`` seed 0 and it never harvested;
-    with noise off it overrode none.
+    Defaults differ from the generic ones (measured figures: docs/shield.md, "Tuned for the orchard"):
+
+    * ``selection="swept"``: the forearm capsule reaches 0.55 m behind the wrist, beyond any sensible radius
+      around the end-effector.
+    * ``horizon=2``: one primitive ahead (the paper's look-ahead) left the arm's lag after a step unguarded:
+      with H = 1 the seeded fruit-seeking walks of tests/test_pipeline.py touched rigid branches on 4 steps
+      each (``rigid``, ``hybrid``); with H = 2 on none. H = 3 masked the expert's approach corridors, which
+      pass the rigid branches within 0.7-1.7 cm.
+    * ``inflation="outer"``: contains the capsule's Minkowski sum with the k-sigma envelope for any Gaussian
+      shape and is exact for a round one (clear at ``r + k sigma``); ``"additive"`` keeps a point-like Gaussian
+      at ``k r`` (17 cm for the inflated palm), which is what boxed the expert in.
+    * ``cache_margin=0.003`` with ``cache_max_dx`` tied to it (unless given): a mask computed with the capsules
+      grown by the margin still holds wherever the served cache lets the end-effector go, so the inflation is
+      exactly the displacement the cache allows. For this RPPR arm (yaw about the base axis, lift and reach
+      translations, no wrist roll) no capsule point moves much farther than the TCP. With 1 cm steps this
+      serves the cache across gripper steps only, which ``cache_break_actions=(OPEN, CLOSE)`` then also break,
+      because they move the fingers that the pose criteria do not see.
+    * ``capsule_pad=0.005``: every capsule grows by 5 mm as clearance for the perceived map's error. Surface
+      Gaussians are a few mm wide and 2-4 cm apart where the branch is half seen; at 3 mm the expert touched
+      ``hybrid`` seed 4's rigid branch on 1 step (6 steps at 0), at 5 mm on none.
+    * ``min_hits=2``: an obstacle must have been observed twice, so that one mislabelled pixel of the default
+      detector noise (a one-hit "rigid" Gaussian on a flexible branch) does not mask a push. With it off, the
+      shield overrode the push-and-grasp expert on 318 of 600 steps of ``random`` seed 0 and it never
+      harvested; with noise off it overrode none.
+
     ``physics_lookahead=env`` (the unbatched orchard env the shield is appended to) replaces the Gaussian test
     by :class:`PhysicsLookahead` on that env's physics: the ground-truth mode, for tests and audits.
     """
@@ -92,15 +118,19 @@ def make_orchard_shield(
         phase_key=("task", "phase"),
         selection="swept",
         max_obstacles=256,
-        cache_margin=0.02,
+        inflation="outer",
+        cache_margin=ORCHARD_CACHE_MARGIN,
+        cache_break_actions=(OPEN, CLOSE),
         map_keys={"hits": ("gaussians", "hits")},
         min_hits=2,
     )
     opts.update(kwargs)
+    # the cache may serve a mask only as far as its margin covers: the displacement bound follows the margin
+    opts.setdefault("cache_max_dx", opts["cache_margin"])
     predictor = ArmPrimitivePredictor(kin, horizon=horizon)
     if physics_lookahead is not None:
         opts["mask_fn"] = PhysicsLookahead(physics_lookahead, predictor)
-    return cls(predictor, ArmCapsuleModel(kin), **opts)
+    return cls(predictor, ArmCapsuleModel(kin, pad=capsule_pad), **opts)
 
 
 class PhysicsLookahead:

@@ -99,6 +99,8 @@ class ActionShield(Transform):
             ``cache_margin=cache_max_dx`` makes it one (for translations, whenever the inflation contains the
             true envelope, see the collision module) at the price of a more conservative mask: in the dense
             benchmark map it boxed the robot in with ``inflation="additive"``.
+        cache_break_actions: primitive indices after which the cache is never served (the orchard's gripper
+            primitives 6, 7: they move the finger capsules, which the pose criteria do not see).
         enabled: ``False`` turns the shield off (unshielded baselines): all-True mask, plain argmax, no penalty.
         mask_fn: optional ``td -> (mask (..., A) bool, margin (..., A), n (..., 1))`` that replaces the Gaussian
             test (e.g. a physics ground truth); the cache, inverse and penalty work unchanged. ``n`` is written
@@ -138,6 +140,7 @@ class ActionShield(Transform):
         cache_max_dtheta_deg: float = 5.0,
         cache_max_steps: int = 10,
         cache_margin: float = 0.0,
+        cache_break_actions: tuple[int, ...] = (),
         enabled: bool = True,
         mask_fn: Callable[[TensorDictBase], tuple[torch.Tensor, torch.Tensor, torch.Tensor]] | None = None,
         action_mode: Literal["preference", "index"] = "preference",
@@ -178,6 +181,10 @@ class ActionShield(Transform):
         if cache_margin < 0:
             raise ValueError(f"cache_margin must be >= 0, got {cache_margin}")
         self.cache_margin = float(cache_margin) if cache else 0.0
+        self.cache_break_actions = tuple(int(i) for i in cache_break_actions)
+        if any(not 0 <= i < num_actions for i in self.cache_break_actions):
+            raise ValueError(f"cache_break_actions must be primitive indices in [0, {num_actions}), "
+                             f"got {cache_break_actions}")
         self.enabled = bool(enabled)
         self.mask_fn = mask_fn
         self.action_mode = action_mode
@@ -331,6 +338,13 @@ class ActionShield(Transform):
             return None
         ok = (nxt.get(self.ee_pos_key) - prev.get(ck["pos"])).norm(dim=-1, keepdim=True) <= self.cache_max_dx
         ok = ok & (prev.get(ck["age"]) + 1 <= self.cache_max_steps)
+        ran = prev.get(_INV_INDEX, None)  # the primitive this step executed (set by the inverse pass)
+        if self.cache_break_actions and ran is not None:
+            # e.g. the gripper primitives: they move the fingers, which the pose criteria do not see
+            brk = torch.zeros_like(ok)
+            for i in self.cache_break_actions:
+                brk = brk | (ran == i).reshape(ok.shape)
+            ok = ok & ~brk
         if self.ee_quat_key is not None:
             ang = _quat_angle(nxt.get(self.ee_quat_key), prev.get(ck["quat"])).unsqueeze(-1)
             ok = ok & (ang <= self.cache_max_dtheta + 1e-6)
