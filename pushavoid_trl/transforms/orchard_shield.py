@@ -102,7 +102,7 @@ def make_orchard_shield(
       because they move the fingers that the pose criteria do not see.
     * ``capsule_pad=0.005``: every capsule grows by 5 mm as clearance for the perceived map's error. Surface
       Gaussians are a few mm wide and 2-4 cm apart where the branch is half seen; at 3 mm the expert touched
-      ``hybrid`` seed 4's rigid branch on 1 step (6 steps at 0), at 5 mm on none.
+      ``hybrid`` seed 4's rigid branch on 1 step (6 steps at 0), at 5 mm on none (both with H = 1).
     * ``min_hits=2``: an obstacle must have been observed twice, so that one mislabelled pixel of the default
       detector noise (a one-hit "rigid" Gaussian on a flexible branch) does not mask a push. With it off, the
       shield overrode the push-and-grasp expert on 318 of 600 steps of ``random`` seed 0 and it never
