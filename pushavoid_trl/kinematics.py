@@ -15,6 +15,8 @@ import pytorch_kinematics as pk
 import pytorch_kinematics.mjcf as _pk_mjcf
 import torch
 
+from pushavoid_trl.conventions import gripper as gripper_geometry
+
 # package data (pyproject's [tool.setuptools.package-data]): ships inside the wheel, found wherever it is installed
 ARM_XML = Path(str(resources.files("pushavoid_trl") / "assets" / "arm.xml"))
 JOINTS = ("yaw", "lift", "reach", "wrist")
@@ -64,10 +66,12 @@ class ArmKinematics:
 
     # Bounding capsules of the robot for the shield, in the wrist frame (a, b, radius) plus the forearm.
     # Fingers follow the gripper closure: radial offset r(c) = r_open + c * (r_closed - r_open).
-    FINGER_ANGLES = (math.pi / 2, math.pi / 2 + 2 * math.pi / 3, math.pi / 2 + 4 * math.pi / 3)
-    FINGER_R_OPEN, FINGER_R_CLOSED = 0.060, 0.012
-    FINGER_X = (0.02, 0.125)
-    FINGER_RADIUS = 0.009
+    # The gripper's numbers come from pushavoid_trl.conventions.gripper, as the MJCF entity's do.
+    FINGER_ANGLES = gripper_geometry.FINGER_ANGLES
+    FINGER_R_OPEN, FINGER_R_CLOSED = gripper_geometry.R_OPEN, gripper_geometry.R_CLOSED
+    FINGER_X = gripper_geometry.FINGER_X
+    FINGER_RADIUS = gripper_geometry.FINGER_RADIUS
+    PALM_RADIUS, PALM_LENGTH = gripper_geometry.PALM_RADIUS, gripper_geometry.PALM_LENGTH
 
     def __init__(self, xml_path: str | Path = ARM_XML, dtype: torch.dtype = torch.float32, damping: float = 1e-3):
         xml = Path(xml_path).read_text()
@@ -166,14 +170,14 @@ class ArmKinematics:
         ones = torch.ones_like(r)
         # palm: short fat capsule across the finger roots; forearm: the boom behind the wrist
         pts_a.append(torch.stack([zeros, zeros, zeros, ones], -1))
-        pts_b.append(torch.stack([zeros + 0.02, zeros, zeros, ones], -1))
+        pts_b.append(torch.stack([zeros + self.PALM_LENGTH, zeros, zeros, ones], -1))
         pts_a.append(torch.stack([zeros - 0.55, zeros, zeros, ones], -1))
         pts_b.append(torch.stack([zeros - 0.03, zeros, zeros, ones], -1))
         a = torch.stack(pts_a, -2)  # (..., 5, 4) in wrist frame
         b = torch.stack(pts_b, -2)
         a_w = (W.unsqueeze(-3) @ a.unsqueeze(-1)).squeeze(-1)[..., :3]
         b_w = (W.unsqueeze(-3) @ b.unsqueeze(-1)).squeeze(-1)[..., :3]
-        radii = torch.tensor([self.FINGER_RADIUS] * 3 + [0.065, 0.04], dtype=self.dtype)
+        radii = torch.tensor([self.FINGER_RADIUS] * 3 + [self.PALM_RADIUS, 0.04], dtype=self.dtype)
         return a_w, b_w, radii
 
     # ------------------------------------------------------------------------------------- helpers

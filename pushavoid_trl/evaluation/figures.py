@@ -196,7 +196,7 @@ def map_figure(map_td, path: str | Path, views: Sequence[str] = ("top", "front")
     from matplotlib.patches import Patch
 
     from pushavoid_trl.gaussians.ply import CLASS_RGB as PLY_RGB, _map_arrays
-    from pushavoid_trl.perception.classes import NAMES
+    from pushavoid_trl.conventions.classes import NAMES
 
     bad = [v for v in views if v not in MAP_VIEWS]
     if bad or not views:

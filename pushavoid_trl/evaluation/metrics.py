@@ -27,7 +27,7 @@ from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
-from pushavoid_trl.perception.classes import FRUIT
+from pushavoid_trl.conventions.classes import FRUIT
 
 if TYPE_CHECKING:  # records need neither: keep worker processes that only build records light
     import torch

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import torch
 
-from pushavoid_trl.perception.classes import FRUIT
+from pushavoid_trl.conventions.classes import FRUIT
 
 
 def argmax_class(sem: torch.Tensor) -> torch.Tensor:

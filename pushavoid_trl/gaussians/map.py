@@ -32,8 +32,8 @@ import torch
 import torch.nn.functional as F
 from tensordict import TensorDict, TensorDictBase
 
-from pushavoid_trl.perception.camera import BETA, ETA, pixel_rays, project_points
-from pushavoid_trl.perception.classes import NUM_CLASSES
+from pushavoid_trl.conventions.camera import BETA, ETA, pixel_rays, project_points
+from pushavoid_trl.conventions.classes import NUM_CLASSES
 
 MAP_KEYS = ("mean", "cov", "sem", "opacity", "hits", "last_seen", "valid", "dropped", "frame")
 

@@ -25,7 +25,7 @@ import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
 
-from pushavoid_trl.perception.classes import NAMES, NUM_CLASSES
+from pushavoid_trl.conventions.classes import NAMES, NUM_CLASSES
 
 __all__ = ["CLASS_RGB", "SH_C0", "export_ply", "read_ply", "valid_gaussians"]
 

@@ -24,7 +24,7 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 
-from pushavoid_trl.perception.camera import project_points, scale_intrinsics
+from pushavoid_trl.conventions.camera import project_points, scale_intrinsics
 
 
 @dataclass(frozen=True)

@@ -58,12 +58,12 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
+from pushavoid_trl.conventions.gripper import PALM_RADIUS  # the gripper's widest part (palm disc)
 from pushavoid_trl.envs.orchard import scenarios as sc
 from pushavoid_trl.envs.orchard.task import BIN_POS, GRASPING, PLACING
 from pushavoid_trl.kinematics import CLOSE, OPEN, PRIMITIVE_DIRECTIONS, STEP, ArmKinematics
 
 PAPER_PREGRASP_OFFSET = (0.45, 0.4)  # (back along the approach axis, below), paper section 2.4, metres
-PALM_RADIUS = 0.065  # the gripper's widest part (palm disc), as in ArmKinematics.capsules
 
 
 @dataclass

@@ -61,7 +61,7 @@ def _rrt_connect_policy(env: EnvBase, seed: int, method: str = "rrt_connect",
 
     from pushavoid_trl.envs.orchard.task import BIN_POS
     from pushavoid_trl.kinematics import ArmKinematics
-    from pushavoid_trl.perception.classes import FRUIT
+    from pushavoid_trl.conventions.classes import FRUIT
     from pushavoid_trl.planners.rrt_connect import GraspRRTPolicy, RRTConfig, RRTConnectPlanner
 
     if method not in RRT_METHODS:

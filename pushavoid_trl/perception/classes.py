@@ -1,7 +1,2 @@
-"""Semantic classes of the map, in channel order (background, fruit, flexible, rigid)."""
-BACKGROUND = 0
-FRUIT = 1
-FLEXIBLE = 2
-RIGID = 3
-NUM_CLASSES = 4
-NAMES = ("background", "fruit", "flexible", "rigid")
+"""Re-export: the class ids live in :mod:`pushavoid_trl.conventions.classes` (kept for old imports)."""
+from pushavoid_trl.conventions.classes import BACKGROUND, FLEXIBLE, FRUIT, NAMES, NUM_CLASSES, RIGID  # noqa: F401

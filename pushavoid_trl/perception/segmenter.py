@@ -14,8 +14,8 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 
-from pushavoid_trl.perception.camera import BETA, ETA
-from pushavoid_trl.perception.classes import BACKGROUND, FLEXIBLE, FRUIT, NUM_CLASSES, RIGID
+from pushavoid_trl.conventions.camera import BETA, ETA
+from pushavoid_trl.conventions.classes import BACKGROUND, FLEXIBLE, FRUIT, NUM_CLASSES, RIGID
 
 
 class Segmenter(abc.ABC):

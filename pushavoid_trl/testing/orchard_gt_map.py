@@ -16,7 +16,7 @@ from tensordict import TensorDictBase
 from torchrl.data import Binary, Bounded, Composite, Unbounded
 from torchrl.envs.transforms import Transform
 
-from pushavoid_trl.perception.classes import FLEXIBLE, NUM_CLASSES, RIGID
+from pushavoid_trl.conventions.classes import FLEXIBLE, NUM_CLASSES, RIGID
 
 __all__ = ["GroundTruthGaussianMap"]
 

@@ -20,7 +20,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Binary, Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from pushavoid_trl.perception.classes import BACKGROUND, FLEXIBLE, NUM_CLASSES, RIGID
+from pushavoid_trl.conventions.classes import BACKGROUND, FLEXIBLE, NUM_CLASSES, RIGID
 
 __all__ = ["PointRobotGaussianEnv", "PointRobotPredictor", "PointRobotCapsules", "ball_ellipsoid_distance", "MOVES"]
 

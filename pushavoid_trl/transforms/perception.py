@@ -22,11 +22,11 @@ from tensordict.utils import NestedKey
 from torchrl.data import Binary, Bounded, Composite, Unbounded
 from torchrl.envs.transforms import CatTensors, ExcludeTransform, FlattenObservation, Transform
 
+from pushavoid_trl.conventions.camera import check_rigid_transform
+from pushavoid_trl.conventions.classes import FLEXIBLE, NUM_CLASSES, RIGID
 from pushavoid_trl.gaussians.geometry import estimate_fruit_center, min_distance_to_classes
 from pushavoid_trl.gaussians.map import MAP_KEYS, GaussianMapConfig, empty_map, update_map
 from pushavoid_trl.gaussians.render import RenderConfig, pool_render, render_gaussians
-from pushavoid_trl.perception.camera import check_rigid_transform
-from pushavoid_trl.perception.classes import FLEXIBLE, NUM_CLASSES, RIGID
 from pushavoid_trl.perception.segmenter import Segmenter, SegmenterNoise, SimSegmenter
 
 MJ_OBJ_GEOM = 5  # mujoco.mjtObj.mjOBJ_GEOM, for (H, W, 2) [objid, objtype] segmentation images

@@ -16,7 +16,8 @@ from dm_control import composer, mjcf
 from dm_control.composer.observation import observable
 
 from pushavoid_trl.kinematics import ARM_XML, JOINTS
-from pushavoid_trl.perception.camera import intrinsics_from_fovy, mujoco_camera_pose
+from pushavoid_trl.conventions import gripper as geom_
+from pushavoid_trl.conventions.camera import EYE_IN_HAND, mujoco_camera_pose
 
 ROBOT_BITS = dict(contype=1, conaffinity=0)
 FINGER_BITS = dict(contype=8, conaffinity=2)
@@ -81,24 +82,24 @@ class Gripper(composer.Entity):
     """3-finger gripper, 120 mm maximal opening, silicone-like fingers, and an entrapment detector:
     a cylinder between the fingers that collides with nothing (contype 0) and is queried by distance."""
 
-    TRAVEL = 0.048  # finger travel from open (r = 60 mm) to closed (r = 12 mm)
-    FINGER_RADIUS = 0.009
+    TRAVEL = geom_.TRAVEL  # finger travel from open (r = 60 mm) to closed (r = 12 mm)
+    FINGER_RADIUS = geom_.FINGER_RADIUS
 
-    def _build(self, name: str = "gripper", r_open: float = 0.060):
+    def _build(self, name: str = "gripper", r_open: float = geom_.R_OPEN):
         root = mjcf.RootElement(model=name)
         self.r_open = r_open
         root.default.geom.set_attributes(rgba=(0.2, 0.6, 0.3, 1), **ROBOT_BITS)
         palm = root.worldbody.add("body", name="palm")
         self.palm = palm
-        self.palm_geom = palm.add("geom", name="palm", type="cylinder", fromto=(0, 0, 0, 0.02, 0, 0), size=(0.065,),
+        self.palm_geom = palm.add("geom", name="palm", type="cylinder", fromto=(0, 0, 0, geom_.PALM_LENGTH, 0, 0), size=(geom_.PALM_RADIUS,),
                                   mass=0.15, rgba=(0.25, 0.25, 0.25, 1))
         self.fingers, self.finger_geoms, self.finger_joints, self.actuators = [], [], [], []
-        for i, ang in enumerate((math.pi / 2, math.pi / 2 + 2 * math.pi / 3, math.pi / 2 + 4 * math.pi / 3)):
+        for i, ang in enumerate(geom_.FINGER_ANGLES):
             cy, sz = math.cos(ang), math.sin(ang)
             body = palm.add("body", name=f"finger{i}", pos=(0, r_open * cy, r_open * sz))
             joint = body.add("joint", name=f"finger{i}", type="slide", axis=(0, -cy, -sz),
                              range=(0, self.TRAVEL), damping=5.0, armature=0.005)
-            geom = body.add("geom", name=f"finger{i}", type="capsule", fromto=(0.02, 0, 0, 0.125, 0, 0),
+            geom = body.add("geom", name=f"finger{i}", type="capsule", fromto=(geom_.FINGER_X[0], 0, 0, geom_.FINGER_X[1], 0, 0),
                             size=(self.FINGER_RADIUS,), mass=0.03, friction=(0.8, 0.005, 0.0001),
                             rgba=(0.85, 0.75, 0.55, 1), **FINGER_BITS)
             act = root.actuator.add("position", name=f"finger{i}", joint=joint, kp=400, kv=10,
@@ -145,9 +146,10 @@ class EyeInHandCamera(composer.Entity):
     and videos). Both see the geoms of groups 0-2 (the renderer's default ``geomgroup``), so the entrapment
     detector and the spur (group 3) stay invisible either way."""
 
-    FOVY = 56.0
+    FOVY = EYE_IN_HAND.fovy_deg
 
-    def _build(self, name: str = "camera", width: int = 64, height: int = 40, max_range: float = 3.0,
+    def _build(self, name: str = "camera", width: int = EYE_IN_HAND.width, height: int = EYE_IN_HAND.height,
+               max_range: float = EYE_IN_HAND.max_range,
                backend: str = "raycast"):
         if backend not in CAMERA_BACKENDS:
             raise ValueError(f"camera backend must be one of {CAMERA_BACKENDS}, got {backend!r}")
@@ -157,7 +159,7 @@ class EyeInHandCamera(composer.Entity):
                                          fovy=self.FOVY)
         self.width, self.height, self.max_range = width, height, max_range
         self.backend = backend
-        self.K = intrinsics_from_fovy(self.FOVY, width, height)
+        self.K = EYE_IN_HAND.intrinsics(width, height)
         # unit-z-depth rays through the pixel centres in MuJoCo's camera frame (x right, y up, looking along -z):
         # mj_multiRay returns the hit distance in units of the ray vector, so with |ray_z| = 1 it is z-depth
         u = np.arange(width) + 0.5

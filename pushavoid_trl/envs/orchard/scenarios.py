@@ -124,18 +124,19 @@ class _ObservationCamera:
 
     _kin = None
 
-    def __init__(self, fruit: np.ndarray, width: int = 64, height: int = 40, margin_px: float = 2.0):
+    def __init__(self, fruit: np.ndarray, width: int | None = None, height: int | None = None, margin_px: float = 2.0):
         import torch
 
         from pushavoid_trl.kinematics import ArmKinematics
-        from pushavoid_trl.perception.camera import intrinsics_from_fovy
+        from pushavoid_trl.conventions.camera import EYE_IN_HAND
 
         if _ObservationCamera._kin is None:
             _ObservationCamera._kin = ArmKinematics(dtype=torch.float64)
         kin = _ObservationCamera._kin
         q = kin.observation_configuration(fruit, standoff=OBSERVATION_STANDOFF)
         self.pose = kin.camera_pose(torch.tensor(q, dtype=torch.float64)).numpy()
-        self.K = intrinsics_from_fovy(56.0, width, height)
+        width, height = width or EYE_IN_HAND.width, height or EYE_IN_HAND.height
+        self.K = EYE_IN_HAND.intrinsics(width, height)
         self.size, self.margin = (width, height), margin_px
 
     def sees(self, p: np.ndarray) -> bool:

@@ -17,12 +17,13 @@ from dm_control import composer, mjcf
 from dm_env import specs
 from dm_control.composer.observation import observable
 
+from pushavoid_trl.conventions import classes
+from pushavoid_trl.conventions.camera import EYE_IN_HAND
 from pushavoid_trl.envs.orchard import scenarios as sc
 from pushavoid_trl.envs.orchard.entities import (
     HIDDEN_Z, RIGID_BITS, Arm, Bin, EyeInHandCamera, Fruit, Gripper, Tree,
 )
 from pushavoid_trl.kinematics import CLOSE, OPEN, PRIMITIVE_DIRECTIONS, STEP, ArmKinematics
-from pushavoid_trl.perception import classes
 
 OBSERVATION, APPROACH, GRASPING, PLACING = range(4)
 PHASES = ("observation", "approach", "grasping", "placing")
@@ -103,8 +104,8 @@ def _look_at_xyaxes(eye, target) -> tuple:
 class HarvestTask(composer.Task):
     """One fruit, one tree, one arm: reach the fruit behind its branches, grasp it, detach it, bin it."""
 
-    def __init__(self, scenario: str = "random", reward: RewardConfig | None = None, camera_width: int = 64,
-                 camera_height: int = 40, control_timestep: float = 0.05, physics_timestep: float = 0.002,
+    def __init__(self, scenario: str = "random", reward: RewardConfig | None = None, camera_width: int = EYE_IN_HAND.width,
+                 camera_height: int = EYE_IN_HAND.height, control_timestep: float = 0.05, physics_timestep: float = 0.002,
                  grasp_radius: float = 0.03, stem_break_force: float = 15.0, stem_break_distance: float = 0.015,
                  pregrasp_standoff: float = 0.12, render_camera: bool = True,
                  camera_backend: str = "raycast", severe_entrapment_s: float = 1.0):
