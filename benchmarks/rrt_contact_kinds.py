@@ -5,7 +5,7 @@
 import torch, numpy as np
 torch.set_num_threads(1)
 from torchrl.envs.utils import step_mdp
-from pushavoid_trl.modules.policy import make_method_env, load_policy
+from pushavoid_trl.evaluation.methods import make_method_env, load_policy
 from pushavoid_trl.evaluation.runner import paired_seed
 for scen in ["single_flexible", "rigid"]:
   for t in range(3):

@@ -15,7 +15,7 @@ import numpy as np
 import torch
 
 from pushavoid_trl.evaluation.runner import paired_seed
-from pushavoid_trl.modules.policy import load_policy, make_method_env
+from pushavoid_trl.evaluation.methods import load_policy, make_method_env
 from pushavoid_trl.planners.rrt_connect import RRTConnectPlanner
 
 MODELS = {"k=2, clearance 5 mm (default)": (2.0, 0.005), "k=1, clearance 0": (1.0, 0.0),

@@ -5,7 +5,7 @@ Two kinds of file (docs/checkpoints.md):
 
 * the *actor* file, ``<run_dir>/actor.pt`` and ``assets/checkpoints/<algo>.pt``: ``format``, ``algo``,
   ``actor`` (a ``state_dict``), ``config`` (the resolved config as a dict), ``git_revision``, ``counters``,
-  ``final_eval``; read by :func:`pushavoid_trl.modules.policy.load_policy`;
+  ``final_eval``; read by :func:`pushavoid_trl.evaluation.methods.load_policy`;
 * the *run* checkpoint, ``<run_dir>/checkpoints/frames_<N>/{state.pt, replay_buffer/}`` with a ``latest``
   pointer file: everything a killed run needs to continue (losses, optimisers, schedulers, counters, RNG
   states as tensors/lists); read by the resume path of ``recipes/train.py``.

@@ -97,7 +97,7 @@ def test_saved_actor_reloads_as_the_same_policy(algo: str, tmp_path: Path):
     """``load_policy`` (the evaluator's hook) rebuilds the trained actor from ``actor.pt``."""
     from torchrl.envs import ExplorationType, set_exploration_type
 
-    from pushavoid_trl.modules.policy import load_policy
+    from pushavoid_trl.evaluation.methods import load_policy
     from pushavoid_trl.algorithms import get_algorithm
     from recipes.utils import env_config, make_env
 

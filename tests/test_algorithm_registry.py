@@ -33,9 +33,12 @@ def test_every_algo_yaml_is_registered_and_every_registered_algo_has_a_yaml():
 
 
 def test_loader_and_evaluator_read_the_registry():
+    import pushavoid_trl.modules
+    from pushavoid_trl.evaluation import methods as policy
     from pushavoid_trl.evaluation import runner
-    from pushavoid_trl.modules import policy
+    from pushavoid_trl.modules import policy as old_path
 
+    assert pushavoid_trl.modules.load_policy is old_path.load_policy is policy.load_policy  # re-exports
     assert runner.LEARNED == policy.LEARNED == LEARNED
     assert set(LEARNED) < set(runner.METHODS)
     for name, algo in ALGORITHMS.items():

@@ -51,7 +51,7 @@ def test_a_checkpoint_whose_pickle_runs_code_is_refused_and_the_code_never_runs(
 
 
 def test_load_policy_refuses_a_crafted_checkpoint_before_building_anything(tmp_path: Path):
-    from pushavoid_trl.modules.policy import load_policy
+    from pushavoid_trl.evaluation.methods import load_policy
 
     marker = tmp_path / "pwned"
     path = tmp_path / "td3.pt"

@@ -82,7 +82,7 @@ def test_bad_config_names_the_value():
 
 
 def test_real_episode_without_env_fails_clearly(tmp_path, monkeypatch):
-    monkeypatch.setitem(sys.modules, "pushavoid_trl.modules.policy", types.ModuleType("pushavoid_trl.modules.policy"))
+    monkeypatch.setitem(sys.modules, "pushavoid_trl.evaluation.methods", types.ModuleType("pushavoid_trl.evaluation.methods"))
     with pytest.raises(RuntimeError, match="make_method_env.*does not make up results"):
         run_evaluation(config("trials=1", "methods=[ae_td3]", "scenarios=[rigid]"), tmp_path)
     assert not (tmp_path / "table3.md").exists()
@@ -112,13 +112,11 @@ def test_real_episode_loop_on_a_toy_env(tmp_path, monkeypatch):
     interface keys; RRT-Connect plans around the flexible block it cannot tell from a rigid one."""
     import _toy_orchard
 
-    envs = types.ModuleType("pushavoid_trl.modules.policy")
+    envs = types.ModuleType("pushavoid_trl.evaluation.methods")
     envs.make_method_env = lambda method, scenario, seed, **o: _toy_orchard.make_orchard_env(
         scenario=scenario, seed=seed, **o)
-    mods = types.ModuleType("pushavoid_trl.modules")
-    mods.load_policy = _toy_orchard.load_policy
-    monkeypatch.setitem(sys.modules, "pushavoid_trl.modules.policy", envs)
-    monkeypatch.setitem(sys.modules, "pushavoid_trl.modules", mods)
+    envs.load_policy = _toy_orchard.load_policy
+    monkeypatch.setitem(sys.modules, "pushavoid_trl.evaluation.methods", envs)
     cfg = config("trials=1", "methods=[rrt_connect]", "reference=rrt_connect", "scenarios=[rigid]", "max_steps=400")
     monkeypatch.setattr(ThirdPersonCamera, "_warned", set())
     with pytest.warns(ThirdPersonUnavailable, match="no task.render_overview") as caught:

@@ -15,7 +15,7 @@ import torch
 pytest.importorskip("mujoco")
 
 from pushavoid_trl.evaluation import runner  # noqa: E402
-from pushavoid_trl.modules import policy as policy_mod  # noqa: E402
+from pushavoid_trl.evaluation import methods as policy_mod  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 STEPS = 6  # enough for every policy to act (RRT: look, plan, follow); the guard is on every call
@@ -83,7 +83,7 @@ def test_registry_lists_every_method_the_pipeline_knows():
 def test_method_runs_without_privileged_state(method, monkeypatch):
     torch.set_num_threads(1)
     calls = []
-    monkeypatch.setattr("pushavoid_trl.modules.load_policy", _guarded_loader(calls))
+    monkeypatch.setattr("pushavoid_trl.evaluation.methods.load_policy", _guarded_loader(calls))
     out = runner.orchard_episode(_spec(method))
     (g,) = calls
     assert g.calls >= 1
@@ -95,7 +95,7 @@ def test_the_guard_catches_a_privileged_reader(monkeypatch):
     """The expert reads info/fruit_pos and the scene; the old RRT goal (the simulator's fruit, kept only as the
     ``goal_source=simulator`` diagnostic) reads task.scene: both are caught."""
     torch.set_num_threads(1)
-    monkeypatch.setattr("pushavoid_trl.modules.load_policy", _guarded_loader([]))
+    monkeypatch.setattr("pushavoid_trl.evaluation.methods.load_policy", _guarded_loader([]))
     with pytest.raises((PrivilegedAccess, KeyError)):
         runner.orchard_episode(_spec("expert"))
     spec = _spec("rrt_connect_push")

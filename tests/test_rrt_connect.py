@@ -393,7 +393,7 @@ def test_perceived_goal_is_within_1cm_of_the_true_fruit_without_noise():
     estimate, read from ``proprio``) lies within 1 cm of the simulator's fruit, which the policy never reads."""
     pytest.importorskip("mujoco")
     from pushavoid_trl.evaluation.runner import paired_seed
-    from pushavoid_trl.modules.policy import load_policy, make_method_env
+    from pushavoid_trl.evaluation.methods import load_policy, make_method_env
     from pushavoid_trl.perception.segmenter import SegmenterNoise
 
     torch.set_num_threads(1)

@@ -19,7 +19,7 @@ import multiprocessing as mp
 import numpy as np
 
 from pushavoid_trl.algorithms import LEARNED as _ALGORITHMS
-from pushavoid_trl.modules.policy import RRT_METHODS  # these take the config's ``planner.<method>`` block
+from pushavoid_trl.evaluation.methods import RRT_METHODS  # these take the config's ``planner.<method>`` block
 from pushavoid_trl.evaluation.metrics import TIME_BASES, EpisodeRecord, fruit_seen, record_from_rollout
 
 LEARNED = _ALGORITHMS  # these load a checkpoint; the registry (pushavoid_trl.algorithms) lists them
@@ -279,9 +279,9 @@ def _import(module: str, name: str, what: str):
 def orchard_episode(spec: EpisodeSpec) -> EpisodeOutcome:
     """One episode of ``spec.method`` in the orchard scenario, seeded by ``spec.seed``.
 
-    The env is ``pushavoid_trl.modules.policy.make_method_env(method, scenario, seed, **episode options)``: the
+    The env is ``pushavoid_trl.evaluation.methods.make_method_env(method, scenario, seed, **episode options)``: the
     whole pipeline, shielded or not as the method runs in the paper; the policy is
-    ``pushavoid_trl.modules.load_policy(method, env=, checkpoint=, seed=)`` (learned actors from their
+    ``pushavoid_trl.evaluation.methods.load_policy(method, env=, checkpoint=, seed=)`` (learned actors from their
     checkpoints; RRT-Connect and the expert built for the episode). The episode ends at the env's done, at
     ``max_steps``, or when the policy writes ``planner/done``.
     """
@@ -295,8 +295,8 @@ def orchard_episode(spec: EpisodeSpec) -> EpisodeOutcome:
     from pushavoid_trl.evaluation.video import EpisodeRecorder, video_extension
     from pushavoid_trl.gaussians.ply import valid_gaussians
 
-    make_env = _import("pushavoid_trl.modules.policy", "make_method_env", "the pipeline for each method")
-    load_policy = _import("pushavoid_trl.modules", "load_policy", "the agents' policy loader")
+    make_env = _import("pushavoid_trl.evaluation.methods", "make_method_env", "the pipeline for each method")
+    load_policy = _import("pushavoid_trl.evaluation.methods", "load_policy", "the agents' policy loader")
     if spec.checkpoint is not None and not Path(spec.checkpoint).is_file():
         raise FileNotFoundError(f"{spec.method}: checkpoint {spec.checkpoint} does not exist")
     env = make_env(spec.method, spec.scenario, spec.seed, **dict(spec.options))

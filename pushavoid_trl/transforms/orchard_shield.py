@@ -129,7 +129,7 @@ class PhysicsLookahead:
         self.arm_qadr = model.jnt_qposadr[physics.bind(task.arm.joints).element_id].copy()
         self.finger_qadr = model.jnt_qposadr[physics.bind(task.gripper.finger_joints).element_id].copy()
         self.travel = float(task.gripper.TRAVEL)
-        self.robot_mask, self.rigid_mask = task._robot_mask.copy(), task._rigid_mask.copy()
+        self.robot_mask, self.rigid_mask = task.contact_masks()
 
     def __call__(self, td: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """``(mask (8,) bool, margin (8,), n (1,))`` for one unbatched env state, the shape of

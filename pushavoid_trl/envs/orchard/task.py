@@ -571,6 +571,11 @@ class HarvestTask(composer.Task):
     def phase(self) -> int:
         return self._phase
 
+    def contact_masks(self) -> tuple[np.ndarray, np.ndarray]:
+        """Copies of the (ngeom,) bool masks of the robot's geoms (arm links, fingers, palm) and of the rigid
+        ones (trunk, rigid branches): a rigid contact is a robot-rigid pair. Valid after the model compiled."""
+        return self._robot_mask.copy(), self._rigid_mask.copy()
+
     @property
     def reward_terms(self) -> dict:
         return dict(self._reward_terms)
