@@ -257,3 +257,20 @@ def test_scripted_pilot_harvests_at_least_9_of_10_single_flexible_episodes():
         if harvested[-1]:
             assert bool(r["next", "terminated"][-1]) and not bool(r["next", "truncated"][-1])
     assert sum(harvested) >= 9, harvested
+
+
+def test_make_orchard_env_injects_its_entities_into_the_task():
+    """make_orchard_env builds the entities (camera options included) and hands them to HarvestTask; a task
+    refuses entities another task already attached, and camera options alongside ready-built entities."""
+    from pushavoid_trl.envs.orchard.entities import make_entities
+    from pushavoid_trl.envs.orchard.task import HarvestTask
+
+    env = make_orchard_env("rigid", seed=0, camera_width=32, camera_height=20)
+    assert (env.task.camera.width, env.task.camera.height) == (32, 20)
+    ents = make_entities()
+    task = HarvestTask("rigid", entities=ents)
+    assert task.arm is ents.arm and task.fruit is ents.fruit and ents.gripper.parent is ents.arm
+    with pytest.raises(ValueError, match="already attached"):
+        HarvestTask("rigid", entities=ents)
+    with pytest.raises(ValueError, match="camera_width"):
+        HarvestTask("rigid", camera_width=32, entities=make_entities())

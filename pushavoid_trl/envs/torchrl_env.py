@@ -14,6 +14,7 @@ from torchrl.data import Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 from torchrl.envs.libs.dm_control import DMControlWrapper
 
+from pushavoid_trl.envs.orchard.entities import make_entities
 from pushavoid_trl.envs.orchard.scenarios import SCENARIOS
 from pushavoid_trl.envs.orchard.task import HarvestTask, RewardConfig
 from pushavoid_trl.kinematics import OPEN
@@ -102,7 +103,9 @@ def make_orchard_env(scenario: str = "random", seed: int = 0, max_steps: int = M
                      **task_overrides) -> OrchardEnv:
     """The raw orchard env (no perception, no shield): an ``EnvBase`` with ``Categorical(8)`` actions.
 
-    ``task_overrides`` go to :class:`HarvestTask` (camera size, timesteps, thresholds); unknown names raise.
+    ``task_overrides`` go to :class:`HarvestTask` (timesteps, thresholds; unknown names raise), except the
+    camera's (``camera_width``, ``camera_height``, ``camera_backend``), which go to ``make_entities``: the
+    entities are built here and handed to the task, as dm_control's manipulation tasks receive theirs.
     """
     if scenario not in SCENARIOS:
         raise ValueError(f"unknown scenario {scenario!r}; expected one of {SCENARIOS}")
@@ -111,7 +114,9 @@ def make_orchard_env(scenario: str = "random", seed: int = 0, max_steps: int = M
     if isinstance(reward, dict):
         reward = RewardConfig(**reward)
     try:
-        task = HarvestTask(scenario=scenario, reward=reward, **task_overrides)
+        camera = {k: task_overrides.pop(k) for k in ("camera_width", "camera_height", "camera_backend")
+                  if k in task_overrides}
+        task = HarvestTask(scenario=scenario, reward=reward, entities=make_entities(**camera), **task_overrides)
     except TypeError as e:
         raise ValueError(f"unknown env option in {sorted(task_overrides)}: {e}") from None
     env = composer.Environment(

@@ -10,12 +10,14 @@ are the only contacts between fingers, fruit and flexible branches:
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass, fields
 
 import numpy as np
+import torch
 from dm_control import composer, mjcf
 from dm_control.composer.observation import observable
 
-from pushavoid_trl.kinematics import ARM_XML, JOINTS
+from pushavoid_trl.kinematics import ARM_XML, JOINTS, PRIMITIVE_DIRECTIONS, STEP
 from pushavoid_trl.conventions import gripper as geom_
 from pushavoid_trl.conventions.camera import EYE_IN_HAND, mujoco_camera_pose
 
@@ -44,6 +46,33 @@ class Arm(composer.Entity):
         self.gripper_mount = self._mjcf_root.find("site", "gripper_mount")
         self.camera_mount = self._mjcf_root.find("site", "camera_mount")
         self.link_geoms = self._mjcf_root.find_all("geom")
+
+    # the commanded configuration is re-synchronised with the measured one when the arm lags it by more than
+    # this (weighted per joint: yaw 0.8, lift and reach 1, the wrist not at all), e.g. held back by a contact
+    RESYNC_WEIGHTS = np.array([0.8, 1.0, 1.0, 0.0])
+    RESYNC_TOL = 0.005
+
+    def ik_request(self, physics, primitive: int, q_cmd: np.ndarray) -> tuple[np.ndarray, torch.Tensor, torch.Tensor]:
+        """(q_cmd', q (4,), dx (3,)): the IK step that arm primitive ``primitive`` (0..5) asks for, integrated on
+        the commanded configuration ``q_cmd`` (returned re-synchronised when the arm is held back, so that the
+        commanded target never runs away from a blocked arm)."""
+        q_meas = physics.bind(self.joints).qpos.copy()
+        if np.max(np.abs(q_meas - q_cmd) * self.RESYNC_WEIGHTS) > self.RESYNC_TOL:
+            q_cmd = q_meas
+        dx = (PRIMITIVE_DIRECTIONS[int(primitive)] * STEP).float()
+        return q_cmd, torch.as_tensor(q_cmd, dtype=torch.float32), dx
+
+    def execute_primitive(self, physics, kin, primitive: int, q_cmd: np.ndarray,
+                          q_solved: torch.Tensor | None = None) -> np.ndarray:
+        """Execute arm primitive ``primitive``: solve its IK step with ``kin`` (``ArmKinematics``) unless a batched
+        env solved it already (``q_solved``), and command the joint position actuators. Returns the new
+        commanded configuration."""
+        if q_solved is None:
+            _, q0, dx = self.ik_request(physics, primitive, q_cmd)
+            q_solved = kin.ik_step(q0, dx)
+        q_cmd = q_solved.double().numpy()
+        physics.bind(self.actuators).ctrl = q_cmd
+        return q_cmd
 
     def _build_observables(self):
         return ArmObservables(self)
@@ -368,3 +397,31 @@ class Bin(composer.Entity):
     @property
     def mjcf_model(self):
         return self._mjcf_root
+
+
+@dataclass
+class OrchardEntities:
+    """The entities of one orchard task. :func:`make_entities` builds them and ``make_orchard_env`` hands them to
+    ``HarvestTask``, as dm_control's manipulation tasks receive their arm, hand and props from a factory; the task
+    attaches them to its arena and owns only their interaction (contact pairs, welds, phases, rewards)."""
+
+    arm: Arm
+    gripper: Gripper
+    camera: EyeInHandCamera
+    tree: Tree
+    bin: Bin
+    fruit: Fruit
+
+    def check_unattached(self) -> None:
+        """A task attaches its entities; ones already attached to another task's arena cannot be reused."""
+        used = [f.name for f in fields(self) if getattr(self, f.name).parent is not None]
+        if used:
+            raise ValueError(f"entities {used} are already attached to a model: build fresh ones with make_entities()")
+
+
+def make_entities(camera_width: int = EYE_IN_HAND.width, camera_height: int = EYE_IN_HAND.height,
+                  camera_backend: str = "raycast") -> OrchardEntities:
+    """Fresh entities for one :class:`HarvestTask` (camera size / backend as ``EyeInHandCamera`` takes them)."""
+    return OrchardEntities(arm=Arm(), gripper=Gripper(),
+                           camera=EyeInHandCamera(width=camera_width, height=camera_height, backend=camera_backend),
+                           tree=Tree(), bin=Bin(), fruit=Fruit())

@@ -18,12 +18,11 @@ from dm_env import specs
 from dm_control.composer.observation import observable
 
 from pushavoid_trl.conventions import classes
-from pushavoid_trl.conventions.camera import EYE_IN_HAND
 from pushavoid_trl.envs.orchard import scenarios as sc
 from pushavoid_trl.envs.orchard.entities import (
-    HIDDEN_Z, RIGID_BITS, Arm, Bin, EyeInHandCamera, Fruit, Gripper, Tree,
+    HIDDEN_Z, RIGID_BITS, OrchardEntities, make_entities,
 )
-from pushavoid_trl.kinematics import CLOSE, OPEN, PRIMITIVE_DIRECTIONS, STEP, ArmKinematics
+from pushavoid_trl.kinematics import CLOSE, OPEN, ArmKinematics
 
 OBSERVATION, APPROACH, GRASPING, PLACING = range(4)
 PHASES = ("observation", "approach", "grasping", "placing")
@@ -104,11 +103,15 @@ def _look_at_xyaxes(eye, target) -> tuple:
 class HarvestTask(composer.Task):
     """One fruit, one tree, one arm: reach the fruit behind its branches, grasp it, detach it, bin it."""
 
-    def __init__(self, scenario: str = "random", reward: RewardConfig | None = None, camera_width: int = EYE_IN_HAND.width,
-                 camera_height: int = EYE_IN_HAND.height, control_timestep: float = 0.05, physics_timestep: float = 0.002,
+    def __init__(self, scenario: str = "random", reward: RewardConfig | None = None, camera_width: int | None = None,
+                 camera_height: int | None = None, control_timestep: float = 0.05, physics_timestep: float = 0.002,
                  grasp_radius: float = 0.03, stem_break_force: float = 15.0, stem_break_distance: float = 0.015,
                  pregrasp_standoff: float = 0.12, render_camera: bool = True,
-                 camera_backend: str = "raycast", severe_entrapment_s: float = 1.0):
+                 camera_backend: str | None = None, severe_entrapment_s: float = 1.0,
+                 entities: OrchardEntities | None = None):
+        """``entities`` are the task's arm, gripper, camera, tree, bin and fruit (``make_orchard_env`` builds them
+        with :func:`make_entities`); without them the task builds its own from ``camera_*`` (defaults
+        ``EYE_IN_HAND``, ray-cast backend). Camera options go to the factory, so they are refused with entities."""
         if scenario not in sc.SCENARIOS:
             raise ValueError(f"unknown scenario {scenario!r}; expected one of {sc.SCENARIOS}")
         if isinstance(severe_entrapment_s, bool) or not isinstance(severe_entrapment_s, (int, float)) \
@@ -131,6 +134,14 @@ class HarvestTask(composer.Task):
         self.render_camera = render_camera
         self.kin = ArmKinematics()
 
+        camera = dict(camera_width=camera_width, camera_height=camera_height, camera_backend=camera_backend)
+        camera = {k: v for k, v in camera.items() if v is not None}
+        if entities is None:
+            entities = make_entities(**camera)
+        elif camera:
+            raise ValueError(f"{sorted(camera)} configure the camera entity: pass them to make_entities(), "
+                             "not with ready-built entities")
+        entities.check_unattached()
         self._arena = composer.Arena()
         root = self._arena.mjcf_model
         root.option.integrator = "implicitfast"
@@ -148,17 +159,13 @@ class HarvestTask(composer.Task):
         root.worldbody.add("geom", name="floor", type="plane", size=(3, 3, 0.1), rgba=(0.35, 0.3, 0.25, 1),
                            **RIGID_BITS)
 
-        self.arm = Arm()
-        self.gripper = Gripper()
-        self.camera = EyeInHandCamera(width=camera_width, height=camera_height, backend=camera_backend)
+        self.arm, self.gripper, self.camera = entities.arm, entities.gripper, entities.camera
+        self.tree, self.bin, self.fruit = entities.tree, entities.bin, entities.fruit
         self.arm.attach(self.gripper, attach_site=self.arm.gripper_mount)
         self.arm.attach(self.camera, attach_site=self.arm.camera_mount)
         self._arena.attach(self.arm)
-        self.tree = Tree()
         self._arena.attach(self.tree)
-        self.bin = Bin()
         self._arena.attach(self.bin).pos = BIN_POS
-        self.fruit = Fruit()
         self._arena.add_free_entity(self.fruit)
 
         # Interaction parameters between entities belong to the task (Table 2 friction pairs).
@@ -358,14 +365,10 @@ class HarvestTask(composer.Task):
         # observation schedule stale; the task handles divergence itself in after_step instead.
         self._suppress = contextlib.ExitStack()
         self._suppress.enter_context(physics.suppress_physics_errors())
-        self._step_rigid = self._step_entrap = False
+        self._step_rigid = False
         if a < OPEN:
-            q_new, self._q_next = self._q_next, None
-            if q_new is None:
-                q0, dx = self.ik_request(physics, a)
-                q_new = self.kin.ik_step(q0, dx)
-            self._q_cmd = q_new.double().numpy()
-            physics.bind(self.arm.actuators).ctrl = self._q_cmd
+            q_solved, self._q_next = self._q_next, None
+            self._q_cmd = self.arm.execute_primitive(physics, self.kin, a, self._q_cmd, q_solved)
         else:
             self.gripper.set_command(physics, closed=(a == CLOSE))
             self._closed_cmd = a == CLOSE
@@ -377,11 +380,8 @@ class HarvestTask(composer.Task):
         held back (contact), so that the commanded target never runs away from a blocked arm. A batched env
         solves the requests of all its envs in one ``ik_step`` call and hands each result to
         :meth:`set_ik_solution` before stepping."""
-        q_meas = physics.bind(self.arm.joints).qpos.copy()
-        if np.max(np.abs(q_meas - self._q_cmd) * np.array([0.8, 1.0, 1.0, 0.0])) > 0.005:
-            self._q_cmd = q_meas
-        dx = (PRIMITIVE_DIRECTIONS[int(action)] * STEP).float()
-        return torch.as_tensor(self._q_cmd, dtype=torch.float32), dx
+        self._q_cmd, q0, dx = self.arm.ik_request(physics, action, self._q_cmd)
+        return q0, dx
 
     def set_ik_solution(self, q: torch.Tensor) -> None:
         """The joint target of the next arm primitive, solved outside (one batched IK call for many envs)."""
@@ -412,29 +412,37 @@ class HarvestTask(composer.Task):
             self._diverged = True
             self._reward = 0.0
             return
+        self._update_contacts(physics)
+        completed = self._update_phase(physics)
+        terms = self._reward_terms_for(physics, completed)
+        self._reward_terms = terms
+        self._reward = float(sum(terms.values()))
+        self._save_good_state(physics)
+
+    def _update_contacts(self, physics) -> None:
+        """This step's rigid contact (seen at any substep), entrapment, severe entrapment and the episode flag."""
         self._rigid_contact = self._step_rigid
         self._entrapment = self._check_entrapment(physics)
-        self._step_entrap = self._entrapment
         self._entrap_run = self._entrap_run + 1 if self._entrapment else 0
         self._severe = self._entrapment and (self._closed_cmd or self._entrap_run >= self.severe_entrapment_steps)
         self._episode_collision |= self._rigid_contact or self._severe
+
+    def _update_phase(self, physics) -> int:
+        """Render, then advance the phase machine (localize, reach, grasp, detach, release); returns how many
+        phases this step completed (the success reward counts them)."""
+        d = physics.data
         completed = 0
         a = self._action
-
-        if self._phase == OBSERVATION:
-            self._render(physics)
-            if self._localized:
-                self._phase = APPROACH
-                completed += 1
-        else:
-            self._render(physics)
+        self._render(physics)
+        if self._phase == OBSERVATION and self._localized:
+            self._phase = APPROACH
+            completed += 1
         tcp = physics.bind(self.arm.tcp_site).xpos
         fruit = physics.bind(self.fruit.body).xpos
-        if a == CLOSE and not self._grasped and self._phase in (APPROACH, GRASPING):
+        if a == CLOSE and not self._grasped and self._phase == APPROACH:
             if np.linalg.norm(tcp - fruit) < self.grasp_radius:
-                if self._phase == APPROACH:
-                    self._phase = GRASPING
-                    completed += 1
+                self._phase = GRASPING
+                completed += 1
         if (not self._grasped and self._phase == GRASPING and a == CLOSE and self._fingers_on_fruit(physics) >= 2
                 and np.linalg.norm(tcp - fruit) < self.grasp_radius + 0.01):
             self._grasped = self._ever_grasped = True
@@ -447,7 +455,7 @@ class HarvestTask(composer.Task):
             if self._stem_force(physics) > self.stem_break_force or pull > self.stem_break_distance:
                 d.eq_active[self._stem_id] = 0
                 self._stem_broken = True
-        if a == OPEN and self._grasped:
+        if a == OPEN and self._grasped:  # re-opening without a fruit (a retry) changes nothing
             d.eq_active[self._grasp_id] = 0
             self._grasped = False
             if self._stem_broken and self._in_bin(fruit):
@@ -457,9 +465,10 @@ class HarvestTask(composer.Task):
                 self._dropped = True
             else:
                 self._phase = GRASPING  # released while still on the stem: the fruit still hangs there
-        if a == OPEN and self._phase == GRASPING and not self._grasped:
-            pass  # re-opening to retry is allowed
+        return completed
 
+    def _reward_terms_for(self, physics, completed: int) -> dict[str, float]:
+        """The reward terms of this step (docs/learning_signal.md); updates the distances and danger bookkeeping."""
         dist = self._distances(physics)
         prev = self._prev_dist
         r = self.reward_cfg
@@ -474,10 +483,8 @@ class HarvestTask(composer.Task):
         }
         self._danger_charged -= terms["r_danger"]
         self._was_danger = danger
-        self._reward_terms = terms
-        self._reward = float(sum(terms.values()))
         self._prev_dist = dist
-        self._save_good_state(physics)
+        return terms
 
     def _save_good_state(self, physics) -> None:
         """The last verified-finite state, restored if the physics diverges."""
