@@ -10,13 +10,16 @@ are the only contacts between fingers, fruit and flexible branches:
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass, fields
 
 import numpy as np
+import torch
 from dm_control import composer, mjcf
 from dm_control.composer.observation import observable
 
-from pushavoid_trl.kinematics import ARM_XML, JOINTS
-from pushavoid_trl.perception.camera import intrinsics_from_fovy, mujoco_camera_pose
+from pushavoid_trl.kinematics import ARM_XML, JOINTS, PRIMITIVE_DIRECTIONS, STEP
+from pushavoid_trl.conventions import gripper as geom_
+from pushavoid_trl.conventions.camera import EYE_IN_HAND, mujoco_camera_pose
 
 ROBOT_BITS = dict(contype=1, conaffinity=0)
 FINGER_BITS = dict(contype=8, conaffinity=2)
@@ -43,6 +46,33 @@ class Arm(composer.Entity):
         self.gripper_mount = self._mjcf_root.find("site", "gripper_mount")
         self.camera_mount = self._mjcf_root.find("site", "camera_mount")
         self.link_geoms = self._mjcf_root.find_all("geom")
+
+    # the commanded configuration is re-synchronised with the measured one when the arm lags it by more than
+    # this (weighted per joint: yaw 0.8, lift and reach 1, the wrist not at all), e.g. held back by a contact
+    RESYNC_WEIGHTS = np.array([0.8, 1.0, 1.0, 0.0])
+    RESYNC_TOL = 0.005
+
+    def ik_request(self, physics, primitive: int, q_cmd: np.ndarray) -> tuple[np.ndarray, torch.Tensor, torch.Tensor]:
+        """(q_cmd', q (4,), dx (3,)): the IK step that arm primitive ``primitive`` (0..5) asks for, integrated on
+        the commanded configuration ``q_cmd`` (returned re-synchronised when the arm is held back, so that the
+        commanded target never runs away from a blocked arm)."""
+        q_meas = physics.bind(self.joints).qpos.copy()
+        if np.max(np.abs(q_meas - q_cmd) * self.RESYNC_WEIGHTS) > self.RESYNC_TOL:
+            q_cmd = q_meas
+        dx = (PRIMITIVE_DIRECTIONS[int(primitive)] * STEP).float()
+        return q_cmd, torch.as_tensor(q_cmd, dtype=torch.float32), dx
+
+    def execute_primitive(self, physics, kin, primitive: int, q_cmd: np.ndarray,
+                          q_solved: torch.Tensor | None = None) -> np.ndarray:
+        """Execute arm primitive ``primitive``: solve its IK step with ``kin`` (``ArmKinematics``) unless a batched
+        env solved it already (``q_solved``), and command the joint position actuators. Returns the new
+        commanded configuration."""
+        if q_solved is None:
+            _, q0, dx = self.ik_request(physics, primitive, q_cmd)
+            q_solved = kin.ik_step(q0, dx)
+        q_cmd = q_solved.double().numpy()
+        physics.bind(self.actuators).ctrl = q_cmd
+        return q_cmd
 
     def _build_observables(self):
         return ArmObservables(self)
@@ -81,24 +111,24 @@ class Gripper(composer.Entity):
     """3-finger gripper, 120 mm maximal opening, silicone-like fingers, and an entrapment detector:
     a cylinder between the fingers that collides with nothing (contype 0) and is queried by distance."""
 
-    TRAVEL = 0.048  # finger travel from open (r = 60 mm) to closed (r = 12 mm)
-    FINGER_RADIUS = 0.009
+    TRAVEL = geom_.TRAVEL  # finger travel from open (r = 60 mm) to closed (r = 12 mm)
+    FINGER_RADIUS = geom_.FINGER_RADIUS
 
-    def _build(self, name: str = "gripper", r_open: float = 0.060):
+    def _build(self, name: str = "gripper", r_open: float = geom_.R_OPEN):
         root = mjcf.RootElement(model=name)
         self.r_open = r_open
         root.default.geom.set_attributes(rgba=(0.2, 0.6, 0.3, 1), **ROBOT_BITS)
         palm = root.worldbody.add("body", name="palm")
         self.palm = palm
-        self.palm_geom = palm.add("geom", name="palm", type="cylinder", fromto=(0, 0, 0, 0.02, 0, 0), size=(0.065,),
+        self.palm_geom = palm.add("geom", name="palm", type="cylinder", fromto=(0, 0, 0, geom_.PALM_LENGTH, 0, 0), size=(geom_.PALM_RADIUS,),
                                   mass=0.15, rgba=(0.25, 0.25, 0.25, 1))
         self.fingers, self.finger_geoms, self.finger_joints, self.actuators = [], [], [], []
-        for i, ang in enumerate((math.pi / 2, math.pi / 2 + 2 * math.pi / 3, math.pi / 2 + 4 * math.pi / 3)):
+        for i, ang in enumerate(geom_.FINGER_ANGLES):
             cy, sz = math.cos(ang), math.sin(ang)
             body = palm.add("body", name=f"finger{i}", pos=(0, r_open * cy, r_open * sz))
             joint = body.add("joint", name=f"finger{i}", type="slide", axis=(0, -cy, -sz),
                              range=(0, self.TRAVEL), damping=5.0, armature=0.005)
-            geom = body.add("geom", name=f"finger{i}", type="capsule", fromto=(0.02, 0, 0, 0.125, 0, 0),
+            geom = body.add("geom", name=f"finger{i}", type="capsule", fromto=(geom_.FINGER_X[0], 0, 0, geom_.FINGER_X[1], 0, 0),
                             size=(self.FINGER_RADIUS,), mass=0.03, friction=(0.8, 0.005, 0.0001),
                             rgba=(0.85, 0.75, 0.55, 1), **FINGER_BITS)
             act = root.actuator.add("position", name=f"finger{i}", joint=joint, kp=400, kv=10,
@@ -145,9 +175,10 @@ class EyeInHandCamera(composer.Entity):
     and videos). Both see the geoms of groups 0-2 (the renderer's default ``geomgroup``), so the entrapment
     detector and the spur (group 3) stay invisible either way."""
 
-    FOVY = 56.0
+    FOVY = EYE_IN_HAND.fovy_deg
 
-    def _build(self, name: str = "camera", width: int = 64, height: int = 40, max_range: float = 3.0,
+    def _build(self, name: str = "camera", width: int = EYE_IN_HAND.width, height: int = EYE_IN_HAND.height,
+               max_range: float = EYE_IN_HAND.max_range,
                backend: str = "raycast"):
         if backend not in CAMERA_BACKENDS:
             raise ValueError(f"camera backend must be one of {CAMERA_BACKENDS}, got {backend!r}")
@@ -157,7 +188,7 @@ class EyeInHandCamera(composer.Entity):
                                          fovy=self.FOVY)
         self.width, self.height, self.max_range = width, height, max_range
         self.backend = backend
-        self.K = intrinsics_from_fovy(self.FOVY, width, height)
+        self.K = EYE_IN_HAND.intrinsics(width, height)
         # unit-z-depth rays through the pixel centres in MuJoCo's camera frame (x right, y up, looking along -z):
         # mj_multiRay returns the hit distance in units of the ray vector, so with |ray_z| = 1 it is z-depth
         u = np.arange(width) + 0.5
@@ -366,3 +397,31 @@ class Bin(composer.Entity):
     @property
     def mjcf_model(self):
         return self._mjcf_root
+
+
+@dataclass
+class OrchardEntities:
+    """The entities of one orchard task. :func:`make_entities` builds them and ``make_orchard_env`` hands them to
+    ``HarvestTask``, as dm_control's manipulation tasks receive their arm, hand and props from a factory; the task
+    attaches them to its arena and owns only their interaction (contact pairs, welds, phases, rewards)."""
+
+    arm: Arm
+    gripper: Gripper
+    camera: EyeInHandCamera
+    tree: Tree
+    bin: Bin
+    fruit: Fruit
+
+    def check_unattached(self) -> None:
+        """A task attaches its entities; ones already attached to another task's arena cannot be reused."""
+        used = [f.name for f in fields(self) if getattr(self, f.name).parent is not None]
+        if used:
+            raise ValueError(f"entities {used} are already attached to a model: build fresh ones with make_entities()")
+
+
+def make_entities(camera_width: int = EYE_IN_HAND.width, camera_height: int = EYE_IN_HAND.height,
+                  camera_backend: str = "raycast") -> OrchardEntities:
+    """Fresh entities for one :class:`HarvestTask` (camera size / backend as ``EyeInHandCamera`` takes them)."""
+    return OrchardEntities(arm=Arm(), gripper=Gripper(),
+                           camera=EyeInHandCamera(width=camera_width, height=camera_height, backend=camera_backend),
+                           tree=Tree(), bin=Bin(), fruit=Fruit())
