@@ -7,7 +7,7 @@
     optimizers = algo.make_optimizers(cfg, loss)
     update = algo.make_update(cfg, loss, optimizers, target_updater)
 
-``recipes/train.py`` builds its agent from here, ``pushavoid_trl.modules.policy.load_policy`` rebuilds a saved
+``recipes/train.py`` builds its agent from here, ``pushavoid_trl.evaluation.methods.load_policy`` rebuilds a saved
 actor with ``make_actor``, and the evaluator reads ``shielded`` / ``env_action`` to set up each method's env.
 The algo YAMLs take their ``shield`` / ``action_space`` defaults from the OmegaConf resolver
 ``${algorithm:<name>,<field>}`` registered on import. Adding a method = one module + one line in ``_MODULES``.

@@ -13,7 +13,6 @@ from dataclasses import dataclass, fields
 import mujoco
 import numpy as np
 import torch
-from dm_control import composer, mjcf
 from dm_env import specs
 from dm_control.composer.observation import observable
 
