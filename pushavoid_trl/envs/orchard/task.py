@@ -13,6 +13,7 @@ from dataclasses import dataclass, fields
 import mujoco
 import numpy as np
 import torch
+from dm_control import composer
 from dm_env import specs
 from dm_control.composer.observation import observable
 
