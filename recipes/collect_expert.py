@@ -103,7 +103,7 @@ def collect(cfg) -> dict:
         writer = csv.DictWriter(f, fieldnames=CSV_FIELDS)
         if new_log:
             writer.writeheader()
-        bar = tqdm(range(start, cfg.episodes), initial=start, total=cfg.episodes, desc="expert episodes")
+        bar = tqdm(range(start, cfg.episodes), initial=start, total=cfg.episodes, desc="collecting expert demonstrations")
         for i in bar:
             scenario = cfg.scenarios[i % len(cfg.scenarios)]
             if scenario not in envs:
@@ -144,6 +144,27 @@ def collect(cfg) -> dict:
               "transitions": len(rb), "buffer": str(buf_dir)}
     print("expert collection:", " ".join(f"{k}={v}" for k, v in result.items()))
     return result
+
+
+def ensure_expert_demos(cfg: DictConfig) -> Path:
+    """Collect ``algo.bc.collect_episodes`` expert demos into ``algo.bc.expert_path`` when it is missing (or a
+    collection there was interrupted), through the full pipeline (perception + shield, the 425-d observation the
+    actor sees), so that ``recipes/train.py`` runs on a fresh clone. Returns the folder to load."""
+    path = Path(str(cfg.algo.bc.expert_path))
+    n = int(cfg.algo.bc.get("collect_episodes", 0))
+    done = len(read_log(path / "episodes.csv"))
+    if n <= 0 or (path.exists() and not (path / "episodes.csv").exists()) or done >= n:
+        return path  # a buffer given by the user, or a finished collection: nothing to do
+    conf = OmegaConf.load(Path(__file__).parent / "conf" / "collect_expert.yaml")
+    conf.pop("hydra", None)
+    max_steps = int(cfg.env.max_steps)
+    conf.update({"episodes": n, "scenarios": [str(cfg.scenario.name)], "max_steps": max_steps,
+                 "seed": int(cfg.seed), "out_dir": str(path), "resume": True,
+                 "only_successful": bool(cfg.algo.bc.collect_only_successful),
+                 "max_transitions": max(int(conf.max_transitions), n * max_steps)})
+    print(f"algo.bc.expert_path={str(path)!r} is missing: collecting {n} expert demonstrations there", flush=True)
+    collect(conf)
+    return path
 
 
 @hydra.main(version_base="1.3", config_path="conf", config_name="collect_expert")

@@ -29,6 +29,7 @@ from pushavoid_trl import checkpoint as ckpt_io
 from pushavoid_trl.algorithms import get_algorithm, params
 from pushavoid_trl.algorithms.ae_td3 import hard_sync_target_actor, load_expert_buffer
 from recipes import utils
+from recipes.collect_expert import ensure_expert_demos
 
 
 def train(cfg: DictConfig) -> dict:
@@ -56,6 +57,8 @@ def train(cfg: DictConfig) -> dict:
     schedulers = utils.make_scheduler(cfg, optimizers)
     update = algorithm.make_update(cfg, loss_module, optimizers, target_updater)
     replay_buffer = utils.make_replay_buffer(cfg)
+    if algorithm.uses_expert:  # a fresh clone has no demos: collect algo.bc.collect_episodes of them, cached
+        ensure_expert_demos(cfg)
     expert_buffer = load_expert_buffer(cfg) if algorithm.uses_expert else None
 
     counters = {

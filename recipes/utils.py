@@ -91,10 +91,10 @@ def validate_config(cfg: DictConfig) -> None:
         if cfg.algo.bc.lambda_0 < 0 or cfg.algo.bc.decay < 0:
             raise ConfigError("algo.bc.lambda_0 and algo.bc.decay must be >= 0")
         path = cfg.algo.bc.expert_path
-        if not path or not Path(str(path)).exists():
+        if not path or (not Path(str(path)).exists() and int(cfg.algo.bc.get("collect_episodes", 0)) <= 0):
             raise ConfigError(
                 f"algo.bc.expert_path={path!r} does not exist: {cfg.algo.name} needs an expert buffer "
-                "(write one with recipes/collect_expert.py or point algo.bc.expert_path at it)"
+                "(write one with recipes/collect_expert.py, set algo.bc.collect_episodes>0, or point it at one)"
             )
     resolve_factory(cfg.env.factory)
 

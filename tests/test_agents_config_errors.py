@@ -39,7 +39,7 @@ def test_negative_batch_size_is_named(tmp_path: Path):
 
 def test_missing_expert_buffer_for_ae_td3_is_named(tmp_path: Path):
     with pytest.raises(ConfigError, match=r"algo\.bc\.expert_path=.*does not exist"):
-        train(_cfg(tmp_path, algo="ae_td3"))
+        train(_cfg(tmp_path, "algo.bc.collect_episodes=0", algo="ae_td3"))
 
 
 def test_unknown_key_is_named(tmp_path: Path):

@@ -40,6 +40,8 @@ def load_expert_buffer(cfg: DictConfig) -> TensorDictReplayBuffer:
     path = Path(str(cfg.algo.bc.expert_path))
     if not path.exists():
         raise ConfigError(f"algo.bc.expert_path={str(path)!r} does not exist")
+    if (path / "buffer" / "storage").is_dir():  # a recipes/collect_expert.py out_dir: its buffer lives in buffer/
+        path = path / "buffer"
     if (path / "storage").is_dir():
         with open(path / "storage" / "storage_metadata.json") as f:
             n = int(json.load(f)["len"])

@@ -12,7 +12,9 @@ exploration:
   sigma_end: 0.1
   annealing_frames: 1
 bc:
-  expert_path: data/expert/${scenario.name}   # a ReplayBuffer.dumps() folder
+  expert_path: data/expert/${scenario.name}   # a ReplayBuffer.dumps() folder, or a collect_expert.py out_dir
+  collect_episodes: 600  # expert_path missing: recipes/train.py collects this many demos there (paper: 600; 0: refuse)
+  collect_only_successful: true  # keep harvested demos only (tests with short episodes: false)
   lambda_0: 1.0
   decay: 1.0e-4         # k in lambda_t = lambda_0 exp(-k t), t = actor updates
   pretrain_steps: 2000

@@ -1,0 +1,43 @@
+"""AE-TD3 on the real pipeline (``make_env_from_config``: 425-d observation, shield on), from a fresh clone's
+state: ``algo.bc.expert_path`` is missing, so the recipe collects its own (tiny) demo set first."""
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import pandas as pd
+import pytest
+import torch
+
+pytest.importorskip("dm_control")
+
+from pushavoid_trl.checkpoint import load as ckpt_load, load_actor_file  # noqa: E402
+from recipes.train import train  # noqa: E402
+from tests.toy_env import compose  # noqa: E402
+
+
+def test_ae_td3_collects_its_demos_and_trains_on_the_real_pipeline(tmp_path: Path):
+    expert = tmp_path / "data" / "expert"
+    cfg = compose([
+        "algo=ae_td3", "preset=smoke", "progress=false", "num_threads=1", f"run_dir={tmp_path / 'run'}",
+        "env.max_steps=25", "train.total_frames=200", "eval.episodes=1", "scenario=single_flexible",
+        f"algo.bc.expert_path={expert}", "algo.bc.collect_episodes=1", "algo.bc.collect_only_successful=false",
+        "algo.bc.pretrain_steps=20", "checkpoint.keep=10",
+    ])
+    assert cfg.env.factory == "pushavoid_trl.pipeline.make_env_from_config" and cfg.algo.shield
+    out = train(cfg)
+    # the demos were collected through the full pipeline and cached where expert_path points
+    assert (expert / "buffer" / "storage").is_dir() and (expert / "episodes.csv").exists()
+    assert out["counters"]["frames"] == 200 and out["counters"]["updates"] > 0
+    logs = tmp_path / "run" / "logs" / "ae_td3" / "scalars"
+    for name in ("train/loss_qvalue", "train/loss_actor"):
+        df = pd.read_csv(logs / f"{name}.csv", header=None)
+        assert len(df) and df[1].map(math.isfinite).all(), name
+    # the actor's weights move in the online phase: the post-BC checkpoint (frames 0) against the final actor
+    first = ckpt_load(tmp_path / "run" / "checkpoints" / f"frames_{0:012d}" / "state.pt")
+    final = load_actor_file(tmp_path / "run" / "actor.pt")
+    before = [v for k, v in first["loss_module"].items() if k.startswith("actor_network_params")]
+    after = [v for k, v in final["actor"].items() if v.is_floating_point()]
+    assert sum(b.numel() for b in before) == sum(a.numel() for a in after)
+    assert sum((b.flatten() - a.flatten()).abs().sum() for b, a in zip(sorted(before, key=torch.numel),
+                                                                         sorted(after, key=torch.numel))) > 0
