@@ -27,7 +27,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from pushavoid_trl import checkpoint as ckpt_io
 from pushavoid_trl.algorithms import get_algorithm, params
-from pushavoid_trl.algorithms.ae_td3 import hard_sync_target_actor, load_expert_buffer
+from pushavoid_trl.algorithms.ae_td3 import hard_sync_target_actor, load_expert_buffer, mixed_batch
 from recipes import utils
 from recipes.collect_expert import ensure_expert_demos
 
@@ -62,7 +62,7 @@ def train(cfg: DictConfig) -> dict:
     expert_buffer = load_expert_buffer(cfg) if algorithm.uses_expert else None
 
     counters = {
-        "frames": 0, "train_frames": 0, "updates": 0, "episodes": 0, "iterations": 0, "bc_pretrain_steps": 0,
+        "frames": 0, "train_frames": 0, "updates": 0, "episodes": 0, "iterations": 0, "bc_pretrain_steps": 0, "critic_warmup_steps": 0,
         "last_eval_frames": 0, "last_ckpt_frames": 0, "process_start_frames": 0,
     }
     history = {"best_success": float("-inf"), "last_eval": {}}
@@ -124,6 +124,22 @@ def train(cfg: DictConfig) -> dict:
         hard_sync_target_actor(loss_module)
         checkpoint()
 
+    # ---- critic warm-up on the demos (a deviation from the paper; algo.critic_warmup_steps=0 skips it) -------
+    warmup = int(cfg.algo.get("critic_warmup_steps", 0))
+    if expert_buffer is not None and counters["critic_warmup_steps"] < warmup:
+        steps = range(counters["critic_warmup_steps"], warmup)
+        for step in tqdm.tqdm(steps, desc="critic warm-up on the demonstrations", disable=not cfg.progress):
+            q_loss, _ = loss_module.value_loss(expert_buffer.sample(int(cfg.optim.batch_size)))
+            optimizers["critic"].zero_grad(set_to_none=True)
+            q_loss.backward()
+            optimizers["critic"].step()
+            target_updater.step()
+            counters["critic_warmup_steps"] = step + 1
+            if step % 100 == 0:
+                log({"pretrain/critic_loss": q_loss.item()}, step)
+        checkpoint()
+    demo_share = float(cfg.algo.get("demo_share", 0.0)) if expert_buffer is not None else 0.0
+
     # ---- online phase ---------------------------------------------------------------------------
     total_frames = int(cfg.train.total_frames)
     total_episodes = int(cfg.train.total_episodes)
@@ -166,7 +182,7 @@ def train(cfg: DictConfig) -> dict:
                 counters["train_frames"] += n
                 due = int(counters["train_frames"] * float(cfg.train.utd_ratio)) - counters["updates"]
                 for _ in range(due):
-                    sample = replay_buffer.sample(int(cfg.optim.batch_size))
+                    sample = mixed_batch(replay_buffer, expert_buffer, int(cfg.optim.batch_size), demo_share)
                     expert = expert_buffer.sample(int(cfg.algo.bc.batch_size)) if expert_buffer is not None else None
                     counters["updates"] += 1
                     metrics = update(sample, expert, counters["updates"])

@@ -68,7 +68,9 @@ def test_resume_after_sigkill_continues_counters_buffer_and_optimisers(tmp_path:
     frames, updates = saved["counters"]["frames"], saved["counters"]["updates"]
     assert frames >= 150 and updates > 0
     assert _buffer_len(ckpt) == frames
-    assert _adam_steps(saved["optimizers"]["critic"]) == {updates}
+    warmup = saved["counters"]["critic_warmup_steps"]  # the critic warm-up on the demos steps the critic's Adam
+    assert warmup == 500
+    assert _adam_steps(saved["optimizers"]["critic"]) == {updates + warmup}
 
     target = frames + 100
     second = subprocess.run(
@@ -88,7 +90,8 @@ def test_resume_after_sigkill_continues_counters_buffer_and_optimisers(tmp_path:
     assert c["bc_pretrain_steps"] == saved["counters"]["bc_pretrain_steps"] == 20
     assert c["updates"] == updates + 50  # 100 more frames x utd 0.5
     # optimiser state carried over: Adam's step counts every update of both processes
-    assert _adam_steps(final["optimizers"]["critic"]) == {c["updates"]}
+    assert _adam_steps(final["optimizers"]["critic"]) == {c["updates"] + warmup}  # warm-up ran once
+    assert c["critic_warmup_steps"] == warmup
     assert _adam_steps(final["optimizers"]["actor"]) == {c["updates"] // 2}
     assert final["loss_module"]["bc.step_count"].item() == c["updates"] // 2
     assert _buffer_len(latest_checkpoint(run_dir / "checkpoints")) == target

@@ -152,3 +152,19 @@ def test_same_seed_same_run_bit_for_bit(tmp_path: Path):
     a, b, c = actor("a", 3), actor("b", 3), actor("c", 4)
     assert all(torch.equal(a[k], b[k]) for k in a)
     assert not all(torch.equal(a[k], c[k]) for k in a)
+
+
+def test_papers_variant_runs_from_config_without_demos_in_the_buffer_or_warm_up(tmp_path: Path, expert_path: Path):
+    cfg = compose(toy_overrides("ae_td3", tmp_path / "paper", expert_path)
+                  + ["algo.demo_share=0", "algo.critic_warmup_steps=0"])
+    out = train(cfg)
+    assert out["counters"]["critic_warmup_steps"] == 0 and out["counters"]["updates"] == 100
+    assert not (tmp_path / "paper" / "logs" / "ae_td3" / "scalars" / "pretrain" / "critic_loss.csv").exists()
+
+
+def test_critic_warm_up_runs_on_the_demos_before_the_online_phase(tmp_path: Path, expert_path: Path):
+    cfg = compose(toy_overrides("ae_td3", tmp_path / "warm", expert_path) + ["algo.critic_warmup_steps=30"])
+    out = train(cfg)
+    assert out["counters"]["critic_warmup_steps"] == 30
+    rows = (tmp_path / "warm" / "logs" / "ae_td3" / "scalars" / "pretrain" / "critic_loss.csv").read_text()
+    assert len(rows.splitlines()) == 1  # logged at step 0 (every 100 steps)

@@ -63,6 +63,30 @@ def load_expert_buffer(cfg: DictConfig) -> TensorDictReplayBuffer:
     return rb
 
 
+TRANSITION_KEYS = ("observation", "action", ("next", "observation"), ("next", "reward"), ("next", "done"),
+                   ("next", "terminated"))
+
+
+def mixed_batch(online, demos, batch_size: int, demo_share: float) -> TensorDict:
+    """DDPGfD-style batch: ``round(batch_size * demo_share)`` demo transitions and the rest from the online
+    buffer, every batch (a kept share, so the critic keeps seeing harvest rewards however large the online
+    buffer grows). Two buffers in a fixed ratio rather than torchrl's ``ReplayBufferEnsemble``: the ensemble
+    samples whole sub-batches per buffer too, but needs equal key sets, and the two buffers store different
+    extras (``episode``/``seed`` against ``step_count``/``episode_reward``); only the TD keys are kept."""
+    if not 0.0 <= float(demo_share) < 1.0:
+        raise ConfigError(f"algo.demo_share={demo_share!r} must be in [0, 1)")
+    n_demo = int(round(batch_size * float(demo_share)))
+    if demos is None or n_demo == 0:
+        return online.sample(batch_size)
+    online_part, demo_part = online.sample(batch_size - n_demo), demos.sample(n_demo)
+    for name, part in (("online", online_part), ("demo", demo_part)):
+        missing = [k for k in TRANSITION_KEYS if k not in part.keys(True)]
+        if missing:
+            raise KeyError(f"the {name} batch lacks {missing}: a demo-share batch needs {TRANSITION_KEYS}")
+    keys = [k for k in online_part.keys(True, True) if k in demo_part.keys(True, True) and k != "index"]
+    return torch.cat([online_part.select(*keys), demo_part.select(*keys).to(online_part.device)])
+
+
 ALGORITHM = Algorithm(
     name="ae_td3", shielded=True, action_space="continuous", uses_expert=True, make_actor=td3.make_actor,
     make_agent=td3.make_agent, make_loss=make_loss, make_optimizers=td3.make_optimizers,

@@ -11,6 +11,9 @@ exploration:
   sigma_init: 0.1
   sigma_end: 0.1
   annealing_frames: 1
+# deviations from the paper (docs/agents.md); the paper's variant: algo.demo_share=0 algo.critic_warmup_steps=0
+demo_share: 0.25        # share of every online batch drawn from the demos (DDPGfD-style)
+critic_warmup_steps: 500  # critic-only updates on the demos after BC pre-training
 bc:
   expert_path: data/expert/${scenario.name}   # a ReplayBuffer.dumps() folder, or a collect_expert.py out_dir
   collect_episodes: 600  # expert_path missing: recipes/train.py collects this many demos there (paper: 600; 0: refuse)
