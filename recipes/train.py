@@ -191,6 +191,8 @@ def train(cfg: DictConfig) -> dict:
             # logs and the progress bar
             fps = (counters["frames"] - counters["process_start_frames"]) / max(time.perf_counter() - t0, 1e-9)
             train_log = {f"train/{k}": v for k, v in metrics.items()}
+            if "explore_switch" in batch.keys():  # executed primitive != greedy one (PrimitiveSwitch)
+                train_log["train/explore_switch_frac"] = batch["explore_switch"].float().mean().item()
             train_log.update({f"train/episode_{k}": float(np.mean(v)) for k, v in stats.items() if v})
             train_log.update({"train/episodes": counters["episodes"], "train/updates": counters["updates"],
                               "train/fps": fps})

@@ -10,6 +10,7 @@ from torchrl.envs import EnvBase
 from torchrl.objectives import LossModule, SoftUpdate, TD3Loss
 
 from pushavoid_trl.algorithms.base import Agent, Algorithm, UpdateFn, adam, mlp_sizes, optimizer_step
+from pushavoid_trl.modules.exploration import PrimitiveSwitch
 from pushavoid_trl.modules.models import make_exploration, make_qvalue, make_td3_actor
 
 
@@ -33,7 +34,8 @@ def make_agent(cfg: DictConfig, env: EnvBase) -> Agent:
         sigma_end=cfg.algo.exploration.sigma_end,
         annealing_num_steps=cfg.algo.exploration.annealing_frames,
     )
-    return Agent(actor, qvalue, TensorDictSequential(actor, noise), actor, noise)
+    switch = PrimitiveSwitch(noise, float(cfg.algo.exploration.get("switch_eps", 0.0)), seed=int(cfg.seed) + 2)
+    return Agent(actor, qvalue, TensorDictSequential(actor, switch), actor, switch)
 
 
 def loss_kwargs(cfg: DictConfig, env: EnvBase) -> dict:

@@ -11,6 +11,7 @@ exploration:
   sigma_init: 0.1
   sigma_end: 0.1
   annealing_frames: 1
+  switch_eps: 0.1       # share of steps whose top preference moves to a random other primitive (paper: 0)
 # deviations from the paper (docs/agents.md); the paper's variant: algo.demo_share=0 algo.critic_warmup_steps=0
 demo_share: 0.25        # share of every online batch drawn from the demos (DDPGfD-style)
 critic_warmup_steps: 500  # critic-only updates on the demos after BC pre-training
