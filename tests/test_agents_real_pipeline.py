@@ -44,3 +44,24 @@ def test_ae_td3_collects_its_demos_and_trains_on_the_real_pipeline(tmp_path: Pat
     assert sum(b.numel() for b in before) == sum(a.numel() for a in after)
     assert sum((b.flatten() - a.flatten()).abs().sum() for b, a in zip(sorted(before, key=torch.numel),
                                                                          sorted(after, key=torch.numel))) > 0
+
+
+def test_committed_ae_td3_actor_loads_and_runs_one_evaluation_episode():
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    import pushavoid_trl
+    from pushavoid_trl.modules import load_policy
+
+    ckpt = Path(__file__).resolve().parents[1] / "assets" / "checkpoints" / "ae_td3.pt"
+    saved = load_actor_file(ckpt)
+    assert saved["algo"] == "ae_td3" and "git_revision" in saved
+    env = pushavoid_trl.make_env("single_flexible", seed=1000003, max_steps=20, shield=True, action="preference")
+    try:
+        policy = load_policy("ae_td3", env=env, checkpoint=ckpt)
+        with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
+            r = env.rollout(20, policy, break_when_any_done=True)
+    finally:
+        env.close()
+    assert r["observation"].shape[-1] == 425 and 1 <= r.shape[0] <= 20
+    assert torch.isfinite(r["action"]).all() and r["action"].abs().max() <= 1.0
+    assert torch.isfinite(r["next", "reward"]).all()
