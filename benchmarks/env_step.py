@@ -130,7 +130,8 @@ def stage_profile(stepper: Stepper, steps: int) -> list[tuple[str, float]]:
         ("GaussianMap (map update)", method(P.GaussianMap, "_call")),
         ("GaussianRender (splat render)", method(P.GaussianRender, "_call")),
         ("ProprioState (map queries)", method(P.ProprioState, "_call")),
-        ("ActionShield (look-ahead mask)", method(S.ActionShield, "_step") + method(S.ActionShield, "_inv_call")),
+        ("ActionShield (look-ahead mask)", method(S.ShieldMask, "_step") + method(S.MaskedArgmax, "_inv_call")
+         + method(S.MaskedArgmax, "_step") + method(S.OverridePenalty, "_step")),
     ]
     rows.append(("total under the profiler", 1e3 * t))
     return rows

@@ -1,6 +1,7 @@
-"""The ActionShield wired to the orchard arm: look-ahead by the env's own differential IK, capsules by its FK.
+"""The shield wired to the orchard arm: look-ahead by the env's own differential IK, capsules by its FK.
 
-``ActionShield`` itself is generic; this module only supplies the two callables and the orchard's keys
+The shield itself (``make_shield`` / ``ActionShield``: ``Compose(ShieldMask, MaskedArgmax, OverridePenalty)``) is
+generic; this module only supplies the two callables and the orchard's keys
 (docs/interfaces.md): ``arm/joint_pos``, ``gripper/state``, ``arm/ee_pos``, ``arm/ee_quat``, ``task/phase``.
 """
 
@@ -81,7 +82,8 @@ def make_orchard_shield(
     capsule_pad: float = ORCHARD_CAPSULE_PAD,
     **kwargs,
 ) -> ActionShield:
-    """An ``ActionShield`` for the orchard env (keys of docs/interfaces.md). ``kwargs`` go to ``ActionShield``.
+    """The composed shield (``ActionShield``, a ``Compose(ShieldMask, MaskedArgmax, OverridePenalty)``) for the
+    orchard env (keys of docs/interfaces.md). ``kwargs`` go to ``ActionShield``.
 
     Defaults differ from the generic ones (measured figures: docs/shield.md, "Tuned for the orchard"):
 
@@ -163,7 +165,7 @@ class PhysicsLookahead:
 
     def __call__(self, td: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """``(mask (8,) bool, margin (8,), n (1,))`` for one unbatched env state, the shape of
-        ``ActionShield.compute_mask``: True = no robot-rigid contact at any look-ahead step; the margin is
+        ``ShieldMask.compute_mask``: True = no robot-rigid contact at any look-ahead step; the margin is
         ``h - H`` with ``h`` the clear steps before the first contact (0 when feasible, so the all-masked
         fallback picks the primitive whose contact comes latest); ``n`` counts the rigid contacts found."""
         if td.batch_dims:
