@@ -143,3 +143,15 @@ def test_compat_actionshield_is_the_composition_and_switches_both_parts():
     assert not shield.mask.enabled and not shield.argmax.enabled
     with pytest.raises(ValueError, match="action_mode"):
         ActionShield(PointRobotPredictor(), PointRobotCapsules(0.02), action_mode="greedy", **KEYS)
+
+
+def test_a_cloned_shield_keeps_its_type_and_behaviour():
+    shield = ActionShield(PointRobotPredictor(), PointRobotCapsules(0.02), penalty=-0.25, **KEYS)
+    twin = shield.clone()
+    assert type(twin) is ActionShield and twin.penalty == -0.25 and twin.mask is not shield.mask
+    runs = []
+    for t in (shield, twin):
+        env = TransformedEnv(PointRobotGaussianEnv(map_seed=8), t)
+        env.set_seed(8)
+        runs.append(env.rollout(60, prefs(18), break_when_any_done=False))
+    assert (runs[0] == runs[1]).all()

@@ -702,6 +702,15 @@ class ActionShield(Compose):
     def cache_valid(self, prev: TensorDictBase, nxt: TensorDictBase) -> torch.Tensor | None:
         return self.mask.cache_valid(prev, nxt)
 
+    def clone(self) -> ActionShield:
+        """A clone of the parts that stays an ``ActionShield`` (``Compose.clone`` returns a plain ``Compose``)."""
+        out = super().clone()
+        out.__class__ = type(self)
+        for k, v in vars(self).items():  # plain attributes of a subclass (e.g. a benchmark's timers)
+            if not k.startswith("_") and k not in vars(out) and k != "training":
+                out.__dict__[k] = v
+        return out
+
     def __getattr__(self, name: str):
         try:
             return super().__getattr__(name)
