@@ -132,15 +132,8 @@ def test_cache_never_serves_outside_criteria():
 def test_phase_change_forces_recompute():
     env = make_env({"cache_max_steps": 100}, map_seed=6, start_jitter=0.0)
     td = env.reset()
-    seq = [6, 6, 7, 7, 6]  # gripper primitives: the robot stands still, only the phase flips on close/open
-    recomputed = []
-    for a in seq:
-        pref = torch.full((8,), -1.0)
-        pref[a] = 1.0
-        td["action"] = pref
-        td = env.step(td)
-        recomputed.append(bool(td["next", "shield", "recomputed"]))
-        td = step_mdp(td)
+    # gripper primitives: the robot stands still, only the phase flips on close/open
+    recomputed = _recomputed_per_step(env, td, [6, 6, 7, 7, 6])
     # open (same phase): cached; close (phase 0 -> 1): recompute; close again: cached; open: recompute
     assert recomputed == [False, False, True, False, True]
 
@@ -149,14 +142,7 @@ def test_cache_break_actions_force_a_recompute_after_those_primitives():
     # the orchard breaks the cache after open/close: they move the fingers, which the pose criteria do not see
     env = make_env({"cache_max_steps": 100, "cache_break_actions": (6,)}, map_seed=6, start_jitter=0.0)
     td = env.reset()
-    recomputed = []
-    for a in [6, 6, 7, 7, 6]:
-        pref = torch.full((8,), -1.0)
-        pref[a] = 1.0
-        td["action"] = pref
-        td = env.step(td)
-        recomputed.append(bool(td["next", "shield", "recomputed"]))
-        td = step_mdp(td)
+    recomputed = _recomputed_per_step(env, td, [6, 6, 7, 7, 6])
     # open: recompute (a break action) twice; close (phase flips): recompute, close again: cached; open: recompute
     assert recomputed == [True, True, True, False, True]
     with pytest.raises(ValueError, match="cache_break_actions"):
@@ -344,3 +330,16 @@ def test_graded_preference_falls_to_its_second_choice():
     td = env.reset()
     td["action"] = torch.tensor([1.0, -1.0, 0.5, 0.5, -1.0, -1.0, 0.0, -1.0])
     assert int(env.step(td)["next", "shield", "action_index"]) == 2
+
+
+def _recomputed_per_step(env, td, primitives):
+    """Step ``env`` with a +1/-1 preference for each primitive in turn; whether the mask was recomputed."""
+    recomputed = []
+    for a in primitives:
+        pref = torch.full((8,), -1.0)
+        pref[a] = 1.0
+        td["action"] = pref
+        td = env.step(td)
+        recomputed.append(bool(td["next", "shield", "recomputed"]))
+        td = step_mdp(td)
+    return recomputed
