@@ -1,9 +1,9 @@
 """Figure 12 (four metric panels with CI error bars), the map figure and the frames of the episode video.
 
 The episode video itself (third-person view, depth, map render, overlay) is :mod:`.video`; the panels it
-uses (``colorize_depth``, ``render_gaussian_obs``) and the older two-panel ``write_episode_video`` (for
-episode functions that return frames) are here. ``video_extension()`` picks MP4 when ``imageio-ffmpeg`` (a
-project dependency) imports, else GIF through pillow.
+uses (``colorize_depth``, ``render_gaussian_obs``) and the two-panel ``write_episode_video`` (for episode
+functions that return frames; it writes through the same ``EpisodeVideoWriter``) are here.
+``video_extension()`` picks MP4 when ``imageio-ffmpeg`` (a project dependency) imports, else GIF through pillow.
 """
 from __future__ import annotations
 
@@ -159,18 +159,12 @@ def write_episode_video(
     """Write one episode: camera frame beside the map render, per step. The suffix picks the format."""
     if len(camera_frames) != len(map_frames) or not camera_frames:
         raise ValueError(f"need as many camera as map frames (> 0), got {len(camera_frames)} and {len(map_frames)}")
-    import imageio.v3 as iio
+    from pushavoid_trl.evaluation.video import EpisodeVideoWriter  # the one video writer (atomic, mp4/gif)
 
-    frames = np.stack([side_by_side(c, m) for c, m in zip(camera_frames, map_frames)])
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    if path.suffix == ".gif":
-        iio.imwrite(path, frames, extension=".gif", duration=1000.0 / fps, loop=0)
-    elif path.suffix == ".mp4":
-        iio.imwrite(path, frames, extension=".mp4", fps=fps)
-    else:
-        raise ValueError(f"video path {path}: suffix must be .gif or .mp4")
-    return path
+    with EpisodeVideoWriter(path, fps=fps) as writer:
+        for c, m in zip(camera_frames, map_frames):
+            writer.append(side_by_side(c, m))
+    return writer.path
 
 
 # --------------------------------------------------------------------------------------------------
