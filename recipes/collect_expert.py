@@ -2,6 +2,13 @@
 
     python recipes/collect_expert.py episodes=600 scenarios=[random] out_dir=data/expert
 
+Two cores, two shards, then one buffer (episode indices and seeds are global, so the merge is the same data
+one process would have written)::
+
+    python recipes/collect_expert.py first_episode=0   episodes=300 out_dir=data/expert/random_0 &
+    python recipes/collect_expert.py first_episode=300 episodes=600 out_dir=data/expert/random_1
+    python recipes/collect_expert.py +merge=[data/expert/random_0,data/expert/random_1] out_dir=data/expert/random
+
 Each stored transition carries the configured keys plus ``episode`` and ``seed``. The buffer lives in
 ``out_dir/buffer`` (TorchRL's ``dumps`` layout, refreshed after every stored episode, so an interrupted run keeps
 what it finished); ``out_dir/episodes.csv`` has one row per attempted episode (seed, scenario, harvested, steps).
@@ -47,6 +54,8 @@ def check_config(cfg) -> None:
         raise ValueError(f"store_keys: {bad} must not be stored ({', '.join(NEVER)} stay out of replay buffers)")
     if cfg.pipeline not in ("full", "raw"):
         raise ValueError(f"pipeline must be 'full' (perception + shield) or 'raw' (the bare env), got {cfg.pipeline!r}")
+    if not isinstance(cfg.first_episode, int) or not 0 <= cfg.first_episode < cfg.episodes:
+        raise ValueError(f"first_episode must be an int in [0, episodes={cfg.episodes}), got {cfg.first_episode!r}")
     if cfg.max_transitions < cfg.max_steps:
         raise ValueError(f"max_transitions ({cfg.max_transitions}) must hold at least one episode ({cfg.max_steps})")
 
@@ -75,6 +84,7 @@ def collect(cfg) -> dict:
     out = Path(cfg.out_dir)
     buf_dir, log_path = out / "buffer", out / "episodes.csv"
     rows = read_log(log_path)
+    first = int(cfg.first_episode)
     if rows and not cfg.resume:
         raise ValueError(f"{out} already holds {len(rows)} episodes; pass resume=true or another out_dir")
     out.mkdir(parents=True, exist_ok=True)
@@ -84,7 +94,7 @@ def collect(cfg) -> dict:
     # an episode stored but not logged (killed between the buffer refresh and the log row): log it from the buffer
     if len(rb):
         ep, counts = rb["episode"].unique(return_counts=True)
-        missing = [(int(e), int(c)) for e, c in zip(ep, counts) if int(e) >= len(rows)]
+        missing = [(int(e), int(c)) for e, c in zip(ep, counts) if int(e) >= first + len(rows)]
         for e, c in missing:
             rows.append({"episode": e, "seed": int(cfg.seed) + e, "scenario": cfg.scenarios[e % len(cfg.scenarios)],
                          "harvested": "True", "steps": c, "entrapment_steps": "", "rigid_contact_steps": ""})
@@ -94,7 +104,7 @@ def collect(cfg) -> dict:
                 if f.tell() == 0:
                     w.writeheader()
                 w.writerows(rows[-len(missing):])
-    start = len(rows)
+    start = first + len(rows)
     logger = CSVLogger(exp_name="collect_expert", log_dir=str(out / "logs"))
     envs, experts = {}, {}
     successes = sum(r["harvested"] == "True" for r in rows)
@@ -103,7 +113,8 @@ def collect(cfg) -> dict:
         writer = csv.DictWriter(f, fieldnames=CSV_FIELDS)
         if new_log:
             writer.writeheader()
-        bar = tqdm(range(start, cfg.episodes), initial=start, total=cfg.episodes, desc="collecting expert demonstrations")
+        bar = tqdm(range(start, cfg.episodes), initial=start - first, total=cfg.episodes - first,
+                   desc="collecting expert demonstrations")
         for i in bar:
             scenario = cfg.scenarios[i % len(cfg.scenarios)]
             if scenario not in envs:
@@ -134,15 +145,49 @@ def collect(cfg) -> dict:
                              "steps": r.shape[0], "entrapment_steps": int(r["next", "info", "entrapment"].sum()),
                              "rigid_contact_steps": int(r["next", "info", "rigid_contact"].sum())})
             f.flush()
-            rate = successes / (i + 1)
+            rate = successes / (i + 1 - first)
             logger.log_scalar("success_rate", rate, step=i + 1)
             logger.log_scalar("stored_transitions", len(rb), step=i + 1)
             bar.set_postfix(success=f"{rate:.2f}", transitions=len(rb))
     for env in envs.values():
         env.close()
-    result = {"episodes": cfg.episodes, "successes": successes, "success_rate": successes / cfg.episodes,
+    result = {"episodes": cfg.episodes - first, "successes": successes,
+              "success_rate": successes / (cfg.episodes - first),
               "transitions": len(rb), "buffer": str(buf_dir)}
     print("expert collection:", " ".join(f"{k}={v}" for k, v in result.items()))
+    return result
+
+
+def merge(parts: list[str], out_dir: str, max_transitions: int) -> dict:
+    """Concatenate shard folders (each a finished ``collect`` out_dir) into one buffer and one episodes.csv.
+    Shards must not overlap in episode index: they would duplicate demos."""
+    out = Path(out_dir)
+    if (out / "episodes.csv").exists():
+        raise ValueError(f"merge: {out} already holds a collection; pick an empty out_dir")
+    rows, seen = [], set()
+    rb = make_buffer(out / "buffer", max_transitions)
+    for part in map(Path, parts):
+        if not (part / "buffer" / "storage" / "storage_metadata.json").exists():
+            raise ValueError(f"merge: {part} holds no collected buffer")
+        part_rows = read_log(part / "episodes.csv")
+        idx = {int(r["episode"]) for r in part_rows}
+        if idx & seen:
+            raise ValueError(f"merge: {part} repeats episodes {sorted(idx & seen)[:5]}...")
+        seen |= idx
+        src = make_buffer(part / "buffer", max_transitions)
+        src.loads(part / "buffer")
+        rb.extend(src[: len(src)])
+        rows += part_rows
+    out.mkdir(parents=True, exist_ok=True)
+    rb.dumps(out / "buffer")
+    rows.sort(key=lambda r: int(r["episode"]))
+    with (out / "episodes.csv").open("w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=CSV_FIELDS)
+        w.writeheader()
+        w.writerows(rows)
+    result = {"episodes": len(rows), "successes": sum(r["harvested"] == "True" for r in rows),
+              "transitions": len(rb), "buffer": str(out / "buffer")}
+    print("merged expert demos:", " ".join(f"{k}={v}" for k, v in result.items()))
     return result
 
 
@@ -169,7 +214,10 @@ def ensure_expert_demos(cfg: DictConfig) -> Path:
 
 @hydra.main(version_base="1.3", config_path="conf", config_name="collect_expert")
 def main(cfg: DictConfig) -> None:
-    collect(cfg)
+    if cfg.get("merge"):
+        merge(list(cfg.merge), cfg.out_dir, int(cfg.max_transitions))
+    else:
+        collect(cfg)
 
 
 if __name__ == "__main__":

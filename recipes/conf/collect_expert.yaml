@@ -1,5 +1,6 @@
 # Expert demonstrations for BC (paper section 2.4: 600 trajectories, about 150,000 steps).
 episodes: 600                     # episodes to attempt in total (a resumed run counts those already on disk)
+first_episode: 0                  # a shard: attempt episodes first_episode .. episodes-1 (merge shards with +merge=[...])
 scenarios: [random]               # episode i runs scenarios[i % len(scenarios)]
 seed: 0                           # episode i gets env seed  seed + i
 max_steps: 600
