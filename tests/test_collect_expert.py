@@ -74,7 +74,29 @@ def test_refuses_to_overwrite_without_resume(tmp_path):
 
 @pytest.mark.parametrize("over, match", [({"episodes": 0}, "episodes"), ({"scenarios": ["orchard"]}, "orchard"),
                                          ({"store_keys": ["action", "camera/depth"]}, "camera/depth"),
-                                         ({"max_transitions": 10}, "max_transitions")])
+                                         ({"max_transitions": 10}, "max_transitions"),
+                                         ({"first_episode": 2}, "first_episode")])
 def test_bad_config_values_fail_at_start_naming_them(tmp_path, over, match):
     with pytest.raises(ValueError, match=match):
         collect_expert.collect(_cfg(tmp_path, **over))
+
+
+def test_two_shards_merge_into_the_buffer_one_process_would_write(tmp_path):
+    """Shards keep global episode indices and seeds, so the merge equals one process's collection."""
+    short = {"max_steps": 40, "only_successful": False, "scenarios": ["rigid"]}
+    collect_expert.collect(_cfg(tmp_path, episodes=2, out_dir=str(tmp_path / "whole"), **short))
+    collect_expert.collect(_cfg(tmp_path, episodes=1, out_dir=str(tmp_path / "s0"), **short))
+    collect_expert.collect(_cfg(tmp_path, episodes=2, first_episode=1, out_dir=str(tmp_path / "s1"), **short))
+    out = collect_expert.merge([str(tmp_path / "s1"), str(tmp_path / "s0")], str(tmp_path / "merged"), 5000)
+    assert out["episodes"] == 2
+    whole, merged = (collect_expert.make_buffer(tmp_path / d / "buffer", 5000) for d in ("whole", "merged"))
+    whole.loads(tmp_path / "whole" / "buffer")
+    merged.loads(tmp_path / "merged" / "buffer")
+    a, b = whole[:], merged[:]
+    order = torch.argsort(b["episode"] * 10_000 + torch.arange(len(b)), stable=True)  # merged: s1 first
+    assert torch.equal(a["episode"], b["episode"][order]) and torch.equal(a["seed"], b["seed"][order])
+    assert torch.equal(a["action"], b["action"][order]) and (a["next", "arm"] == b["next", "arm"][order]).all()
+    rows = collect_expert.read_log(tmp_path / "merged" / "episodes.csv")
+    assert [r["seed"] for r in rows] == ["0", "1"]
+    with pytest.raises(ValueError, match="repeats episodes"):
+        collect_expert.merge([str(tmp_path / "s0"), str(tmp_path / "whole")], str(tmp_path / "again"), 5000)
