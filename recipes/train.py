@@ -1,11 +1,11 @@
-"""Train one agent (ae_td3 | td3 | ddpg | sac | dqn) on the orchard pipeline.
+"""Train one agent (ae_td3 | td3 | ddpg | sac | dqn, or bc: BC pre-training alone) on the orchard pipeline.
 
     python -m recipes.train algo=ae_td3 preset=cpu scenario=random seed=0
     python -m recipes.train algo=td3 preset=paper collector=multi
     python -m recipes.train ... resume=true          # continue the same run_dir after a kill
 
 Reads top to bottom like torchrl's sota-implementations/td3: build everything from config,
-optionally resume, BC pre-training (ae_td3), then collect -> store -> update -> evaluate ->
+optionally resume, BC pre-training (ae_td3, bc; bc stops there), then collect -> store -> update -> evaluate ->
 checkpoint until the frame or episode budget is spent.
 """
 
@@ -125,7 +125,7 @@ def train(cfg: DictConfig) -> dict:
         checkpoint()
 
     # ---- critic warm-up on the demos (a deviation from the paper; algo.critic_warmup_steps=0 skips it) -------
-    warmup = int(cfg.algo.get("critic_warmup_steps", 0))
+    warmup = int(cfg.algo.get("critic_warmup_steps", 0)) if algorithm.online else 0
     if expert_buffer is not None and counters["critic_warmup_steps"] < warmup:
         steps = range(counters["critic_warmup_steps"], warmup)
         for step in tqdm.tqdm(steps, desc="critic warm-up on the demonstrations", disable=not cfg.progress):
@@ -141,7 +141,7 @@ def train(cfg: DictConfig) -> dict:
     demo_share = float(cfg.algo.get("demo_share", 0.0)) if expert_buffer is not None else 0.0
 
     # ---- online phase ---------------------------------------------------------------------------
-    total_frames = int(cfg.train.total_frames)
+    total_frames = int(cfg.train.total_frames) if algorithm.online else 0  # algo=bc: pre-training only
     total_episodes = int(cfg.train.total_episodes)
     remaining = total_frames - counters["frames"]
     recent = {k: deque(maxlen=20) for k in ("return", "success", "collision")}

@@ -175,3 +175,18 @@ def test_aetd3_forward_reads_the_nested_expert_batch():
     out = ae(batch)
     assert {"loss_actor", "loss_qvalue", "lambda_bc", "bc_error", "bc_weighted", "actor_rl"} <= set(out.keys())
     assert out["loss_actor"].item() == pytest.approx(out["actor_rl"].item() + out["bc_weighted"].item(), rel=1e-5)
+
+
+def test_q_normalize_divides_the_rl_term_by_mean_abs_q_and_leaves_bc_alone():
+    actor, qvalue = _nets()
+    plain = AETD3Loss(actor, qvalue, action_spec=SPEC, lambda_0=0.5)
+    normed = AETD3Loss(actor, qvalue, action_spec=SPEC, lambda_0=0.5, q_normalize=True)
+    normed.qvalue_network_params.data.update_(plain.qvalue_network_params.data)
+    online, expert = _online(), _expert()
+    got_plain, meta_plain = plain.actor_loss(online.clone(), expert)
+    got_normed, meta_normed = normed.actor_loss(online.clone(), expert)
+    q = meta_plain["state_action_value_actor"][0]
+    assert meta_normed["actor_rl"].item() == pytest.approx((-q.mean() / q.abs().mean()).item(), rel=1e-5)
+    assert meta_normed["bc_weighted"].item() == pytest.approx(meta_plain["bc_weighted"].item(), rel=1e-6)
+    assert got_normed.item() == pytest.approx(meta_normed["actor_rl"].item() + meta_normed["bc_weighted"].item(),
+                                              rel=1e-5)

@@ -83,6 +83,25 @@ def test_bc_pretraining_alone_copies_the_expert(tmp_path: Path, expert_path: Pat
         torch.testing.assert_close(online[k], target[k])
 
 
+def test_algo_bc_is_ae_td3s_pretraining_alone_with_no_env_frames(tmp_path: Path, expert_path: Path):
+    """algo=bc: the ladder's BC rung. Same seed, demos and steps as AE-TD3's pre-training, so its actor is the
+    one AE-TD3 starts its online phase from; it takes no env frame and no RL update."""
+    out = train(compose(toy_overrides("bc", tmp_path / "bc", expert_path) + ["algo.bc.pretrain_steps=40"]))
+    assert out["counters"]["frames"] == 0 and out["counters"]["updates"] == 0
+    assert out["counters"]["bc_pretrain_steps"] == 40 and out["counters"]["critic_warmup_steps"] == 0
+    bc = torch.load(tmp_path / "bc" / "actor.pt", weights_only=True)
+    ae_dir = tmp_path / "ae"
+    train(compose(toy_overrides("ae_td3", ae_dir, expert_path) + ["algo.bc.pretrain_steps=40", "train.total_frames=1"]))
+    ckpts = sorted((ae_dir / "checkpoints").iterdir())
+    first = torch.load(ckpts[0] / "state.pt", weights_only=True)  # written right after BC pre-training
+    assert first["counters"]["bc_pretrain_steps"] == 40 and first["counters"]["frames"] == 0
+    pre = {k[len("actor_network_params."):]: v for k, v in first["loss_module"].items()
+           if k.startswith("actor_network_params.")}
+    assert bc["algo"] == "bc" and pre
+    for k, v in pre.items():
+        torch.testing.assert_close(bc["actor"][k], v)
+
+
 def test_smoke_multisync_collector_over_parallel_env(tmp_path: Path):
     """collector=multi: a MultiSyncCollector worker process stepping a 2-env ParallelEnv."""
     overrides = ["collector=multi", "collector.num_workers=1", "collector.envs_per_worker=2"]

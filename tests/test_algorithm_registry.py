@@ -12,9 +12,10 @@ from tests.toy_env import compose
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def test_the_registry_holds_the_five_methods_and_only_ae_td3_is_shielded():
-    assert set(LEARNED) == {"ae_td3", "td3", "ddpg", "sac", "dqn"}
-    assert [n for n in LEARNED if shielded(n)] == ["ae_td3"]
+def test_the_registry_holds_the_five_methods_and_bc_and_only_ae_td3_and_bc_are_shielded():
+    assert set(LEARNED) == {"ae_td3", "td3", "ddpg", "sac", "dqn", "bc"}
+    assert [n for n in LEARNED if shielded(n)] == ["ae_td3", "bc"]
+    assert [n for n in LEARNED if not get_algorithm(n).online] == ["bc"]
     assert {n: a.action_space for n, a in ALGORITHMS.items()}["dqn"] == "discrete"
     with pytest.raises(ValueError, match="ppo.*ae_td3"):
         get_algorithm("ppo")

@@ -180,7 +180,9 @@ def toy_overrides(algo: str, run_dir: str | Path, expert_path: str | Path | None
         "num_threads=1",  # tiny nets on a shared 2-core box: threads only contend
         "env.collision_key=[info,rigid_contact]",  # the toy env's only collision flag (per step)
     ]
-    if algo == "ae_td3":
+    from pushavoid_trl.algorithms import get_algorithm
+
+    if get_algorithm(algo).uses_expert:  # ae_td3, bc
         out += [f"algo.bc.expert_path={expert_path}", "algo.bc.pretrain_steps=20"]
     return out
 

@@ -17,13 +17,13 @@ from __future__ import annotations
 
 from omegaconf import OmegaConf
 
-from pushavoid_trl.algorithms import ae_td3, ddpg, dqn, sac, td3
+from pushavoid_trl.algorithms import ae_td3, bc, ddpg, dqn, sac, td3
 from pushavoid_trl.algorithms.base import Agent, Algorithm, ConfigError, UpdateFn, optimizer_step, params
 
 __all__ = ["ALGORITHMS", "LEARNED", "Agent", "Algorithm", "ConfigError", "UpdateFn", "get_algorithm", "optimizer_step",
            "params", "shielded"]
 
-_MODULES = (ae_td3, td3, ddpg, sac, dqn)
+_MODULES = (ae_td3, td3, ddpg, sac, dqn, bc)
 ALGORITHMS: dict[str, Algorithm] = {m.ALGORITHM.name: m.ALGORITHM for m in _MODULES}
 LEARNED: tuple[str, ...] = tuple(ALGORITHMS)  # the methods that train and load a checkpoint
 

@@ -22,7 +22,7 @@ from pushavoid_trl.objectives import AETD3Loss
 
 def make_loss(cfg: DictConfig, agent: Agent, env: EnvBase) -> tuple[LossModule, SoftUpdate]:
     loss = AETD3Loss(agent.actor, agent.qvalue, lambda_0=cfg.algo.bc.lambda_0, decay=cfg.algo.bc.decay,
-                     **td3.loss_kwargs(cfg, env))
+                     q_normalize=bool(cfg.algo.get("q_normalize", False)), **td3.loss_kwargs(cfg, env))
     return td3.with_target_updater(cfg, loss)
 
 

@@ -57,6 +57,7 @@ class Algorithm:
     make_loss: Callable[[DictConfig, Agent, EnvBase], tuple[LossModule, SoftUpdate]]
     make_optimizers: Callable[[DictConfig, LossModule], dict[str, torch.optim.Optimizer]]
     make_update: Callable[[DictConfig, LossModule, dict[str, torch.optim.Optimizer], SoftUpdate], UpdateFn]
+    online: bool = True  # False: BC pre-training on the demos only, no env interaction (the ladder's BC rung)
 
     @property
     def env_action(self) -> Literal["preference", "index"]:

@@ -18,6 +18,10 @@ How the expert batch is passed:
 * or, when the two batches differ in size, as a second argument: ``loss.actor_loss(batch, expert)``.
 
 ``t`` of lambda_t lives in ``loss.bc.step_count``; call ``loss.bc.step()`` after each actor step.
+
+``q_normalize=True`` (a deviation from the paper, off by default here; the recipe's ``algo.q_normalize``) divides
+L_RL by the batch's mean |Q| (detached), as TD3+BC does (Fujimoto & Gu 2021): the RL term stays O(1) while the
+returns grow to ~100, so lambda_t keeps its meaning instead of being swamped by the critic's scale.
 """
 
 from __future__ import annotations
@@ -43,6 +47,7 @@ class AETD3Loss(TD3Loss):
 
     Keyword Args:
         lambda_0, decay: the BC weight schedule lambda_t = lambda_0 * exp(-decay * t).
+        q_normalize: divide L_RL by the batch's mean |Q| (TD3+BC's scale; see the module docstring).
         **td3_kwargs: forwarded to ``TD3Loss`` (``action_spec``, ``policy_noise``, ``noise_clip``,
             ``num_qvalue_nets``, ``loss_function``, ...).
 
@@ -68,9 +73,11 @@ class AETD3Loss(TD3Loss):
         *,
         lambda_0: float = 1.0,
         decay: float = 0.0,
+        q_normalize: bool = False,
         **td3_kwargs,
     ) -> None:
         super().__init__(actor_network, qvalue_network, **td3_kwargs)
+        self.q_normalize = bool(q_normalize)
         self.bc = DecayingBCLoss(actor_network, lambda_0=lambda_0, decay=decay, reduction=self.reduction)
         self.bc.set_keys(
             action=self.tensor_keys.action,
@@ -90,6 +97,8 @@ class AETD3Loss(TD3Loss):
                     "in the input or pass it as actor_loss(batch, expert)"
                 )
         loss_rl, metadata = super().actor_loss(tensordict)
+        if self.q_normalize:
+            loss_rl = loss_rl / metadata["state_action_value_actor"][0].abs().mean().clamp_min(1e-6)
         bc_td = self.bc(expert)
         loss_bc = bc_td.get("loss_bc")
         metadata.update(

@@ -12,7 +12,9 @@ exploration:
   sigma_end: 0.1
   annealing_frames: 1
   switch_eps: 0.1       # share of steps whose top preference moves to a random other primitive (paper: 0)
-# deviations from the paper (docs/agents.md); the paper's variant: algo.demo_share=0 algo.critic_warmup_steps=0
+# deviations from the paper (docs/agents.md); the paper's variant:
+#   algo.demo_share=0 algo.critic_warmup_steps=0 algo.q_normalize=false algo.exploration.switch_eps=0
+q_normalize: true       # L_RL / mean|Q| (TD3+BC's scale), so lambda_t * L_BC is not swamped by Q ~ 100
 demo_share: 0.25        # share of every online batch drawn from the demos (DDPGfD-style)
 critic_warmup_steps: 500  # critic-only updates on the demos after BC pre-training
 bc:
