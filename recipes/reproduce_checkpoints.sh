@@ -1,26 +1,46 @@
 #!/usr/bin/env bash
-# Reproduce assets/checkpoints/*.pt: expert demonstrations, then the five agents on `random`, two at a time.
-# This is the session-sized budget the committed checkpoints were trained with (12k frames each, about
-# 10 min per agent on 2 cores); `preset=cpu` alone is the hour-sized run and `preset=paper` is Table 1.
+# Reproduce assets/checkpoints/*.pt on 2 cores, two heavy processes at a time (docs/agents.md, "Training here"):
+#   1. the paper's 600 expert demonstrations on `random`, through the full pipeline, in two shards, merged;
+#   2. bc (AE-TD3's BC pre-training alone: the ladder's BC rung);
+#   3. ae_td3 + td3, then dqn + ddpg, then sac: the same frame budget (FRAMES) for every agent, each run
+#      resumable (rerun this script: finished stages are skipped, a killed run continues from its checkpoint);
+#   4. the actors copied to assets/checkpoints/ and their table and training curves written.
+# Every run batches its 8 envs in one process (collector.envs_per_worker=8) with one torch thread.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PY:-.venv/bin/python}
-export MUJOCO_GL=${MUJOCO_GL:-egl} PYTHONPATH=. OMP_NUM_THREADS=1
-FRAMES=${FRAMES:-12000}
+export PYTHONPATH=. OMP_NUM_THREADS=1
+FRAMES=${FRAMES:-40000}
 EXPERT=${EXPERT:-data/expert/random}
-[ -f "$EXPERT/buffer/storage/storage_metadata.json" ] || \
-  $PY recipes/collect_expert.py episodes=${EXPERT_EPISODES:-40} scenarios=[random] out_dir=$EXPERT
-common=(preset=cpu scenario=random num_threads=1 progress=false
-        train.total_frames=$FRAMES train.init_random_frames=1500 train.frames_per_batch=500
-        eval.interval_frames=6000 eval.episodes=4 checkpoint.interval_frames=4000)
-bc=(algo.bc.expert_path=$EXPERT/buffer algo.bc.pretrain_steps=1000)
-train() {
-  local extra=(); [ "$1" = ae_td3 ] && extra=("${bc[@]}")
-  $PY -m recipes.train algo=$1 run_dir=runs/train/$1 "${common[@]}" "${extra[@]}" > runs/train/$1.log 2>&1
+RUNS=${RUNS:-runs/train}
+mkdir -p "$RUNS" assets/checkpoints
+
+if [ ! -f "$EXPERT/episodes.csv" ]; then
+  for k in 0 1; do
+    $PY recipes/collect_expert.py first_episode=$((k * 300)) episodes=$((k * 300 + 300)) \
+      out_dir="${EXPERT}_$k" > "$RUNS/collect_$k.log" 2>&1 &
+  done
+  wait
+  $PY recipes/collect_expert.py "+merge=[${EXPERT}_0,${EXPERT}_1]" out_dir="$EXPERT"
+fi
+
+common=(preset=cpu scenario=random seed=0 num_threads=1 progress=false resume=true
+        collector.envs_per_worker=8 train.total_frames=$FRAMES
+        eval.interval_frames=20000 eval.episodes=10 checkpoint.interval_frames=10000
+        algo.bc.expert_path=$EXPERT)
+train() {  # train ALGO [extra overrides...]: skipped once <run_dir>/actor.pt exists
+  local algo=$1; shift
+  [ -f "$RUNS/$algo/actor.pt" ] && return 0
+  $PY -m recipes.train algo=$algo run_dir="$RUNS/$algo" "${common[@]}" "$@" > "$RUNS/$algo.log" 2>&1
 }
-mkdir -p runs/train assets/checkpoints
-train ae_td3 & train td3 & wait
-train dqn & train sac & wait
-train ddpg
-for a in ae_td3 td3 dqn sac ddpg; do cp runs/train/$a/actor.pt assets/checkpoints/$a.pt; done
-$PY recipes/plot_training_curves.py runs=[runs/train/ae_td3,runs/train/td3,runs/train/sac,runs/train/ddpg]
+train bc
+# AE-TD3 starts from the BC actor: no random-action warm-up (the baselines keep preset=cpu's 5,000 frames)
+train ae_td3 train.init_random_frames=0 & train td3 & wait
+train dqn & train ddpg & wait
+train sac
+
+for a in bc ae_td3 td3 dqn ddpg sac; do
+  [ -f "$RUNS/$a/actor.pt" ] && cp "$RUNS/$a/actor.pt" assets/checkpoints/$a.pt
+done
+$PY recipes/checkpoint_table.py assets/checkpoints > assets/checkpoints/TABLE.md
+$PY recipes/plot_training_curves.py "runs=[$RUNS/ae_td3,$RUNS/td3,$RUNS/dqn,$RUNS/ddpg,$RUNS/sac]"
