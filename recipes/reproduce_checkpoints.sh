@@ -2,8 +2,9 @@
 # Reproduce assets/checkpoints/*.pt on 2 cores, two heavy processes at a time (docs/agents.md, "Training here"):
 #   1. the paper's 600 expert demonstrations on `random`, through the full pipeline, in two shards, merged;
 #   2. bc (AE-TD3's BC pre-training alone: the ladder's BC rung);
-#   3. ae_td3 + td3, then dqn + ddpg, then sac: the same frame budget (FRAMES) for every agent, each run
-#      resumable (rerun this script: finished stages are skipped, a killed run continues from its checkpoint);
+#   3. two lanes, one process each: bc -> ae_td3 -> ddpg and td3 -> dqn -> sac, the same frame budget (FRAMES)
+#      for every agent, each run resumable (rerun this script: finished runs are skipped, a killed run continues
+#      from its checkpoint; ONLY="bc ae_td3" limits a rerun to those agents);
 #   4. the actors copied to assets/checkpoints/ and their table and training curves written.
 # Every run batches its 8 envs in one process (collector.envs_per_worker=8) with one torch thread.
 set -euo pipefail
@@ -26,21 +27,26 @@ fi
 
 common=(preset=cpu scenario=random seed=0 num_threads=1 progress=false resume=true
         collector.envs_per_worker=8 train.total_frames=$FRAMES
-        eval.interval_frames=20000 eval.episodes=10 checkpoint.interval_frames=10000
+        eval.interval_frames=15000 eval.episodes=10 checkpoint.interval_frames=10000
         algo.bc.expert_path=$EXPERT)
+ONLY=${ONLY:-bc ae_td3 td3 dqn ddpg sac}
 train() {  # train ALGO [extra overrides...]: skipped once <run_dir>/actor.pt exists
   local algo=$1; shift
+  [[ " $ONLY " == *" $algo "* ]] || return 0
   [ -f "$RUNS/$algo/actor.pt" ] && return 0
   $PY -m recipes.train algo=$algo run_dir="$RUNS/$algo" "${common[@]}" "$@" > "$RUNS/$algo.log" 2>&1
 }
-train bc
 # AE-TD3 starts from the BC actor: no random-action warm-up (the baselines keep preset=cpu's 5,000 frames)
-train ae_td3 train.init_random_frames=0 & train td3 & wait
-train dqn & train ddpg & wait
-train sac
+(train bc; train ae_td3 train.init_random_frames=0; train ddpg) &
+(train td3; train dqn; train sac) &
+wait
 
+curves=()
 for a in bc ae_td3 td3 dqn ddpg sac; do
-  [ -f "$RUNS/$a/actor.pt" ] && cp "$RUNS/$a/actor.pt" assets/checkpoints/$a.pt
+  if [ -f "$RUNS/$a/actor.pt" ]; then
+    cp "$RUNS/$a/actor.pt" assets/checkpoints/$a.pt
+    [ $a = bc ] || curves+=("$RUNS/$a")
+  fi
 done
 $PY recipes/checkpoint_table.py assets/checkpoints > assets/checkpoints/TABLE.md
-$PY recipes/plot_training_curves.py "runs=[$RUNS/ae_td3,$RUNS/td3,$RUNS/dqn,$RUNS/ddpg,$RUNS/sac]"
+$PY recipes/plot_training_curves.py "runs=[$(IFS=,; echo "${curves[*]}")]"

@@ -23,6 +23,6 @@ bc:
   collect_only_successful: true  # keep harvested demos only (tests with short episodes: false)
   lambda_0: 1.0
   decay: 1.0e-4         # k in lambda_t = lambda_0 exp(-k t), t = actor updates
-  pretrain_steps: 2000
+  pretrain_steps: 15000  # bc_error still falling at 5k (0.33 at 1k, 0.16 at 5k on 49k demo transitions)
   pretrain_lr: 1.0e-3
   batch_size: ${optim.batch_size}
