@@ -27,13 +27,13 @@ fi
 
 common=(preset=cpu scenario=random seed=0 num_threads=1 progress=false resume=true
         collector.envs_per_worker=8 train.total_frames=$FRAMES
-        eval.interval_frames=15000 eval.episodes=10 checkpoint.interval_frames=10000
-        algo.bc.expert_path=$EXPERT)
+        eval.interval_frames=15000 eval.episodes=10 checkpoint.interval_frames=10000)
 ONLY=${ONLY:-bc ae_td3 td3 dqn ddpg sac}
 train() {  # train ALGO [extra overrides...]: skipped once <run_dir>/actor.pt exists
   local algo=$1; shift
   [[ " $ONLY " == *" $algo "* ]] || return 0
   [ -f "$RUNS/$algo/actor.pt" ] && return 0
+  case $algo in bc|ae_td3) set -- "algo.bc.expert_path=$EXPERT" "$@" ;; esac
   $PY -m recipes.train algo=$algo run_dir="$RUNS/$algo" "${common[@]}" "$@" > "$RUNS/$algo.log" 2>&1
 }
 # AE-TD3 starts from the BC actor: no random-action warm-up (the baselines keep preset=cpu's 5,000 frames)
