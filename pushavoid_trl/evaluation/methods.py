@@ -108,7 +108,8 @@ def load_actor(checkpoint: str | Path, env: EnvBase) -> tuple[TensorDictModuleBa
     algo, cfg = saved["algo"], saved["config"]
     obs_dim = env.observation_spec["observation"].shape[-1]
     mask = bool(cfg["algo"].get("use_action_mask", False))  # only DQN's actor reads it
-    actor = build_actor(algo, obs_dim, env.action_spec, cfg["model"], action_mask=mask)
+    # the unbatched spec: an actor for a batched env (make_env(num_envs=N)) holds (8,) bounds, as trained
+    actor = build_actor(algo, obs_dim, env.action_spec_unbatched, cfg["model"], action_mask=mask)
     actor.load_state_dict(saved["actor"])
     actor.eval()
     return actor, saved

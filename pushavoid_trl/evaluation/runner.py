@@ -58,6 +58,7 @@ class EpisodeOutcome:
 
 
 EpisodeFn = Callable[[EpisodeSpec], EpisodeOutcome]
+DEFAULT_EPISODE_FN = "pushavoid_trl.evaluation.runner:orchard_episode"
 
 
 def paired_seed(seed: int, scenario: str, trial: int) -> int:
@@ -100,6 +101,9 @@ def check_config(cfg: Mapping) -> None:
         raise ValueError(f"checkpoints: {bad} are not learned methods; known {list(LEARNED)}")
     if int(cfg.get("workers", 1)) < 1:
         raise ValueError(f"workers={cfg['workers']}: need at least 1")
+    n = cfg.get("envs_per_worker", 1)
+    if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+        raise ValueError(f"envs_per_worker={n!r}: need a positive int (1 = one env per episode)")
 
 
 def make_specs(cfg: Mapping) -> list[EpisodeSpec]:
@@ -124,6 +128,47 @@ def _run_one(args: tuple[str, EpisodeSpec]) -> EpisodeOutcome:
     return _checked(resolve(fn_path)(spec), spec)
 
 
+# a job: (episode function path, its specs, num_envs); num_envs None = one spec through the episode function,
+# else the specs of one learned method and scenario through orchard_episodes on a batched env of num_envs envs
+Job = tuple[str, tuple[EpisodeSpec, ...], "int | None"]
+
+
+def _run_job(job: Job) -> list[EpisodeOutcome]:
+    fn_path, specs, num_envs = job
+    if num_envs is None:
+        return [_run_one((fn_path, s)) for s in specs]
+    return [_checked(o, s) for o, s in zip(orchard_episodes(list(specs), num_envs), specs)]
+
+
+def batchable(spec: EpisodeSpec) -> bool:
+    """Whether ``spec`` can run on a batched env: a learned method (a stateless deterministic actor), no video."""
+    return spec.method in LEARNED and not spec.record_video
+
+
+def make_jobs(specs: Sequence[EpisodeSpec], fn_path: str, envs_per_worker: int, workers: int) -> list[Job]:
+    """Group the batchable specs by (method, scenario, checkpoint, options) into chunks of about
+    ``len(group) / workers`` specs each (so every worker gets a share of every group) on batched envs of up to
+    ``envs_per_worker`` envs; every other spec (videos, the expert, RRT) is a job of its own. Jobs keep the
+    spec order of their first spec; ``run_evaluation`` puts the outcomes back in spec order."""
+    singles: list[tuple[int, Job]] = []
+    groups: dict[tuple, list[EpisodeSpec]] = {}
+    first: dict[tuple, int] = {}
+    for i, s in enumerate(specs):
+        if envs_per_worker > 1 and batchable(s):
+            key = (s.method, s.scenario, s.checkpoint, repr(sorted(dict(s.options).items())))
+            groups.setdefault(key, []).append(s)
+            first.setdefault(key, i)
+        else:
+            singles.append((i, (fn_path, (s,), None)))
+    batched: list[tuple[int, Job]] = []
+    for key, group in groups.items():
+        size = -(-len(group) // max(1, workers))
+        for k in range(0, len(group), size):
+            chunk = tuple(group[k: k + size])
+            batched.append((first[key], (fn_path, chunk, min(envs_per_worker, len(chunk)))))
+    return [j for _, j in sorted(singles + batched, key=lambda t: t[0])]
+
+
 def _checked(out: EpisodeOutcome, spec: EpisodeSpec) -> EpisodeOutcome:
     r = out.record
     if (r.method, r.scenario, r.seed) != (spec.method, spec.scenario, spec.seed):
@@ -134,9 +179,9 @@ def _checked(out: EpisodeOutcome, spec: EpisodeSpec) -> EpisodeOutcome:
     return out
 
 
-def _run_on_ray(fn_path: str, specs: list[EpisodeSpec], workers: int, address: str | None, bar) -> list[EpisodeOutcome]:
-    """Fan the episodes out over Ray tasks (a local instance, or the cluster at ``address``), at most
-    ``workers`` at a time; results come back in spec order."""
+def _run_on_ray(fn_path: str, jobs: list[Job], workers: int, address: str | None, bar) -> list[list[EpisodeOutcome]]:
+    """Fan the jobs out over Ray tasks (a local instance, or the cluster at ``address``), at most
+    ``workers`` at a time; results come back in job order."""
     try:
         import ray
     except ImportError as e:
@@ -147,17 +192,18 @@ def _run_on_ray(fn_path: str, specs: list[EpisodeSpec], workers: int, address: s
     if not ray.is_initialized():
         kw = {"address": address} if address else {"num_cpus": workers, "include_dashboard": False}
         ray.init(runtime_env=runtime_env, ignore_reinit_error=True, **kw)
-    task = ray.remote(num_cpus=1)(_run_one)
+    task = ray.remote(num_cpus=1)(_run_job)
     pending, results, nxt = {}, {}, 0
-    while nxt < len(specs) or pending:
-        while nxt < len(specs) and len(pending) < workers:
-            pending[task.remote((fn_path, specs[nxt]))] = nxt
+    while nxt < len(jobs) or pending:
+        while nxt < len(jobs) and len(pending) < workers:
+            pending[task.remote(jobs[nxt])] = nxt
             nxt += 1
         done, _ = ray.wait(list(pending), num_returns=1)
         for ref in done:
-            results[pending.pop(ref)] = ray.get(ref)
-            bar.update()
-    return [results[i] for i in range(len(specs))]
+            k = pending.pop(ref)
+            results[k] = ray.get(ref)
+            bar.update(len(results[k]))
+    return [results[i] for i in range(len(jobs))]
 
 
 def write_records(records: Sequence[EpisodeRecord], path: Path) -> Path:
@@ -174,7 +220,9 @@ def run_evaluation(cfg: Mapping, run_dir: str | Path, episode_fn: EpisodeFn | No
     """Run every episode, then write records.csv, the tables, figure12.png and the videos into ``run_dir``.
 
     ``episode_fn`` overrides ``cfg["episode_fn"]`` (a ``module:function`` path). With ``workers > 1`` the
-    episodes run in spawned processes, which need the path form.
+    episodes run in spawned processes, which need the path form. With the default episode function and
+    ``envs_per_worker > 1``, the learned methods' episodes without video run batched (:func:`orchard_episodes`,
+    the same records as one env per episode); a custom episode function always runs per spec.
     """
     from tqdm.auto import tqdm
 
@@ -186,24 +234,35 @@ def run_evaluation(cfg: Mapping, run_dir: str | Path, episode_fn: EpisodeFn | No
     run_dir.mkdir(parents=True, exist_ok=True)
     specs = make_specs(cfg)
     workers = int(cfg.get("workers", 1))
-    fn_path = str(cfg.get("episode_fn", "pushavoid_trl.evaluation.runner:orchard_episode"))
+    fn_path = str(cfg.get("episode_fn", DEFAULT_EPISODE_FN))
     bar = tqdm(total=len(specs), desc="episodes", unit="ep")
     outcomes: list[EpisodeOutcome] = []
     backend = str(cfg.get("backend", "process"))
     if backend not in ("process", "ray"):
         raise ValueError(f"backend={backend!r}; expected 'process' or 'ray'")
-    if workers == 1 or episode_fn is not None:
-        fn = episode_fn or resolve(fn_path)
+    # batching is orchard_episode's, on a batched env: a custom episode function keeps one call per spec
+    default_fn = episode_fn is None and fn_path == DEFAULT_EPISODE_FN
+    jobs = make_jobs(specs, fn_path, int(cfg.get("envs_per_worker", 1)) if default_fn else 1, workers)
+    if episode_fn is not None:
         for spec in specs:
-            outcomes.append(_checked(fn(spec), spec))
+            outcomes.append(_checked(episode_fn(spec), spec))
             bar.update()
-    elif backend == "ray":
-        outcomes = _run_on_ray(fn_path, specs, workers, cfg.get("ray_address"), bar)
     else:
-        with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as ex:
-            for out in ex.map(_run_one, [(fn_path, s) for s in specs]):  # map keeps the spec order
-                outcomes.append(out)
-                bar.update()
+        if workers == 1:
+            results = []
+            for job in jobs:
+                results.append(_run_job(job))
+                bar.update(len(results[-1]))
+        elif backend == "ray":
+            results = _run_on_ray(fn_path, jobs, workers, cfg.get("ray_address"), bar)
+        else:
+            results = []
+            with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as ex:
+                for out in ex.map(_run_job, jobs):  # map keeps the job order
+                    results.append(out)
+                    bar.update(len(out))
+        by_spec = {id(s): o for job, outs in zip(jobs, results) for s, o in zip(job[1], outs)}
+        outcomes = [by_spec[id(s)] for s in specs]  # back in spec order: records.csv as before
     bar.close()
 
     records = [o.record for o in outcomes]
@@ -351,3 +410,106 @@ def orchard_episode(spec: EpisodeSpec) -> EpisodeOutcome:
             info |= dict(zip(("block_other", "block_fruit", "block_flexible", "block_rigid"),
                              (int(v) for v in last["blockers"].reshape(-1)[:4])))
     return EpisodeOutcome(record, planner=info, **video)
+
+
+def _seed_slot(env, i: int, seed: int) -> None:
+    """Seed env ``i`` of a batched pipeline (``make_env(num_envs=N)``) for one trial, as a fresh
+    ``make_method_env(..., seed)`` + ``seed_pipeline(env, seed, scene=False)`` is seeded: the scene's random
+    state ``seed``, and env i's generator of the k-th seeded transform component ``seed + k``.
+
+    The scene goes through the composer env's ``random_state``, not ``OrchardEnv._set_seed``: that one resets
+    the env right away, so the partial reset that follows would draw a second scene, not the trial's."""
+    from pushavoid_trl.evaluation.seeding import seeded_components
+
+    if isinstance(seed, bool) or not isinstance(seed, int):
+        raise TypeError(f"seed must be an int, got {seed!r}")
+    env.base_env.envs[i]._env.random_state.seed(seed)
+    for k, c in enumerate(seeded_components(env)):
+        gens = getattr(c, "generators", None)
+        if gens is None:
+            raise TypeError(f"{type(c).__name__} has no per-env generators: the env is not a batched pipeline")
+        gens[i].manual_seed(seed + k)
+
+
+def orchard_episodes(specs: Sequence[EpisodeSpec], num_envs: int) -> list[EpisodeOutcome]:
+    """The episodes of ``specs`` (one learned method, one scenario, no video) on one batched env of
+    ``min(num_envs, len(specs))`` envs: the same records as :func:`orchard_episode` run on each spec.
+
+    A queue: each env slot takes the next spec, is seeded for it (:func:`_seed_slot`) and reset alone (a
+    ``_reset`` mask); all slots step together under the one policy (a stateless deterministic actor, so
+    batching it changes nothing but float rounding); a slot whose episode ends (done, or ``spec.max_steps``)
+    makes its record and takes the next spec. Slots with no spec left step on, ignored, and are reset when done,
+    so no done env is ever stepped. Outcomes come back in the order of ``specs``.
+    """
+    import torch
+    from tensordict import TensorDict
+    from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
+
+    specs = list(specs)
+    if not specs:
+        return []
+    if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
+        raise ValueError(f"num_envs must be a positive int, got {num_envs!r}")
+    s0 = specs[0]
+    for s in specs:
+        if not batchable(s):
+            raise ValueError(f"orchard_episodes runs learned methods without video; got {s.method!r} "
+                             f"(record_video={s.record_video}): use orchard_episode")
+        if (s.method, s.scenario, s.checkpoint, dict(s.options)) != (s0.method, s0.scenario, s0.checkpoint,
+                                                                     dict(s0.options)):
+            raise ValueError(f"orchard_episodes wants one method, scenario, checkpoint and options; got "
+                             f"{(s0.method, s0.scenario)} and {(s.method, s.scenario)}")
+    if s0.checkpoint is not None and not Path(s0.checkpoint).is_file():
+        raise FileNotFoundError(f"{s0.method}: checkpoint {s0.checkpoint} does not exist")
+    make_env = _import("pushavoid_trl.evaluation.methods", "make_method_env", "the pipeline for each method")
+    load_policy = _import("pushavoid_trl.evaluation.methods", "load_policy", "the agents' policy loader")
+    n = min(num_envs, len(specs))
+    env = make_env(s0.method, s0.scenario, s0.seed, num_envs=n, **dict(s0.options))
+    policy = load_policy(s0.method, env=env, checkpoint=s0.checkpoint, seed=s0.seed)
+    outcomes: list[EpisodeOutcome | None] = [None] * len(specs)
+    slot: list[int | None] = [None] * n  # the spec index each env runs, None once the queue is empty
+    steps: list[list] = [[] for _ in range(n)]
+    queue = iter(range(len(specs)))
+
+    def assign(i: int) -> None:
+        slot[i] = next(queue, None)
+        steps[i] = []
+        if slot[i] is not None:
+            _seed_slot(env, i, specs[slot[i]].seed)
+
+    try:
+        with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+            for i in range(n):
+                assign(i)
+            td = env.reset()
+            while any(k is not None for k in slot):
+                td = env.step(policy(td))
+                nxt = td["next"]
+                done = nxt["done"].reshape(n, -1).any(-1)
+                seen = fruit_seen(nxt["gaussians"])  # (n,)
+                reset = torch.zeros(n, dtype=torch.bool)
+                for i in range(n):
+                    if slot[i] is None:
+                        reset[i] = bool(done[i])  # an idle env: only never step it while done
+                        continue
+                    # what orchard_episode keeps of a step, for env i
+                    steps[i].append(TensorDict(next=TensorDict(
+                        info=nxt["info"][i].clone(), done=nxt["done"][i].clone(),
+                        eval=TensorDict(localized=seen[i].reshape(1)))))
+                    if bool(done[i]) or len(steps[i]) >= specs[slot[i]].max_steps:
+                        spec = specs[slot[i]]
+                        record = record_from_rollout(torch.stack(steps[i]), method=spec.method,
+                                                     scenario=spec.scenario, seed=spec.seed,
+                                                     localized_key=("eval", "localized"))
+                        outcomes[slot[i]] = EpisodeOutcome(record)
+                        assign(i)
+                        reset[i] = True
+                if not any(k is not None for k in slot):
+                    break
+                td = step_mdp(td)
+                if bool(reset.any()):
+                    td["_reset"] = reset[:, None]
+                    td = env.reset(td)
+    finally:
+        env.close()
+    return outcomes  # type: ignore[return-value]

@@ -8,6 +8,7 @@ alpha: 0.05
 time_basis: localized                          # localized | harvested (see evaluation/metrics.py)
 max_steps: 600
 workers: 1                                     # >1: episodes in parallel workers
+envs_per_worker: 8                             # learned methods' episodes (no video) batched N envs a process; 1 = one env each
 backend: process                               # process (spawned local processes) | ray (Ray tasks)
 ray_address: null                              # backend=ray: null = a local Ray instance, else the cluster
 video: true                                    # one episode (trial 0) per method and scenario
