@@ -110,3 +110,25 @@ def test_jobs_batch_learned_episodes_without_video_and_keep_the_rest_single():
     assert {(s.method, s.trial) for s in singles} == {("td3", 0)} | {("expert", t) for t in range(5)}
     assert sorted(id(s) for j in jobs for s in j[1]) == sorted(id(s) for s in specs)  # each spec once
     assert all(j[2] is None for j in make_jobs(specs, "f:g", envs_per_worker=1, workers=2))
+    # as many groups as workers: one job per group, its specs queued on up to envs_per_worker envs
+    two = [_spec(t, 5, m) for t in range(5) for m in ("td3", "ae_td3")]
+    jobs = make_jobs(two, "f:g", envs_per_worker=3, workers=2)
+    assert [(j[1][0].method, len(j[1]), j[2]) for j in jobs] == [("td3", 5, 3), ("ae_td3", 5, 3)]
+
+
+def test_run_evaluation_writes_the_same_records_batched_as_one_env_per_episode(tmp_path):
+    """The whole evaluator on the real pipeline: envs_per_worker=2 (3 trials: a reused slot) vs 1, same
+    records.csv, rows in spec order."""
+    from hydra import compose, initialize_config_dir
+    from omegaconf import OmegaConf
+
+    def config(*overrides):
+        with initialize_config_dir(config_dir=str(ROOT / "recipes" / "conf"), version_base="1.3"):
+            return OmegaConf.to_container(compose(config_name="evaluate", overrides=list(overrides)), resolve=True)
+
+    common = ("methods=[td3]", "reference=td3", "scenarios=[rigid]", "trials=3", "max_steps=6", "video=false",
+              f"checkpoints_dir={ROOT / 'assets' / 'checkpoints'}")
+    runner.run_evaluation(config(*common, "envs_per_worker=2"), tmp_path / "batched")
+    runner.run_evaluation(config(*common, "envs_per_worker=1"), tmp_path / "single")
+    batched, single = ((tmp_path / d / "records.csv").read_text() for d in ("batched", "single"))
+    assert batched == single and len(batched.splitlines()) == 4

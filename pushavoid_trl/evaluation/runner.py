@@ -4,6 +4,8 @@ Episodes come from an *episode function* ``EpisodeSpec -> EpisodeOutcome``. The 
 :func:`orchard_episode`, runs the real orchard env with the method's policy; it fails with an error that names
 what is missing when the env or the agents cannot be imported, so the evaluator never makes up results. Tests
 plug their own function (``episode_fn=module:function`` in the config, or the ``episode_fn`` argument).
+With the default function, the learned methods' episodes without video run on batched envs instead
+(:func:`orchard_episodes`, ``envs_per_worker`` envs a process), with the same records.
 """
 from __future__ import annotations
 
@@ -146,10 +148,11 @@ def batchable(spec: EpisodeSpec) -> bool:
 
 
 def make_jobs(specs: Sequence[EpisodeSpec], fn_path: str, envs_per_worker: int, workers: int) -> list[Job]:
-    """Group the batchable specs by (method, scenario, checkpoint, options) into chunks of about
-    ``len(group) / workers`` specs each (so every worker gets a share of every group) on batched envs of up to
-    ``envs_per_worker`` envs; every other spec (videos, the expert, RRT) is a job of its own. Jobs keep the
-    spec order of their first spec; ``run_evaluation`` puts the outcomes back in spec order."""
+    """Group the batchable specs by (method, scenario, checkpoint, options), one job per group on a batched
+    env of up to ``envs_per_worker`` envs (a queue: more specs than envs reuse the slots); fewer groups than
+    ``workers`` are split in parts so every worker has one. Every other spec (videos, the expert, RRT) is a
+    job of its own. Jobs are in the spec order of their first spec; ``run_evaluation`` puts the outcomes back
+    in spec order."""
     singles: list[tuple[int, Job]] = []
     groups: dict[tuple, list[EpisodeSpec]] = {}
     first: dict[tuple, int] = {}
@@ -161,8 +164,9 @@ def make_jobs(specs: Sequence[EpisodeSpec], fn_path: str, envs_per_worker: int, 
         else:
             singles.append((i, (fn_path, (s,), None)))
     batched: list[tuple[int, Job]] = []
+    parts = -(-max(1, workers) // max(1, len(groups)))  # ceil(workers / groups)
     for key, group in groups.items():
-        size = -(-len(group) // max(1, workers))
+        size = -(-len(group) // parts)
         for k in range(0, len(group), size):
             chunk = tuple(group[k: k + size])
             batched.append((first[key], (fn_path, chunk, min(envs_per_worker, len(chunk)))))
