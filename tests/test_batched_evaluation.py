@@ -15,12 +15,12 @@ from pushavoid_trl.evaluation.runner import EpisodeSpec, check_config, make_jobs
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 ROOT = Path(__file__).resolve().parents[1]
-CKPT = str(ROOT / "assets" / "checkpoints" / "td3.pt")
+CKPTS = ROOT / "assets" / "checkpoints"
 
 
 def _spec(trial: int, max_steps: int, method: str = "td3", video: bool = False) -> EpisodeSpec:
     return EpisodeSpec(method, "hybrid", trial, runner.paired_seed(3, "hybrid", trial), max_steps,
-                       CKPT if method in runner.LEARNED else None, video)
+                       str(CKPTS / f"{method}.pt") if method in runner.LEARNED else None, video)
 
 
 def _recording_policy(monkeypatch, calls: list):
@@ -56,7 +56,8 @@ def _per_spec(calls: list, steps: list[int], n: int) -> list[list]:
 def test_batched_episodes_give_the_per_episode_records_with_a_reused_env_slot(monkeypatch):
     # 3 specs on 2 envs: one slot runs a second spec after a partial reset; the step caps differ, so the slots
     # finish at different steps and the refilled slot runs beside one in mid-episode
-    specs = [_spec(0, 12), _spec(1, 20), _spec(2, 15)]
+    # AE-TD3: the paper's method, shielded (the shield's per-env state goes through the partial reset too)
+    specs = [_spec(0, 12, "ae_td3"), _spec(1, 20, "ae_td3"), _spec(2, 15, "ae_td3")]
     b_calls, s_calls = [], []
     _recording_policy(monkeypatch, b_calls)
     batched = orchard_episodes(specs, num_envs=2)
