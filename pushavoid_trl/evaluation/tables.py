@@ -87,7 +87,8 @@ def pooled_table(
     return df
 
 
-def _display(df: pd.DataFrame, keys: Sequence[str], pooled: bool) -> pd.DataFrame:
+def display_table(df: pd.DataFrame, keys: Sequence[str], pooled: bool) -> pd.DataFrame:
+    """The printed columns (metric cells, and the Holm p-value when pooled) of a scenario or pooled table."""
     out = df[list(keys)].copy()
     for name in (*METRICS, "time"):
         out[DISPLAY[name]] = df[f"{name}_cell"]
@@ -149,8 +150,8 @@ def write_tables(
     )
     paths: dict[str, Path] = {}
     for name, df, disp, caption in (
-        ("table3", t3, _display(t3, ["scenario", "method"], False), "Per-scenario results (Table 3 equivalent)."),
-        ("pooled", pooled, _display(pooled, ["method"], True), "Pooled results over scenarios. " + note),
+        ("table3", t3, display_table(t3, ["scenario", "method"], False), "Per-scenario results (Table 3 equivalent)."),
+        ("pooled", pooled, display_table(pooled, ["method"], True), "Pooled results over scenarios. " + note),
     ):
         paths[f"{name}.csv"] = out / f"{name}.csv"
         df.to_csv(paths[f"{name}.csv"], index=False)
