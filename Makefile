@@ -19,8 +19,9 @@ $(STAMP): pyproject.toml
 
 # The main job: evaluate the committed checkpoints (assets/checkpoints/) and the planners on the paper's four
 # lab scenarios, print Table 3 / pooled tables, write figure12.png and videos under runs/evaluate/.
-# 5 paired trials per scenario and method fit ~15 min on 2 cores; the paper's protocol is ARGS="trials=20".
-RUN_DEFAULTS := trials=5 workers=2
+# The paper's protocol: 20 paired trials per scenario and method; the learned methods' episodes run batched
+# (envs_per_worker=8 in recipes/conf/evaluate.yaml), two worker processes. ARGS="trials=5" is a quick look.
+RUN_DEFAULTS := trials=20 workers=2
 run: setup
 	OMP_NUM_THREADS=1 $(PY) recipes/evaluate.py $(RUN_DEFAULTS) $(ARGS)
 
