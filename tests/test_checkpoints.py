@@ -107,7 +107,18 @@ def test_check_plain_accepts_optimizer_and_scheduler_states():
     check_plain({"opt": opt.state_dict(), "sched": sched.state_dict()})
 
 
-@pytest.mark.parametrize("algo", ["ae_td3", "td3", "ddpg", "sac", "dqn"])
+@pytest.mark.parametrize("algo", ["bc", "ae_td3", "td3", "ddpg", "sac", "dqn"])
+def test_every_committed_actor_loads_weights_only_as_an_actor_file_of_its_algo(algo: str):
+    path = ROOT / "assets" / "checkpoints" / f"{algo}.pt"
+    saved = load_actor_file(path)
+    assert saved["format"] == "pushavoid_trl.actor/1" and saved["algo"] == algo
+    assert isinstance(saved["config"], dict) and set(saved["final_eval"]) >= {"success", "collision", "return"}
+    torch.load(path, weights_only=True)
+
+
+# the two actors still committed from before recipes/convert_checkpoints.py rewrote the files (ae_td3, td3 and dqn
+# were retrained since, natively in the new format)
+@pytest.mark.parametrize("algo", ["ddpg", "sac"])
 def test_committed_checkpoints_load_weights_only_and_act_as_before_the_rewrite(algo: str):
     """tests/data/committed_checkpoint_actions.pt holds each committed actor's actions on 64 seeded
     observations, recorded from the files as they were before recipes/convert_checkpoints.py rewrote them."""
