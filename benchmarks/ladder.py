@@ -12,7 +12,6 @@ two files must agree, or the script stops, naming it.
 from __future__ import annotations
 
 import argparse
-import csv
 import sys
 from pathlib import Path
 
@@ -20,24 +19,17 @@ if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from pushavoid_trl.evaluation.metrics import EpisodeRecord  # noqa: E402
-from pushavoid_trl.evaluation.runner import SCENARIOS, paired_seed  # noqa: E402
+from pushavoid_trl.evaluation.runner import SCENARIOS, paired_seed, read_records  # noqa: E402
 from pushavoid_trl.evaluation.tables import display_table, pooled_table, to_markdown  # noqa: E402
 
 RUNGS = ("expert", "bc", "ae_td3", "td3", "dqn", "ddpg", "sac", "rrt_connect")
-
-
-def read(path: Path) -> list[EpisodeRecord]:
-    b = lambda v: v == "True"  # noqa: E731
-    return [EpisodeRecord(r["method"], r["scenario"], int(r["seed"]), b(r["localized"]), b(r["grasped"]),
-                          b(r["harvested"]), b(r["harmful_collision"]), float(r["time_s"]), int(r["steps"]),
-                          float(r["planning_s"])) for r in csv.DictReader(open(path))]
 
 
 def pool(files: list[Path], trials: int, seed: int) -> list[EpisodeRecord]:
     keep = {(s, paired_seed(seed, s, i)) for s in SCENARIOS for i in range(trials)}
     out: dict[tuple, EpisodeRecord] = {}
     for f in files:
-        for r in read(f):
+        for r in read_records(f):
             if (r.scenario, r.seed) not in keep:
                 continue
             key = (r.method, r.scenario, r.seed)

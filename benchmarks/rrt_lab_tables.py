@@ -11,6 +11,7 @@ from collections import Counter
 from pathlib import Path
 
 from pushavoid_trl.evaluation.metrics import EpisodeRecord
+from pushavoid_trl.evaluation.runner import read_records
 from pushavoid_trl.evaluation.tables import scenario_table
 
 PAPER_RRT = dict(harvest=53.8, collision=27.9, time=14.83)  # Table 4 / Figure 12, lab pooled
@@ -20,20 +21,13 @@ LABEL = {"rrt_connect": "rrt_connect (paper's: perceived goal, whole path planne
          "rrt_connect_push": "rrt_connect_push (extra: planned pre-grasp, straight push to the fruit)"}
 
 
-def _bool(v: str) -> bool:
-    return v == "True"
-
-
 def load(root: Path) -> tuple[list[EpisodeRecord], list[dict]]:
     recs, plans = [], []
     for s in SCENARIOS:
         d = root / s
         if not (d / "records.csv").is_file():
             continue
-        for row in csv.DictReader(open(d / "records.csv")):
-            recs.append(EpisodeRecord(row["method"], row["scenario"], int(row["seed"]), _bool(row["localized"]),
-                                      _bool(row["grasped"]), _bool(row["harvested"]), _bool(row["harmful_collision"]),
-                                      float(row["time_s"]), int(row["steps"]), float(row["planning_s"])))
+        recs += read_records(d / "records.csv")
         if (d / "planner.csv").is_file():
             plans += list(csv.DictReader(open(d / "planner.csv")))
     return recs, plans

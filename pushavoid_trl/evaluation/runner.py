@@ -220,6 +220,15 @@ def write_records(records: Sequence[EpisodeRecord], path: Path) -> Path:
     return path
 
 
+def read_records(path: Path) -> list[EpisodeRecord]:
+    """The inverse of :func:`write_records`: a ``records.csv`` back to ``EpisodeRecord`` rows."""
+    b = lambda v: v == "True"  # noqa: E731  (csv writes bools as True/False)
+    with open(path, newline="") as f:
+        return [EpisodeRecord(r["method"], r["scenario"], int(r["seed"]), b(r["localized"]), b(r["grasped"]),
+                              b(r["harvested"]), b(r["harmful_collision"]), float(r["time_s"]), int(r["steps"]),
+                              float(r["planning_s"])) for r in csv.DictReader(f)]
+
+
 def run_evaluation(cfg: Mapping, run_dir: str | Path, episode_fn: EpisodeFn | None = None) -> dict[str, Path]:
     """Run every episode, then write records.csv, the tables, figure12.png and the videos into ``run_dir``.
 
