@@ -14,6 +14,14 @@ Each stored transition carries the configured keys plus ``episode`` and ``seed``
 what it finished); ``out_dir/episodes.csv`` has one row per attempted episode (seed, scenario, harvested, steps).
 A rerun with ``resume=true`` counts the completed episodes from those files and continues with the next seed.
 The success rate goes to a TorchRL ``CSVLogger`` under ``out_dir/logs`` and to the progress bar.
+
+DAgger rounds (``learner=<actor checkpoint>``): the learner drives and the expert labels every visited state
+(:class:`~pushavoid_trl.modules.dagger.ExpertLabelledPolicy`; ``expert_share`` of the steps execute the expert).
+The stored ``action`` is then the expert's label, not the executed action, and ``expert_executed`` says which
+steps executed it: such a folder trains BC (``algo.bc.dagger_paths``), never a critic::
+
+    python recipes/collect_expert.py learner=assets/checkpoints/bc.pt expert_share=0.25 only_successful=false \
+        first_episode=1000 episodes=1100 out_dir=data/dagger/round1
 """
 from __future__ import annotations
 
@@ -24,6 +32,7 @@ import hydra
 import torch
 from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDict
+from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.data import LazyMemmapStorage, ReplayBuffer
 from torchrl.record.loggers.csv import CSVLogger
 from tqdm.auto import tqdm
@@ -31,6 +40,8 @@ from tqdm.auto import tqdm
 import pushavoid_trl
 from pushavoid_trl.envs import make_orchard_env
 from pushavoid_trl.envs.orchard.scenarios import SCENARIOS
+from pushavoid_trl.evaluation.methods import load_actor
+from pushavoid_trl.modules.dagger import ExpertLabelledPolicy
 from pushavoid_trl.modules.expert import PushAndGraspExpert
 from pushavoid_trl.pipeline import REPLAY_EXCLUDED_KEYS
 
@@ -56,6 +67,16 @@ def check_config(cfg) -> None:
         raise ValueError(f"pipeline must be 'full' (perception + shield) or 'raw' (the bare env), got {cfg.pipeline!r}")
     if not isinstance(cfg.first_episode, int) or not 0 <= cfg.first_episode < cfg.episodes:
         raise ValueError(f"first_episode must be an int in [0, episodes={cfg.episodes}), got {cfg.first_episode!r}")
+    if cfg.get("learner"):
+        if not Path(str(cfg.learner)).is_file():
+            raise ValueError(f"learner={str(cfg.learner)!r} is not an actor checkpoint file")
+        if cfg.pipeline != "full":
+            raise ValueError("learner: a DAgger round needs pipeline=full (the learner reads the 425-d observation)")
+        if cfg.only_successful:
+            raise ValueError("learner: a DAgger round keeps every episode (its failures hold the states BC lacks); "
+                             "pass only_successful=false")
+    if not 0.0 <= float(cfg.get("expert_share", 1.0)) <= 1.0:
+        raise ValueError(f"expert_share must lie in [0, 1], got {cfg.expert_share!r}")
     if cfg.max_transitions < cfg.max_steps:
         raise ValueError(f"max_transitions ({cfg.max_transitions}) must hold at least one episode ({cfg.max_steps})")
 
@@ -73,6 +94,9 @@ def read_log(path: Path) -> list[dict]:
 
 def select(rollout: TensorDict, keys, episode: int, seed: int) -> TensorDict:
     out = rollout.select(*[_key(k) for k in keys], strict=True).clone()
+    if "expert_executed" in rollout.keys():  # a DAgger round: the stored action is the expert's label
+        out.set("action", rollout["expert_action"].clone())
+        out.set("expert_executed", rollout["expert_executed"].clone())
     n = rollout.shape[0]
     out.set("episode", torch.full((n,), episode, dtype=torch.int64))
     out.set("seed", torch.full((n,), seed, dtype=torch.int64))
@@ -114,7 +138,8 @@ def collect(cfg) -> dict:
         if new_log:
             writer.writeheader()
         bar = tqdm(range(start, cfg.episodes), initial=start - first, total=cfg.episodes - first,
-                   desc="collecting expert demonstrations")
+                   desc="DAgger round: learner drives, expert labels" if cfg.get("learner")
+                   else "collecting expert demonstrations")
         for i in bar:
             scenario = cfg.scenarios[i % len(cfg.scenarios)]
             if scenario not in envs:
@@ -123,8 +148,15 @@ def collect(cfg) -> dict:
                     # the expert's graded preference vector is the action that the shield executes
                     envs[scenario] = pushavoid_trl.make_env(scenario, seed=cfg.seed, max_steps=cfg.max_steps,
                                                             shield=True, action="preference")
-                    experts[scenario] = PushAndGraspExpert(envs[scenario], action_key="expert_index",
-                                                           pref_key="action")
+                    if cfg.get("learner"):  # DAgger: the learner drives, the expert labels
+                        learner, _ = load_actor(str(cfg.learner), envs[scenario])
+                        expert = PushAndGraspExpert(envs[scenario], action_key="expert_index",
+                                                    pref_key="expert_action")
+                        experts[scenario] = ExpertLabelledPolicy(expert, learner, seed=int(cfg.seed),
+                                                                 expert_share=float(cfg.expert_share))
+                    else:
+                        experts[scenario] = PushAndGraspExpert(envs[scenario], action_key="expert_index",
+                                                               pref_key="action")
                 else:
                     envs[scenario] = make_orchard_env(scenario, seed=cfg.seed, max_steps=cfg.max_steps,
                                                       render_camera=cfg.render_camera)
@@ -132,7 +164,9 @@ def collect(cfg) -> dict:
             env, expert = envs[scenario], experts[scenario]
             seed = int(cfg.seed) + i
             env.set_seed(seed)
-            with torch.no_grad():
+            if isinstance(expert, ExpertLabelledPolicy):
+                expert.generator.manual_seed(seed)  # per episode: a resumed round draws the same steps
+            with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
                 r = env.rollout(cfg.max_steps, expert, break_when_any_done=True)
             harvested = bool(r["next", "info", "harvested"][-1])
             if harvested or not cfg.only_successful:

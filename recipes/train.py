@@ -27,7 +27,8 @@ from omegaconf import DictConfig, OmegaConf
 
 from pushavoid_trl import checkpoint as ckpt_io
 from pushavoid_trl.algorithms import get_algorithm, params
-from pushavoid_trl.algorithms.ae_td3 import hard_sync_target_actor, load_expert_buffer, mixed_batch
+from pushavoid_trl.algorithms.ae_td3 import (hard_sync_target_actor, load_bc_buffer, load_expert_buffer,
+                                           mixed_batch)
 from recipes import utils
 from recipes.collect_expert import ensure_expert_demos
 
@@ -60,6 +61,7 @@ def train(cfg: DictConfig) -> dict:
     if algorithm.uses_expert:  # a fresh clone has no demos: collect algo.bc.collect_episodes of them, cached
         ensure_expert_demos(cfg)
     expert_buffer = load_expert_buffer(cfg) if algorithm.uses_expert else None
+    bc_buffer = load_bc_buffer(cfg, expert_buffer) if algorithm.uses_expert else None  # + DAgger rounds, if any
 
     counters = {
         "frames": 0, "train_frames": 0, "updates": 0, "episodes": 0, "iterations": 0, "bc_pretrain_steps": 0, "critic_warmup_steps": 0,
@@ -114,7 +116,7 @@ def train(cfg: DictConfig) -> dict:
         bc_optim = torch.optim.Adam(params(loss_module.actor_network_params), lr=cfg.algo.bc.pretrain_lr)
         steps = range(counters["bc_pretrain_steps"], int(cfg.algo.bc.pretrain_steps))
         for step in tqdm.tqdm(steps, desc="BC pre-training", disable=not cfg.progress):
-            bc_loss = loss_module.bc.bc_error(expert_buffer.sample(int(cfg.algo.bc.batch_size)))
+            bc_loss = loss_module.bc.bc_error(bc_buffer.sample(int(cfg.algo.bc.batch_size)))
             bc_optim.zero_grad(set_to_none=True)
             bc_loss.backward()
             bc_optim.step()
@@ -183,7 +185,7 @@ def train(cfg: DictConfig) -> dict:
                 due = int(counters["train_frames"] * float(cfg.train.utd_ratio)) - counters["updates"]
                 for _ in range(due):
                     sample = mixed_batch(replay_buffer, expert_buffer, int(cfg.optim.batch_size), demo_share)
-                    expert = expert_buffer.sample(int(cfg.algo.bc.batch_size)) if expert_buffer is not None else None
+                    expert = bc_buffer.sample(int(cfg.algo.bc.batch_size)) if bc_buffer is not None else None
                     counters["updates"] += 1
                     metrics = update(sample, expert, counters["updates"])
                 collector.update_policy_weights_()

@@ -96,6 +96,10 @@ def validate_config(cfg: DictConfig) -> None:
                 f"algo.bc.expert_path={path!r} does not exist: {cfg.algo.name} needs an expert buffer "
                 "(write one with recipes/collect_expert.py, set algo.bc.collect_episodes>0, or point it at one)"
             )
+        for i, p in enumerate(cfg.algo.bc.get("dagger_paths", None) or []):
+            if not Path(str(p)).exists():
+                raise ConfigError(f"algo.bc.dagger_paths[{i}]={str(p)!r} does not exist (a DAgger round is written by "
+                                  "recipes/collect_expert.py learner=...)")
     resolve_factory(cfg.env.factory)
 
 

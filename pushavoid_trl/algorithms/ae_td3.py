@@ -33,34 +33,60 @@ def hard_sync_target_actor(loss: LossModule) -> None:
         target.data.update_(loss.actor_network_params.data)
 
 
-def load_expert_buffer(cfg: DictConfig) -> TensorDictReplayBuffer:
-    """The expert demos at ``algo.bc.expert_path``: a ``ReplayBuffer.dumps`` folder (what
-    ``recipes/collect_expert.py`` writes) or a ``TensorDict.memmap`` folder, in RAM, sampled with a generator
-    seeded from ``seed + 1``."""
-    path = Path(str(cfg.algo.bc.expert_path))
+def _read_buffer_folder(path: Path, key: str) -> TensorDict:
+    """The transitions in a ``ReplayBuffer.dumps`` folder (what ``recipes/collect_expert.py`` writes, directly or
+    as an out_dir with ``buffer/``) or a ``TensorDict.memmap`` folder, flat, in RAM. ``key`` names the config
+    entry in errors."""
     if not path.exists():
-        raise ConfigError(f"algo.bc.expert_path={str(path)!r} does not exist")
+        raise ConfigError(f"{key}={str(path)!r} does not exist")
     if (path / "buffer" / "storage").is_dir():  # a recipes/collect_expert.py out_dir: its buffer lives in buffer/
         path = path / "buffer"
     if (path / "storage").is_dir():
         with open(path / "storage" / "storage_metadata.json") as f:
             n = int(json.load(f)["len"])
         if n == 0:
-            raise ConfigError(f"algo.bc.expert_path={str(path)!r} holds an empty buffer")
+            raise ConfigError(f"{key}={str(path)!r} holds an empty buffer")
         # the dumped storage keeps its full capacity on disk; only the first ``len`` rows hold data
         data = TensorDict.load_memmap(path / "storage")[:n].clone()
     else:
         data = TensorDict.load_memmap(path).reshape(-1)
-    rb = TensorDictReplayBuffer(
-        storage=LazyTensorStorage(data.numel()), batch_size=int(cfg.algo.bc.batch_size),
-        generator=torch.Generator().manual_seed(int(cfg.seed) + 1),
-    )
+    for k in ("observation", "action"):
+        if k not in data.keys():
+            raise ConfigError(f"{key}={str(path)!r}: the buffer has no {k!r} entry")
+    return data
+
+
+def _in_ram_buffer(data: TensorDict, batch_size: int, seed: int) -> TensorDictReplayBuffer:
+    rb = TensorDictReplayBuffer(storage=LazyTensorStorage(data.numel()), batch_size=batch_size,
+                                generator=torch.Generator().manual_seed(seed))
     rb.extend(data)
-    sample = rb.sample(1)
-    for key in ("observation", "action"):
-        if key not in sample.keys():
-            raise ConfigError(f"algo.bc.expert_path={str(path)!r}: the expert buffer has no {key!r} entry")
     return rb
+
+
+def load_expert_buffer(cfg: DictConfig) -> TensorDictReplayBuffer:
+    """The expert demos at ``algo.bc.expert_path``, in RAM, sampled with a generator seeded from ``seed + 1``.
+    Real expert transitions: BC, the critic warm-up and the demo share of online batches read them."""
+    data = _read_buffer_folder(Path(str(cfg.algo.bc.expert_path)), "algo.bc.expert_path")
+    return _in_ram_buffer(data, int(cfg.algo.bc.batch_size), int(cfg.seed) + 1)
+
+
+def load_bc_buffer(cfg: DictConfig, expert_buffer: TensorDictReplayBuffer) -> TensorDictReplayBuffer:
+    """What the BC term clones: the demos plus every DAgger round in ``algo.bc.dagger_paths`` (states the learner
+    visited, labelled by the expert; ``recipes/collect_expert.py learner=...``), sampled uniformly over all rows
+    with a generator seeded from ``seed + 2``. DAgger rows carry the expert's label, not the executed action, so
+    they never reach the critic. No rounds: the expert buffer itself."""
+    paths = list(cfg.algo.bc.get("dagger_paths", None) or [])
+    if not paths:
+        return expert_buffer
+    keys = ("observation", "action")
+    parts = [expert_buffer[: len(expert_buffer)].select(*keys)]
+    for i, p in enumerate(paths):
+        data = _read_buffer_folder(Path(str(p)), f"algo.bc.dagger_paths[{i}]")
+        if data["observation"].shape[-1] != parts[0]["observation"].shape[-1]:
+            raise ConfigError(f"algo.bc.dagger_paths[{i}]={str(p)!r}: observation width "
+                              f"{data['observation'].shape[-1]} != the demos' {parts[0]['observation'].shape[-1]}")
+        parts.append(data.select(*keys))
+    return _in_ram_buffer(torch.cat(parts), int(cfg.algo.bc.batch_size), int(cfg.seed) + 2)
 
 
 TRANSITION_KEYS = ("observation", "action", ("next", "observation"), ("next", "reward"), ("next", "done"),

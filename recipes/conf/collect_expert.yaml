@@ -21,6 +21,9 @@ store_keys:                       # stored keys ("a/b" = nested); pipeline.REPLA
   - next/done
   - next/terminated
   - next/truncated
+learner: null                     # an actor checkpoint: a DAgger round (the learner drives, the expert labels;
+                                  # the stored action is the expert's label; needs only_successful=false)
+expert_share: 1.0                 # DAgger's beta: share of steps that execute the expert's action (learner only)
 resume: true                      # continue from what out_dir holds (false: refuse a non-empty out_dir)
 
 hydra:

@@ -20,6 +20,7 @@ critic_warmup_steps: 500  # critic-only updates on the demos after BC pre-traini
 bc:
   expert_path: data/expert/${scenario.name}   # a ReplayBuffer.dumps() folder, or a collect_expert.py out_dir
   collect_episodes: 600  # expert_path missing: recipes/train.py collects this many demos there (paper: 600; 0: refuse)
+  dagger_paths: []      # DAgger rounds (recipes/collect_expert.py learner=...): expert-labelled learner states, BC only
   collect_only_successful: true  # keep harvested demos only (tests with short episodes: false)
   lambda_0: 1.0
   decay: 1.0e-4         # k in lambda_t = lambda_0 exp(-k t), t = actor updates

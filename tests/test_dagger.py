@@ -1,0 +1,134 @@
+"""DAgger: the learner drives, the privileged expert labels every visited state, and BC clones demos + rounds.
+
+The mixture policy executes the expert on ``expert_share`` of the steps (seeded); a DAgger round stores the
+expert's label as ``action``; ``algo.bc.dagger_paths`` adds the rounds to BC's data and nothing else."""
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+
+import pytest
+import torch
+from omegaconf import OmegaConf
+from tensordict import TensorDict
+from tensordict.nn import TensorDictModuleBase
+
+from pushavoid_trl.algorithms.ae_td3 import load_bc_buffer, load_expert_buffer
+from pushavoid_trl.algorithms.base import ConfigError
+from pushavoid_trl.modules.dagger import ExpertLabelledPolicy
+from recipes.utils import validate_config
+from tests.toy_env import compose, toy_overrides
+
+ROOT = Path(__file__).resolve().parent.parent
+_spec = importlib.util.spec_from_file_location("collect_expert", ROOT / "recipes" / "collect_expert.py")
+collect_expert = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(collect_expert)
+BC_ACTOR = ROOT / "assets" / "checkpoints" / "bc.pt"
+TD3_ACTOR = ROOT / "assets" / "checkpoints" / "td3.pt"  # a learner that leaves the expert's path at once
+
+
+class _Writes(TensorDictModuleBase):
+    def __init__(self, key: str, value: float) -> None:
+        super().__init__()
+        self.key, self.value = key, value
+        self.in_keys, self.out_keys = ["observation"], [key]
+
+    def forward(self, td):
+        td.set(self.key, torch.full((*td.batch_size, 8), self.value))
+        return td
+
+
+def _mix(share: float, seed: int = 0) -> tuple[ExpertLabelledPolicy, TensorDict]:
+    policy = ExpertLabelledPolicy(_Writes("expert_action", 1.0), _Writes("action", -1.0), expert_share=share,
+                                  seed=seed)
+    return policy, policy(TensorDict({"observation": torch.zeros(20000, 3)}, batch_size=[20000]))
+
+
+@pytest.mark.parametrize("share", [0.0, 0.25, 1.0])
+def test_mixture_executes_the_expert_on_its_share_of_steps_and_always_keeps_its_label(share):
+    _, td = _mix(share)
+    executed = td["expert_executed"]
+    assert (td["expert_action"] == 1.0).all()  # the label is the expert's on every step
+    assert (td["action"][executed] == 1.0).all() and (td["action"][~executed] == -1.0).all()
+    assert abs(executed.float().mean().item() - share) < 0.01  # 20,000 Bernoulli draws: sd 0.003
+
+
+def test_mixture_draws_are_reproducible_from_the_seed():
+    assert torch.equal(_mix(0.5, seed=3)[1]["expert_executed"], _mix(0.5, seed=3)[1]["expert_executed"])
+    assert not torch.equal(_mix(0.5, seed=3)[1]["expert_executed"], _mix(0.5, seed=4)[1]["expert_executed"])
+
+
+def test_expert_share_outside_unit_interval_is_named():
+    with pytest.raises(ValueError, match="expert_share"):
+        _mix(1.5)
+
+
+def _collect_cfg(tmp_path: Path, name: str, **over):
+    cfg = OmegaConf.load(ROOT / "recipes" / "conf" / "collect_expert.yaml")
+    cfg.pop("hydra")
+    cfg.merge_with({"episodes": 1, "scenarios": ["single_flexible"], "max_steps": 25, "only_successful": False,
+                    "out_dir": str(tmp_path / name), "max_transitions": 100, **over})
+    return cfg
+
+
+def _stored(tmp_path: Path, name: str) -> TensorDict:
+    rb = collect_expert.make_buffer(tmp_path / name / "buffer", 100)
+    rb.loads(tmp_path / name / "buffer")
+    return rb[:]
+
+
+def test_dagger_round_stores_the_experts_label_on_the_states_the_learner_drove_to(tmp_path):
+    collect_expert.collect(_collect_cfg(tmp_path, "expert"))
+    collect_expert.collect(_collect_cfg(tmp_path, "share1", learner=str(BC_ACTOR), expert_share=1.0))
+    collect_expert.collect(_collect_cfg(tmp_path, "share0", learner=str(TD3_ACTOR), expert_share=0.0))
+    expert, share1, share0 = (_stored(tmp_path, n) for n in ("expert", "share1", "share0"))
+    # expert_share 1 is the expert's own collection: the same states, the same labels
+    assert share1["expert_executed"].all()
+    assert torch.equal(share1["observation"], expert["observation"])
+    assert torch.equal(share1["action"], expert["action"])
+    # expert_share 0: the learner drove (other states), and every stored action is the expert's graded label
+    assert not share0["expert_executed"].any()
+    assert not torch.equal(share0["next", "observation"], expert["next", "observation"])
+    a = share0["action"]
+    assert ((a == 1).sum(-1) == 1).all() and (a.argmax(-1) == share0["expert_index"].reshape(-1)).all()
+
+
+@pytest.mark.parametrize(
+    ("over", "match"),
+    [({"learner": "no/such/actor.pt"}, "learner='no/such/actor.pt'"),
+     ({"learner": str(BC_ACTOR), "only_successful": True}, "only_successful=false"),
+     ({"learner": str(BC_ACTOR), "pipeline": "raw"}, "pipeline=full")],
+)
+def test_bad_dagger_round_config_is_named(tmp_path, over, match):
+    with pytest.raises(ValueError, match=match):
+        collect_expert.check_config(_collect_cfg(tmp_path, "bad", **over))
+
+
+def _folder(path: Path, n: int, width: int = 16) -> Path:
+    TensorDict({"observation": torch.randn(n, width), "action": torch.rand(n, 8) * 2 - 1},
+               batch_size=[n]).memmap(path)
+    return path
+
+
+def test_bc_buffer_is_the_demos_plus_every_dagger_round_and_the_critics_buffer_the_demos_alone(tmp_path):
+    demos, r1, r2 = _folder(tmp_path / "demos", 30), _folder(tmp_path / "r1", 20), _folder(tmp_path / "r2", 10)
+    cfg = compose(toy_overrides("ae_td3", tmp_path / "run", demos) + [f"algo.bc.dagger_paths=[{r1},{r2}]"])
+    expert = load_expert_buffer(cfg)
+    bc = load_bc_buffer(cfg, expert)
+    assert len(expert) == 30 and len(bc) == 60
+    rows = {tuple(o.tolist()) for o in bc[:60]["observation"]}
+    for part in (demos, r1, r2):
+        assert {tuple(o.tolist()) for o in TensorDict.load_memmap(part)["observation"]} <= rows
+    no_rounds = compose(toy_overrides("ae_td3", tmp_path / "run", demos))
+    assert load_bc_buffer(no_rounds, expert) is expert
+
+
+def test_missing_or_mismatched_dagger_round_is_named(tmp_path):
+    demos = _folder(tmp_path / "demos", 30)
+    cfg = compose(toy_overrides("ae_td3", tmp_path / "run", demos) + [f"algo.bc.dagger_paths=[{tmp_path / 'nope'}]"])
+    with pytest.raises(ConfigError, match=r"algo\.bc\.dagger_paths\[0\]=.*nope.*does not exist"):
+        validate_config(cfg)
+    wide = _folder(tmp_path / "wide", 5, width=17)
+    cfg = compose(toy_overrides("ae_td3", tmp_path / "run", demos) + [f"algo.bc.dagger_paths=[{wide}]"])
+    with pytest.raises(ConfigError, match=r"dagger_paths\[0\].*observation width 17"):
+        load_bc_buffer(cfg, load_expert_buffer(cfg))
