@@ -111,6 +111,21 @@ def train(cfg: DictConfig) -> dict:
         counters["last_ckpt_frames"] = counters["frames"]
         ckpt_io.save_checkpoint(ckpt_root, state(), replay_buffer, keep=int(cfg.checkpoint.keep))
 
+    def save_actor(path: Path, ev: dict) -> None:
+        ckpt_io.save_actor(path, agent.actor.state_dict(), algo=algo, config=OmegaConf.to_container(cfg, resolve=True),
+                           git_revision=ckpt_io.git_revision(), counters=dict(counters), final_eval=ev)
+
+    def keep_if_best(ev: dict) -> None:
+        """eval.keep_best: the actor with the best held-out (success, return) so far, the starting actor
+        included, goes to ``best_actor.pt`` (model selection on the training-time eval seeds, which are not the
+        evaluation recipe's trials), so an online phase that unlearns what BC knew cannot lose it."""
+        if not cfg.eval.get("keep_best", False) or not np.isfinite(ev.get("success", float("nan"))):
+            return
+        score = [float(ev["success"]), float(ev["return"])]
+        if history.get("best_score") is None or score > history["best_score"]:
+            history["best_score"], history["best_frames"] = score, counters["frames"]
+            save_actor(run_dir / "best_actor.pt", ev)
+
     # ---- BC pre-training of the actor on the expert buffer (ae_td3) ------------------------------
     if expert_buffer is not None and counters["bc_pretrain_steps"] < int(cfg.algo.bc.pretrain_steps):
         bc_optim = torch.optim.Adam(params(loss_module.actor_network_params), lr=cfg.algo.bc.pretrain_lr)
@@ -141,6 +156,12 @@ def train(cfg: DictConfig) -> dict:
                 log({"pretrain/critic_loss": q_loss.item()}, step)
         checkpoint()
     demo_share = float(cfg.algo.get("demo_share", 0.0)) if expert_buffer is not None else 0.0
+    if algorithm.online and cfg.eval.get("keep_best", False) and counters["frames"] == 0 \
+            and history.get("best_score") is None and int(cfg.eval.episodes) > 0:
+        start = utils.evaluate(cfg, eval_env, agent.eval_policy)  # the actor the online phase starts from
+        log({f"eval/{k}": v for k, v in start.items()}, 0)
+        keep_if_best(start)
+        checkpoint()
 
     # ---- online phase ---------------------------------------------------------------------------
     total_frames = int(cfg.train.total_frames) if algorithm.online else 0  # algo=bc: pre-training only
@@ -212,6 +233,7 @@ def train(cfg: DictConfig) -> dict:
                 ev = utils.evaluate(cfg, eval_env, agent.eval_policy)
                 history["last_eval"] = ev
                 history["best_success"] = max(history["best_success"], ev["success"])
+                keep_if_best(ev)
                 if np.isfinite(ev["success"]):
                     for s in schedulers.values():
                         s.step(ev["success"])
@@ -229,10 +251,9 @@ def train(cfg: DictConfig) -> dict:
     final = utils.evaluate(cfg, eval_env, agent.eval_policy) if int(cfg.eval.episodes) > 0 else {}
     history["last_eval"] = final
     log({f"eval/final_{k}": v for k, v in final.items()}, counters["frames"])
+    keep_if_best(final)
     checkpoint()
-    ckpt_io.save_actor(run_dir / "actor.pt", agent.actor.state_dict(), algo=algo,
-                       config=OmegaConf.to_container(cfg, resolve=True), git_revision=ckpt_io.git_revision(),
-                       counters=dict(counters), final_eval=final)
+    save_actor(run_dir / "actor.pt", final)
     eval_env.close()
     return {"counters": dict(counters), "final_eval": final}
 

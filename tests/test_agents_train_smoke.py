@@ -187,3 +187,19 @@ def test_critic_warm_up_runs_on_the_demos_before_the_online_phase(tmp_path: Path
     assert out["counters"]["critic_warmup_steps"] == 30
     rows = (tmp_path / "warm" / "logs" / "ae_td3" / "scalars" / "pretrain" / "critic_loss.csv").read_text()
     assert len(rows.splitlines()) == 1  # logged at step 0 (every 100 steps)
+
+
+def test_keep_best_writes_the_best_evaluated_actor_the_starting_one_included(tmp_path: Path, expert_path: Path):
+    run = tmp_path / "best"
+    train(compose(toy_overrides("ae_td3", run, expert_path) + ["eval.keep_best=true", "eval.interval_frames=50"]))
+    scalars = run / "logs" / "ae_td3" / "scalars" / "eval"
+    read = lambda name: [(int(f), float(v)) for f, v in csv.reader(open(scalars / name))]  # noqa: E731
+    evals = [(f, s, r) for (f, s), (_, r) in zip(read("success.csv"), read("return.csv"))]
+    assert evals[0][0] == 0  # the pre-trained starting actor is evaluated before any env frame
+    (_, fs), (_, fr) = read("final_success.csv")[-1], read("final_return.csv")[-1]
+    evals.append((200, fs, fr))
+    best = max(evals, key=lambda e: (e[1], e[2]))  # ties keep the earliest: a later actor must be strictly better
+    best = next(e for e in evals if (e[1], e[2]) == (best[1], best[2]))
+    saved = torch.load(run / "best_actor.pt", weights_only=True)
+    assert saved["counters"]["frames"] == best[0]
+    assert (saved["final_eval"]["success"], saved["final_eval"]["return"]) == pytest.approx((best[1], best[2]))

@@ -47,6 +47,7 @@ eval:
   interval_frames: 20000
   episodes: 10
   seed_offset: 1000003  # held-out seeds: seed + seed_offset + i
+  keep_best: false      # true: also write best_actor.pt, the best (success, return) of every eval, the start included
 
 checkpoint:
   interval_frames: 50000
