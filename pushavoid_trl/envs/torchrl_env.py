@@ -41,8 +41,13 @@ class OrchardEnv(DMControlWrapper):
     def _set_seed(self, seed: int | None) -> None:
         if seed is None:
             return None
-        self._env.random_state.seed(seed)
+        self.seed_scene(seed)
         self.reset()
+
+    def seed_scene(self, seed: int) -> None:
+        """Seed the scene's random state without resetting: the next reset draws seed ``seed``'s scene (``set_seed``
+        resets at once, so a partial reset that follows it would draw a second scene)."""
+        self._env.random_state.seed(int(seed))
 
     def _make_specs(self, env) -> None:
         super()._make_specs(env)
@@ -159,6 +164,13 @@ class BatchedOrchardEnv(EnvBase):
     @property
     def geom_classes(self) -> torch.Tensor:
         return self.envs[0].geom_classes  # one model topology for every scenario and seed
+
+    def seed_scene(self, i: int, seed: int) -> None:
+        """Seed env ``i``'s scene without resetting it (:meth:`OrchardEnv.seed_scene`): its next partial reset
+        draws seed ``seed``'s scene."""
+        if not 0 <= int(i) < self.num_envs:
+            raise IndexError(f"env index {i} out of range for num_envs={self.num_envs}")
+        self.envs[int(i)].seed_scene(seed)
 
     def _set_seed(self, seed: int | None) -> None:
         if seed is None:

@@ -430,13 +430,13 @@ def _seed_slot(env, i: int, seed: int) -> None:
     ``make_method_env(..., seed)`` + ``seed_pipeline(env, seed, scene=False)`` is seeded: the scene's random
     state ``seed``, and env i's generator of the k-th seeded transform component ``seed + k``.
 
-    The scene goes through the composer env's ``random_state``, not ``OrchardEnv._set_seed``: that one resets
-    the env right away, so the partial reset that follows would draw a second scene, not the trial's."""
+    The scene goes through ``BatchedOrchardEnv.seed_scene``, not ``set_seed``: that one resets the env right
+    away, so the partial reset that follows would draw a second scene, not the trial's."""
     from pushavoid_trl.evaluation.seeding import seeded_components
 
     if isinstance(seed, bool) or not isinstance(seed, int):
         raise TypeError(f"seed must be an int, got {seed!r}")
-    env.base_env.envs[i]._env.random_state.seed(seed)
+    env.base_env.seed_scene(i, seed)
     for k, c in enumerate(seeded_components(env)):
         gens = getattr(c, "generators", None)
         if gens is None:
