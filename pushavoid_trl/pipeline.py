@@ -27,6 +27,7 @@ def make_env(
     shield: bool = True,
     action: Literal["preference", "index"] = "preference",
     shield_options: dict | None = None,
+    mask_gripper_noops: bool = True,
     max_steps: int = 600,
     num_envs: int | None = None,
     **overrides: Any,
@@ -39,7 +40,9 @@ def make_env(
     ``Bounded(-1, 1, (8,))`` and the shield's masked argmax picks the primitive. ``action="index"`` (DQN):
     the action stays a primitive index and, with the shield on, torchrl's ``ActionMask`` reads
     ``action_mask``. ``shield=False`` keeps the conversion (plain argmax) but masks nothing, for the
-    unshielded baselines. ``noise`` / ``map_cfg`` / ``render_cfg`` configure perception
+    unshielded baselines. With the shield on, ``mask_gripper_noops`` (default) also masks 'open' on an open
+    gripper and 'close' on a closed one (:class:`~pushavoid_trl.transforms.gripper_mask.GripperNoOpMask`: a
+    deterministic actor that picks a no-op never leaves that state). ``noise`` / ``map_cfg`` / ``render_cfg`` configure perception
     (``SegmenterNoise.off()`` for exact classes); every other keyword goes to the env and an unknown one
     raises there. The segmenter and the map are seeded from ``seed``.
 
@@ -49,6 +52,7 @@ def make_env(
     over the batch. ``None`` (default) is one env of batch size ``()``.
     """
     from pushavoid_trl.envs.torchrl_env import make_batched_orchard_env, make_orchard_env  # heavy; import late
+    from pushavoid_trl.transforms.gripper_mask import GripperNoOpMask
     from pushavoid_trl.transforms.orchard_shield import make_orchard_shield
 
     if action not in ("preference", "index"):
@@ -64,6 +68,8 @@ def make_env(
                                         num_envs=num_envs):
         env.append_transform(t)
     env.append_transform(make_orchard_shield(enabled=shield, action_mode=action, **(shield_options or {})))
+    if shield and mask_gripper_noops:  # read by the shield's argmax (and ActionMask) at the next step
+        env.append_transform(GripperNoOpMask())
     if action == "index" and shield:
         env.append_transform(ActionMask())
     env.append_transform(StepCounter(max_steps))

@@ -16,5 +16,7 @@ FINGER_X = (0.02, 0.125)  # m, finger capsule from / to along the approach axis
 FINGER_RADIUS = 0.009  # m
 PALM_RADIUS = 0.065  # m, the gripper's widest part
 PALM_LENGTH = 0.02  # m
+OPEN_CLOSURE = 0.1  # `gripper/state` at or below this counts as open (fingers held by a branch rest near 0.08)
+CLOSED_CLOSURE = 0.85  # at or above this counts as closed (the expert's closed bundle; a fruit is grasped below it)
 
 assert math.isclose(R_OPEN - R_CLOSED, TRAVEL), "gripper travel must be R_OPEN - R_CLOSED"

@@ -58,7 +58,7 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
-from pushavoid_trl.conventions.gripper import PALM_RADIUS  # the gripper's widest part (palm disc)
+from pushavoid_trl.conventions.gripper import CLOSED_CLOSURE, OPEN_CLOSURE, PALM_RADIUS
 from pushavoid_trl.envs.orchard import scenarios as sc
 from pushavoid_trl.envs.orchard.task import BIN_POS, GRASPING, PLACING
 from pushavoid_trl.kinematics import CLOSE, OPEN, PRIMITIVE_DIRECTIONS, STEP, ArmKinematics
@@ -388,9 +388,9 @@ class PushAndGraspExpert(TensorDictModuleBase):
         """The gripper command still needed for ``want``; None when there (or when the fingers are blocked,
         e.g. held by branches: no closure change over the last few steps)."""
         cmd = None
-        if want == "closed" and closure < 0.85:
+        if want == "closed" and closure < CLOSED_CLOSURE:
             cmd = CLOSE
-        if want == "open" and closure > 0.1:
+        if want == "open" and closure > OPEN_CLOSURE:
             cmd = OPEN
         if cmd is None:
             self._grip_hist = []
@@ -479,7 +479,7 @@ class PushAndGraspExpert(TensorDictModuleBase):
                 self._closes = 0
                 return OPEN
             return CLOSE
-        if closure > 0.1 and self._open_tries < cfg.grip_stall_steps:
+        if closure > OPEN_CLOSURE and self._open_tries < cfg.grip_stall_steps:
             self._open_tries += 1
             return OPEN
         # keep on the approach axis first, then advance

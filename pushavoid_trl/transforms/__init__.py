@@ -1,4 +1,5 @@
 """TorchRL transforms of the pipeline."""
+from pushavoid_trl.transforms.gripper_mask import GripperNoOpMask
 from pushavoid_trl.transforms.perception import (
     PROPRIO_DIM,
     PROPRIO_SLOTS,
@@ -10,6 +11,7 @@ from pushavoid_trl.transforms.perception import (
 )
 
 __all__ = [
+    "GripperNoOpMask",
     "PROPRIO_DIM",
     "PROPRIO_SLOTS",
     "GaussianMap",
