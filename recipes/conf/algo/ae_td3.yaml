@@ -11,7 +11,9 @@ exploration:
   sigma_init: 0.1
   sigma_end: 0.1
   annealing_frames: 1
-  switch_eps: 0.1       # share of steps whose top preference moves to a random other primitive (paper: 0)
+  switch_eps: 0.05      # share of steps whose top preference moves to a random other primitive (paper: 0);
+                        # 0.1 switched 16-33% of steps (sigma noise adds to it) and a fragile actor's training
+                        # episodes then almost never harvested (session 3, docs/agents.md)
 # deviations from the paper (docs/agents.md); the paper's variant:
 #   algo.demo_share=0 algo.critic_warmup_steps=0 algo.q_normalize=false algo.exploration.switch_eps=0
 q_normalize: true       # L_RL / mean|Q| (TD3+BC's scale), so lambda_t * L_BC is not swamped by Q ~ 100
