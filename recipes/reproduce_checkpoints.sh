@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Reproduce assets/checkpoints/*.pt on 2 cores, two heavy processes at a time (docs/agents.md, "Training here"):
-#   1. the paper's 600 expert demonstrations on `random`, through the full pipeline, in two shards, merged;
+#   1. the paper's 600 expert demonstrations on `random` plus 160 on the four lab families, through the full
+#      pipeline, in shards two at a time, merged into data/expert/mixed;
 #   2. bc (AE-TD3's BC pre-training alone: the ladder's BC rung and AE-TD3's starting actor);
 #   3. two lanes, one process each: ae_td3 -> ddpg and bc -> td3 -> dqn -> sac (AE-TD3 runs the same BC
 #      pre-training itself, so it need not wait for bc), the same frame budget (FRAMES) for
@@ -14,17 +15,24 @@ cd "$(dirname "$0")/.."
 PY=${PY:-.venv/bin/python}
 export PYTHONPATH=. OMP_NUM_THREADS=1
 FRAMES=${FRAMES:-40000}
-EXPERT=${EXPERT:-data/expert/random}
+EXPERT=${EXPERT:-data/expert/mixed}
 RUNS=${RUNS:-runs/train}
 mkdir -p "$RUNS" assets/checkpoints
 
+collect() {  # collect NAME FIRST LAST SCENARIOS: one shard of demos (skipped once finished; resumes otherwise)
+  local rows=0; [ -f "data/expert/$1/episodes.csv" ] && rows=$(($(wc -l < "data/expert/$1/episodes.csv") - 1))
+  [ "$rows" -ge $(($3 - $2)) ] && return 0
+  $PY recipes/collect_expert.py first_episode=$2 episodes=$3 "scenarios=$4" out_dir="data/expert/$1" \
+    > "$RUNS/collect_$1.log" 2>&1
+}
 if [ ! -f "$EXPERT/episodes.csv" ]; then
-  for k in 0 1; do
-    $PY recipes/collect_expert.py first_episode=$((k * 300)) episodes=$((k * 300 + 300)) \
-      out_dir="${EXPERT}_$k" > "$RUNS/collect_$k.log" 2>&1 &
-  done
+  # the paper's 600 on `random` (episodes 0-599), then 160 on the four lab families (episodes 600-759, seeds
+  # 600-759; the evaluation trials' seeds are SeedSequence hashes, runner.paired_seed), two shards at a time
+  (collect random_0 0 300 "[random]"; collect lab_0 600 680 "[single_flexible,multi_flexible,rigid,hybrid]") &
+  (collect random_1 300 600 "[random]"; collect lab_1 680 760 "[single_flexible,multi_flexible,rigid,hybrid]") &
   wait
-  $PY recipes/collect_expert.py "+merge=[${EXPERT}_0,${EXPERT}_1]" out_dir="$EXPERT"
+  $PY recipes/collect_expert.py "+merge=[data/expert/random_0,data/expert/random_1,data/expert/lab_0,data/expert/lab_1]" \
+    out_dir="$EXPERT" max_transitions=300000
 fi
 
 common=(preset=cpu scenario=random seed=0 num_threads=1 progress=false resume=true

@@ -33,7 +33,7 @@ def test_ae_td3_collects_its_demos_and_trains_on_the_real_pipeline(tmp_path: Pat
     for name in ("train/loss_qvalue", "train/loss_actor"):
         df = pd.read_csv(logs / f"{name}.csv", header=None)
         assert len(df) and df[1].map(math.isfinite).all(), name
-    # exploration changes the primitive on about algo.exploration.switch_eps (0.1) of the policy's steps
+    # exploration changes the primitive on about algo.exploration.switch_eps (0.05) of the policy's steps, plus noise flips
     frac = pd.read_csv(logs / "train" / "explore_switch_frac.csv", header=None)[1]
     assert frac.between(0.0, 1.0).all() and 0.0 < frac[frac.index >= 1].mean() < 0.4, frac.tolist()
     # the actor's weights move in the online phase: the post-BC checkpoint (frames 0) against the final actor

@@ -1,0 +1,69 @@
+"""A shielded actor with and without ``GripperNoOpMask``, on the training-time held-out seeds.
+
+Runs ``--checkpoint`` (a shielded, preference-action actor: bc, ae_td3) deterministically on ``--episodes``
+held-out ``--scenario`` seeds (``--seed + 1000003 + i``, what ``recipes/train.py``'s eval uses, the scene and the
+perception noise reseeded by ``seed_pipeline``), once with the mask (``make_env(mask_gripper_noops=True)``, the
+default) and once without, and prints per condition: harvests, harmful collisions, mean length, and the longest
+run of one gripper primitive executed in a row (the no-op fixed point the mask breaks).
+
+Run: ``MUJOCO_GL=egl OMP_NUM_THREADS=1 .venv/bin/python benchmarks/gripper_noop_mask.py
+--checkpoint assets/checkpoints/bc.pt --episodes 10``
+"""
+from __future__ import annotations
+
+import argparse
+
+import torch
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+import pushavoid_trl
+from pushavoid_trl.evaluation.methods import load_actor
+from pushavoid_trl.evaluation.seeding import seed_pipeline
+from pushavoid_trl.kinematics import OPEN
+
+HELD_OUT = 1000003  # recipes/conf/config.yaml eval.seed_offset
+
+
+def longest_gripper_run(index: torch.Tensor) -> int:
+    best = run = 0
+    prev = None
+    for a in index.reshape(-1).tolist():
+        run = run + 1 if a == prev and a >= OPEN else (1 if a >= OPEN else 0)
+        best, prev = max(best, run), a
+    return best
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--checkpoint", default="assets/checkpoints/bc.pt")
+    p.add_argument("--scenario", default="random")
+    p.add_argument("--episodes", type=int, default=10)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--max-steps", type=int, default=600)
+    a = p.parse_args()
+    torch.set_num_threads(1)
+    from env_step import cpu_name  # benchmarks/ is the script's folder, so on sys.path
+
+    print(f"{a.checkpoint} on {a.episodes} held-out {a.scenario} seeds, CPU: {cpu_name()}")
+    print("| no-op mask | harvested | harmful collision | mean length | longest gripper run (median, max) |")
+    print("|---|---|---|---|---|")
+    for on in (True, False):
+        env = pushavoid_trl.make_env(a.scenario, seed=a.seed, max_steps=a.max_steps, mask_gripper_noops=on)
+        actor, _ = load_actor(a.checkpoint, env)
+        harvested, collided, lengths, runs = 0, 0, [], []
+        for i in range(a.episodes):
+            seed_pipeline(env, a.seed + HELD_OUT + i)
+            with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+                r = env.rollout(a.max_steps, actor, break_when_any_done=True)
+            harvested += bool(r["next", "info", "harvested"][-1])
+            collided += bool(r["next", "info", "harmful_collision"].any())
+            lengths.append(r.shape[0])
+            runs.append(longest_gripper_run(r["next", "shield", "action_index"]))
+        env.close()
+        runs_t = torch.tensor(runs, dtype=torch.float32)
+        print(f"| {'on' if on else 'off'} | {harvested}/{a.episodes} | {collided}/{a.episodes} | "
+              f"{sum(lengths) / len(lengths):.0f} | {runs_t.median().item():.0f}, {int(runs_t.max())} |", flush=True)
+
+
+if __name__ == "__main__":
+    main()
