@@ -32,6 +32,7 @@ from torchrl.record.loggers import Logger, get_logger
 from torchrl.weight_update import SharedMemWeightSyncScheme
 
 from pushavoid_trl.algorithms import LEARNED, ConfigError, get_algorithm
+from pushavoid_trl.algorithms.ae_td3 import check_expert_paths
 from pushavoid_trl.distributed import ray_init_config
 from pushavoid_trl.evaluation.metrics import episode_any
 from pushavoid_trl.evaluation.seeding import seed_pipeline
@@ -90,16 +91,7 @@ def validate_config(cfg: DictConfig) -> None:
         _positive(cfg, "algo.bc.batch_size")
         if cfg.algo.bc.lambda_0 < 0 or cfg.algo.bc.decay < 0:
             raise ConfigError("algo.bc.lambda_0 and algo.bc.decay must be >= 0")
-        path = cfg.algo.bc.expert_path
-        if not path or (not Path(str(path)).exists() and int(cfg.algo.bc.get("collect_episodes", 0)) <= 0):
-            raise ConfigError(
-                f"algo.bc.expert_path={path!r} does not exist: {cfg.algo.name} needs an expert buffer "
-                "(write one with recipes/collect_expert.py, set algo.bc.collect_episodes>0, or point it at one)"
-            )
-        for i, p in enumerate(cfg.algo.bc.get("dagger_paths", None) or []):
-            if not Path(str(p)).exists():
-                raise ConfigError(f"algo.bc.dagger_paths[{i}]={str(p)!r} does not exist (a DAgger round is written by "
-                                  "recipes/collect_expert.py learner=...)")
+        check_expert_paths(cfg)  # algo.bc.expert_path (or collect_episodes) and algo.bc.dagger_paths
     resolve_factory(cfg.env.factory)
 
 

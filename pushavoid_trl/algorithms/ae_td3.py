@@ -33,6 +33,21 @@ def hard_sync_target_actor(loss: LossModule) -> None:
         target.data.update_(loss.actor_network_params.data)
 
 
+def check_expert_paths(cfg: DictConfig) -> None:
+    """Up front, before anything is built: the demos exist (or ``algo.bc.collect_episodes`` > 0 collects them) and
+    so does every DAgger round in ``algo.bc.dagger_paths``."""
+    path = cfg.algo.bc.expert_path
+    if not path or (not Path(str(path)).exists() and int(cfg.algo.bc.get("collect_episodes", 0)) <= 0):
+        raise ConfigError(
+            f"algo.bc.expert_path={path!r} does not exist: {cfg.algo.name} needs an expert buffer "
+            "(write one with recipes/collect_expert.py, set algo.bc.collect_episodes>0, or point it at one)"
+        )
+    for i, p in enumerate(cfg.algo.bc.get("dagger_paths", None) or []):
+        if not Path(str(p)).exists():
+            raise ConfigError(f"algo.bc.dagger_paths[{i}]={str(p)!r} does not exist (a DAgger round is written by "
+                              "recipes/collect_expert.py learner=...)")
+
+
 def _read_buffer_folder(path: Path, key: str) -> TensorDict:
     """The transitions in a ``ReplayBuffer.dumps`` folder (what ``recipes/collect_expert.py`` writes, directly or
     as an out_dir with ``buffer/``) or a ``TensorDict.memmap`` folder, flat, in RAM. ``key`` names the config
