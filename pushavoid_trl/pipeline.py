@@ -41,8 +41,9 @@ def make_env(
     the action stays a primitive index and, with the shield on, torchrl's ``ActionMask`` reads
     ``action_mask``. ``shield=False`` keeps the conversion (plain argmax) but masks nothing, for the
     unshielded baselines. With the shield on, ``mask_gripper_noops`` (default) also masks 'open' on an open
-    gripper and 'close' on a closed one (:class:`~pushavoid_trl.transforms.gripper_mask.GripperNoOpMask`: a
-    deterministic actor that picks a no-op never leaves that state). ``noise`` / ``map_cfg`` / ``render_cfg`` configure perception
+    gripper, 'close' on a closed one and either once the fingers stall
+    (:class:`~pushavoid_trl.transforms.gripper_mask.GripperNoOpMask`: a deterministic actor that picks a no-op
+    never leaves that state). ``noise`` / ``map_cfg`` / ``render_cfg`` configure perception
     (``SegmenterNoise.off()`` for exact classes); every other keyword goes to the env and an unknown one
     raises there. The segmenter and the map are seeded from ``seed``.
 

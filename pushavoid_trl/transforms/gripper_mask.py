@@ -1,14 +1,13 @@
 """Mask the gripper command that cannot change anything: 'open' when the gripper is open, 'close' when closed.
 
 A deterministic policy over discrete primitives that picks a no-op stays in the same state and so picks it
-again: a fixed point it never leaves. Measured on the BC actor (``assets/checkpoints/bc.pt``, held-out
-``random`` seeds 1000005 and 1000006): after the sweep it chose 'open' for the last 530-535 of its 600 steps,
+again: a fixed point it never leaves. Measured on session 3's BC actor (``assets/checkpoints/bc.pt`` at git
+7aeaf16, held-out ``random`` seeds 1000005 and 1000006): after the sweep it chose 'open' for the last 530-535 of its 600 steps,
 the fingers at rest at closure 0.084 and 0.231 (held by branches), where 'open' moves nothing; with that
 masked, seed 1000006 then closed on a branch for 412 steps. The expert never commands these: over the 600
 demos (163,201 steps) 'open' only at closure > 0.1, 'close' only below 0.85, and a command whose fingers do not
 move at most 11 times in a row (its grip-stall and re-grasp rules), so with ``patience=12`` masking removes
-nothing it does. This is invalid-
-action masking (Huang & Ontanon 2022), beside the shield's safety mask: one more transform that ANDs into
+nothing it does. This is invalid-action masking (Huang & Ontanon 2022), beside the shield's safety mask: one more transform that ANDs into
 ``action_mask`` and leaves the rest of the shield alone. It never masks the last feasible primitive: with
 everything else masked, the no-op (which is at least harmless) stays.
 """
@@ -83,13 +82,18 @@ class GripperNoOpMask(Transform):
             raise ValueError(f"GripperNoOpMask: non-finite {self.gripper_key!r} (a diverged physics step?)")
         return closure.float()
 
+    @staticmethod
+    def _fresh(closure: torch.Tensor) -> torch.Tensor:
+        """Nothing stalled yet; the closure is measured from here."""
+        return torch.cat([torch.zeros_like(closure), torch.zeros_like(closure), closure], -1)
+
     def _write_mask(self, td: TensorDictBase, stall: torch.Tensor | None, executed: torch.Tensor | None):
         mask = td.get(self.mask_key, None)
         if mask is None:
             raise KeyError(f"GripperNoOpMask: {self.mask_key!r} missing (put it after the shield's ShieldMask)")
         closure = self._closure(td, mask)
-        if stall is None:  # a fresh episode (or stored data): nothing stalled, the reference is here
-            stall = torch.cat([torch.zeros_like(closure), torch.zeros_like(closure), closure], -1)
+        if stall is None:  # a fresh episode (or stored data)
+            stall = self._fresh(closure)
         else:
             counts, ref = stall[..., :2], stall[..., 2:]
             moved = (closure - ref).abs() >= self.stall_tol
@@ -119,11 +123,11 @@ class GripperNoOpMask(Transform):
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
         done = None if tensordict is None else tensordict.get("_reset", None)
         prev = None if tensordict is None else tensordict.get(self.stall_key, None)
-        if done is None or prev is None:
+        closure = tensordict_reset.get(self.gripper_key, None)
+        if done is None or prev is None or closure is None:  # (a missing key: _write_mask names it)
             return self._write_mask(tensordict_reset, None, None)
         # a partial reset: the reset envs start afresh, the envs that go on keep their counts
-        closure = self._closure(tensordict_reset, tensordict_reset.get(self.mask_key))
-        fresh = torch.cat([torch.zeros_like(closure), torch.zeros_like(closure), closure], -1)
+        fresh = self._fresh(closure.float())
         keep = ~done.reshape(*tensordict_reset.batch_size, -1).any(-1, keepdim=True)
         return self._write_mask(tensordict_reset, torch.where(keep, prev.reshape(fresh.shape), fresh), None)
 
