@@ -3,7 +3,9 @@
 #   1. the paper's 600 expert demonstrations on `random` plus 160 on the four lab families, through the full
 #      pipeline, in shards two at a time, merged into data/expert/mixed;
 #   2. bc (AE-TD3's BC pre-training alone: the ladder's BC rung and AE-TD3's starting actor);
-#   3. two lanes, one process each: ae_td3 -> ddpg and bc -> td3 -> dqn -> sac (AE-TD3 runs the same BC
+#   3. the online phase on SCENARIO (default `lab`: each episode draws one of the four lab families that make run
+#      evaluates; held-out evals and keep_best on the same mixture), two lanes, one process each:
+#      ae_td3 -> ddpg and bc -> td3 -> dqn -> sac (AE-TD3 runs the same BC
 #      pre-training itself, so it need not wait for bc), the same frame budget (FRAMES) for
 #      every agent, each run resumable (rerun this script: finished runs are skipped, a killed run continues
 #      from its checkpoint; ONLY="bc ae_td3" limits a rerun to those agents), each keeping its best evaluated
@@ -17,6 +19,7 @@ export PYTHONPATH=. OMP_NUM_THREADS=1
 FRAMES=${FRAMES:-40000}
 EXPERT=${EXPERT:-data/expert/mixed}
 RUNS=${RUNS:-runs/train}
+SCENARIO=${SCENARIO:-lab}
 mkdir -p "$RUNS" assets/checkpoints
 
 collect() {  # collect NAME FIRST LAST SCENARIOS: one shard of demos (skipped once finished; resumes otherwise)
@@ -35,7 +38,7 @@ if [ ! -f "$EXPERT/episodes.csv" ]; then
     out_dir="$EXPERT" max_transitions=300000
 fi
 
-common=(preset=cpu scenario=random seed=0 num_threads=1 progress=false resume=true
+common=(preset=cpu scenario=$SCENARIO seed=0 num_threads=1 progress=false resume=true
         collector.envs_per_worker=8 train.total_frames=$FRAMES eval.keep_best=true
         eval.interval_frames=10000 eval.episodes=10 checkpoint.interval_frames=10000)
 ONLY=${ONLY:-bc ae_td3 td3 dqn ddpg sac}

@@ -167,6 +167,24 @@ def test_scenario_invariants_hold_over_50_seeds(name):
             assert len(scene.rigid) + len(scene.neighbours) <= 5  # the tree has 5 rigid slots
 
 
+def test_lab_mixture_draws_each_lab_family_from_the_seed_and_names_the_scene_by_it():
+    names = [sc.sample_scene("lab", np.random.RandomState(seed)).name for seed in range(200)]
+    counts = {n: names.count(n) for n in sc.LAB_SCENARIOS}
+    assert set(names) == set(sc.LAB_SCENARIOS)
+    assert all(35 <= c <= 65 for c in counts.values()), counts  # uniform: 50 each, binomial sd 6.1
+    # the scene after the draw is the family's own scene from the same random stream
+    rng = np.random.RandomState(7)
+    family = sc.LAB_SCENARIOS[np.random.RandomState(7).randint(4)]
+    mixed = sc.sample_scene("lab", rng)
+    rng2 = np.random.RandomState(7)
+    rng2.randint(4)
+    own = sc.sample_scene(family, rng2)
+    assert mixed.name == family and np.array_equal(mixed.fruit, own.fruit)
+    assert [b.root.tolist() for b in mixed.flexible] == [b.root.tolist() for b in own.flexible]
+    with pytest.raises(ValueError, match="'labs'"):
+        sc.sample_scene("labs", np.random.RandomState(0))
+
+
 def test_fruit_is_localized_by_the_camera_at_the_observation_pose():
     env = make_orchard_env("multi_flexible", seed=0)
     for seed in range(5):

@@ -13,6 +13,10 @@ import numpy as np
 
 SCENARIOS = ("single_flexible", "multi_flexible", "rigid", "hybrid", "random")
 LAB_SCENARIOS = SCENARIOS[:4]
+# A mixture draws one family per episode, uniformly, from the env's seeded random state: "lab" trains on the
+# distribution the paper's Table 3 evaluates (its four lab families) without one env per family.
+MIXTURES = {"lab": LAB_SCENARIOS}
+SCENE_SOURCES = SCENARIOS + tuple(MIXTURES)  # every name an env accepts
 TRUNK_X = 1.0
 TRUNK_RADIUS = 0.05
 TREE_HEIGHT = 2.5
@@ -161,9 +165,13 @@ def _visible_rigid_near_path(rng: np.random.RandomState, trunk: np.ndarray, frui
 
 
 def sample_scene(name: str, rng: np.random.RandomState) -> Scene:
-    """Sample a scene of scenario ``name`` from ``rng`` (the env's seeded random state)."""
-    if name not in SCENARIOS:
-        raise ValueError(f"unknown scenario {name!r}; expected one of {SCENARIOS}")
+    """Sample a scene of scenario ``name`` from ``rng`` (the env's seeded random state). A mixture
+    (``MIXTURES``) first draws its family from ``rng``; the scene's ``name`` is that family."""
+    if name not in SCENE_SOURCES:
+        raise ValueError(f"unknown scenario {name!r}; expected one of {SCENE_SOURCES}")
+    if name in MIXTURES:
+        family = MIXTURES[name]
+        name = family[rng.randint(len(family))]
     trunk = np.array([TRUNK_X, rng.uniform(-0.08, 0.08), 0.0])
     fruit, fruit_r = _sample_fruit(rng, trunk)
     eye = _eye(fruit)
