@@ -4,7 +4,7 @@
 
 Outputs go into the Hydra run folder (``runs/evaluate/<time>/``) or ``run_dir=...``: records.csv,
 table3.{md,csv,tex}, pooled.{md,csv,tex}, figure12.png, config.yaml, and for trial 0 of every method and
-scenario (``video=false`` turns it off) ``videos/<method>_<scenario>.mp4`` (third-person view, eye-in-hand
+scenario (``video=false`` turns it off, ``video=[ae_td3]`` films only the listed methods) ``videos/<method>_<scenario>.mp4`` (third-person view, eye-in-hand
 depth, map render, overlay; ``.gif`` without imageio-ffmpeg) with ``videos/<method>_<scenario>_map.ply``, the
 episode's final map as a 3DGS PLY (docs/visuals.md).
 """

@@ -81,6 +81,19 @@ def test_bad_config_names_the_value():
         check_config(config("time_basis=median"))
 
 
+def test_video_list_films_trial_zero_of_the_listed_methods_only():
+    specs = make_specs(config("trials=2", "video=[ae_td3]"))
+    filmed = {(sp.method, sp.scenario) for sp in specs if sp.record_video}
+    assert filmed == {("ae_td3", s) for s in config()["scenarios"]}
+    assert all(sp.trial == 0 for sp in specs if sp.record_video)
+    assert sum(sp.record_video for sp in make_specs(config("trials=2"))) == 4 * 4  # true: every method
+    assert not any(sp.record_video for sp in make_specs(config("trials=2", "video=false")))
+    with pytest.raises(ValueError, match="sac"):
+        check_config(config("video=[ae_td3,sac]"))
+    with pytest.raises(ValueError, match="video"):
+        check_config(config("video=ae_td3"))
+
+
 def test_real_episode_without_env_fails_clearly(tmp_path, monkeypatch):
     monkeypatch.setitem(sys.modules, "pushavoid_trl.evaluation.methods", types.ModuleType("pushavoid_trl.evaluation.methods"))
     with pytest.raises(RuntimeError, match="make_method_env.*does not make up results"):

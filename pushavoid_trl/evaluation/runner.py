@@ -106,12 +106,28 @@ def check_config(cfg: Mapping) -> None:
     n = cfg.get("envs_per_worker", 1)
     if isinstance(n, bool) or not isinstance(n, int) or n < 1:
         raise ValueError(f"envs_per_worker={n!r}: need a positive int (1 = one env per episode)")
+    video = cfg.get("video", True)
+    if not isinstance(video, bool):
+        if isinstance(video, str) or not all(isinstance(m, str) for m in video):
+            raise ValueError(f"video={video!r}: expected true, false or a list of methods")
+        bad = [m for m in video if m not in cfg["methods"]]
+        if bad:
+            raise ValueError(f"video: {bad} are not among methods {list(cfg['methods'])}")
+
+
+def video_methods(cfg: Mapping) -> tuple[str, ...]:
+    """The methods whose trial 0 is filmed: ``video`` true (all), false (none) or a list of methods."""
+    video = cfg.get("video", True)
+    if isinstance(video, bool):
+        return tuple(cfg["methods"]) if video else ()
+    return tuple(video)
 
 
 def make_specs(cfg: Mapping) -> list[EpisodeSpec]:
     """Every (method, scenario, trial) episode; trial i of a scenario has the same scene for all methods."""
     ckpt_dir = Path(cfg.get("checkpoints_dir", "assets/checkpoints"))
     overrides = dict(cfg.get("checkpoints") or {})
+    filmed = video_methods(cfg)
     specs = []
     for s in cfg["scenarios"]:
         for i in range(int(cfg["trials"])):
@@ -119,7 +135,7 @@ def make_specs(cfg: Mapping) -> list[EpisodeSpec]:
             for m in cfg["methods"]:
                 ckpt = overrides.get(m) or (str(ckpt_dir / f"{m}.pt") if m in LEARNED else None)
                 specs.append(EpisodeSpec(m, s, i, seed, int(cfg["max_steps"]), ckpt,
-                                         bool(cfg.get("video", True)) and i == 0, dict(cfg.get("episode") or {}),
+                                         m in filmed and i == 0, dict(cfg.get("episode") or {}),
                                          planner=dict((cfg.get("planner") or {}).get(m) or {}) if m in RRT_METHODS else {},
                                          video_fps=float(cfg.get("video_fps", 10))))
     return specs

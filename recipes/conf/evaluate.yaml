@@ -11,7 +11,7 @@ workers: 1                                     # >1: episodes in parallel worker
 envs_per_worker: 8                             # learned methods' episodes (no video) batched N envs a process; 1 = one env each
 backend: process                               # process (spawned local processes) | ray (Ray tasks)
 ray_address: null                              # backend=ray: null = a local Ray instance, else the cluster
-video: true                                    # one episode (trial 0) per method and scenario
+video: true                                    # film trial 0 of each scenario: true (every method), false, or [methods]
 video_fps: 10
 checkpoints_dir: assets/checkpoints            # <dir>/<method>.pt for the learned methods
 checkpoints: {}                                # per-method file, e.g. checkpoints.td3=/path/td3.pt (any learned method)
