@@ -248,7 +248,13 @@ def train(cfg: DictConfig) -> dict:
     pbar.close()
 
     # ---- final evaluation, checkpoint and the actor on its own -------------------------------
-    final = utils.evaluate(cfg, eval_env, agent.eval_policy) if int(cfg.eval.episodes) > 0 else {}
+    # the periodic eval already ran at this very frame (interval divides the budget): the same actor on the
+    # same reseeded episodes gives the same figures, so it is the final eval, not run twice
+    evaluated_here = counters["frames"] > 0 and counters["last_eval_frames"] == counters["frames"]
+    if evaluated_here and history["last_eval"]:
+        final = dict(history["last_eval"])
+    else:
+        final = utils.evaluate(cfg, eval_env, agent.eval_policy) if int(cfg.eval.episodes) > 0 else {}
     history["last_eval"] = final
     log({f"eval/final_{k}": v for k, v in final.items()}, counters["frames"])
     keep_if_best(final)

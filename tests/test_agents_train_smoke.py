@@ -203,3 +203,23 @@ def test_keep_best_writes_the_best_evaluated_actor_the_starting_one_included(tmp
     saved = torch.load(run / "best_actor.pt", weights_only=True)
     assert saved["counters"]["frames"] == best[0]
     assert (saved["final_eval"]["success"], saved["final_eval"]["return"]) == pytest.approx((best[1], best[2]))
+
+
+def test_final_eval_reuses_the_periodic_eval_run_at_the_same_frame(tmp_path: Path, expert_path: Path, monkeypatch):
+    from recipes import utils
+
+    calls = []
+    real = utils.evaluate
+
+    def counting(cfg, env, policy):
+        calls.append(1)
+        return real(cfg, env, policy)
+
+    monkeypatch.setattr(utils, "evaluate", counting)
+    run = tmp_path / "td3"
+    out = train(compose(toy_overrides("td3", run, expert_path)))  # interval 100 divides the 200 frames
+    assert len(calls) == 2  # at 100 and 200 frames; the final eval is the one at 200, not a third run
+    scalars = run / "logs" / "td3" / "scalars" / "eval"
+    last = [float(v) for _, v in csv.reader(open(scalars / "return.csv"))][-1]
+    assert out["final_eval"]["return"] == pytest.approx(last)
+    assert torch.load(run / "actor.pt", weights_only=True)["final_eval"]["return"] == pytest.approx(last)
