@@ -8,7 +8,7 @@ allowance (capsule pad + cache margin + the perceived Gaussians' k-sigma extent)
 shielded policy that stays on the arm's only approach direction (the RPPR wrist always points radially).
 Prints the quantiles and the share of seeds at or above each threshold, per scenario.
 
-Run: ``.venv/bin/python benchmarks/rigid_clearance.py [--seeds 40] [--scenarios rigid hybrid random]``
+Run: ``.venv/bin/python benchmarks/rigid_clearance.py [--seeds 40] [--scenarios rigid hybrid]``
 """
 from __future__ import annotations
 
@@ -43,7 +43,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--seeds", type=int, default=40)
     ap.add_argument("--first-seed", type=int, default=0)
-    ap.add_argument("--scenarios", nargs="+", default=["rigid", "hybrid", "random"])
+    ap.add_argument("--scenarios", nargs="+", default=["rigid", "hybrid"])
     args = ap.parse_args()
     torch.set_num_threads(1)
     from env_step import cpu_name
