@@ -5,8 +5,6 @@ Needs a GL backend for the reference image: ``MUJOCO_GL=egl .venv/bin/python ben
 from __future__ import annotations
 
 import argparse
-import platform
-import subprocess
 import time
 
 import numpy as np
@@ -15,20 +13,14 @@ import torch
 from pushavoid_trl.envs import make_orchard_env
 
 
-def cpu_name() -> str:
-    try:
-        out = subprocess.run(["lscpu"], capture_output=True, text=True).stdout
-        return next(line.split(":", 1)[1].strip() for line in out.splitlines() if line.startswith("Model name"))
-    except Exception:  # noqa: BLE001 - lscpu missing (macOS): fall back
-        return platform.processor() or "unknown CPU"
-
-
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--steps", type=int, default=30)
     ap.add_argument("--reps", type=int, default=50)
     args = ap.parse_args()
     torch.set_num_threads(1)
+    from env_step import cpu_name  # benchmarks/ is the script's folder, so on sys.path
+
     print(f"CPU: {cpu_name()}")
     print("| scenario, seed | depth error median / p95 | same geom id | ray-cast | EGL depth + seg |")
     print("|---|---|---|---|---|")

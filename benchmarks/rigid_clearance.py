@@ -31,9 +31,7 @@ def best_clearances(scenario: str, seeds: range) -> np.ndarray:
     out = []
     for s in seeds:
         env.set_seed(s)
-        td = env.reset()
-        expert._reset_episode()
-        expert.plan(td["arm", "ee_pos"].double().numpy(), td["info", "fruit_pos"].double().numpy())
+        expert(env.reset())  # its first action plans the episode's approach from the observation pose
         out.append(expert.plan_info["clearance"])
     env.close()
     return np.array(out)

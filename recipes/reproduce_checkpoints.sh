@@ -31,8 +31,9 @@ collect() {  # collect NAME FIRST LAST SCENARIOS: one shard of demos (skipped on
 if [ ! -f "$EXPERT/episodes.csv" ]; then
   # the paper's 600 on `random` (episodes 0-599), then 160 on the four lab families (episodes 600-759, seeds
   # 600-759; the evaluation trials' seeds are SeedSequence hashes, runner.paired_seed), two shards at a time
-  (collect random_0 0 300 "[random]"; collect lab_0 600 680 "[single_flexible,multi_flexible,rigid,hybrid]") &
-  (collect random_1 300 600 "[random]"; collect lab_1 680 760 "[single_flexible,multi_flexible,rigid,hybrid]") &
+  lab="[single_flexible,multi_flexible,rigid,hybrid]"
+  (collect random_0 0 300 "[random]"; collect lab_0 600 680 "$lab") &
+  (collect random_1 300 600 "[random]"; collect lab_1 680 760 "$lab") &
   wait
   $PY recipes/collect_expert.py "+merge=[data/expert/random_0,data/expert/random_1,data/expert/lab_0,data/expert/lab_1]" \
     out_dir="$EXPERT" max_transitions=300000
