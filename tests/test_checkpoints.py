@@ -116,11 +116,11 @@ def test_every_committed_actor_loads_weights_only_as_an_actor_file_of_its_algo(a
     torch.load(path, weights_only=True)
 
 
-# the two actors still committed from before recipes/convert_checkpoints.py rewrote the files (ae_td3, td3 and dqn
-# were retrained since, natively in the new format)
+# the last two actors that recipes/convert_checkpoints.py rewrote (ddpg and sac of git 1383555) are kept in
+# tests/data/converted_actors: every committed actor has been retrained since, natively in the new format
 @pytest.mark.parametrize("algo", ["ddpg", "sac"])
 def test_committed_checkpoints_load_weights_only_and_act_as_before_the_rewrite(algo: str):
-    """tests/data/committed_checkpoint_actions.pt holds each committed actor's actions on 64 seeded
+    """tests/data/committed_checkpoint_actions.pt holds each converted actor's actions on 64 seeded
     observations, recorded from the files as they were before recipes/convert_checkpoints.py rewrote them."""
     import importlib.util
 
@@ -128,7 +128,7 @@ def test_committed_checkpoints_load_weights_only_and_act_as_before_the_rewrite(a
     convert = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(convert)
 
-    path = ROOT / "assets" / "checkpoints" / f"{algo}.pt"
+    path = ROOT / "tests" / "data" / "converted_actors" / f"{algo}.pt"
     saved = load_actor_file(path)
     assert saved["format"] == "pushavoid_trl.actor/1" and saved["algo"] == algo
     assert isinstance(saved["config"], dict)
