@@ -36,7 +36,7 @@ from pushavoid_trl.algorithms.ae_td3 import check_expert_paths
 from pushavoid_trl.distributed import ray_init_config
 from pushavoid_trl.evaluation.metrics import episode_any
 from pushavoid_trl.evaluation.seeding import seed_pipeline
-from pushavoid_trl.pipeline import REPLAY_EXCLUDED_KEYS
+from pushavoid_trl.pipeline import REPLAY_EXCLUDED_KEYS, ROLLOUT_EXCLUDED_KEYS, ExcludeSubtrees
 
 ALGOS = LEARNED
 COLLECTORS = ("single", "multi", "ray")
@@ -151,18 +151,35 @@ def make_env(env_cfg: dict[str, Any]) -> EnvBase:
 
 
 def make_env_fn(cfg: DictConfig, seed: int) -> Callable[[], EnvBase]:
-    """A picklable zero-argument constructor (one env, or a ``ParallelEnv`` of several)."""
+    """A picklable zero-argument constructor of a collector's env (one env, a batched one, or a
+    ``ParallelEnv`` of several), without the subtrees a rollout need not carry (``rollout_env``)."""
     n = int(cfg.collector.envs_per_worker)
     if n == 1:
-        return functools.partial(make_env, env_config(cfg, seed))
+        return functools.partial(rollout_env, env_config(cfg, seed))
     if getattr(resolve_factory(str(cfg.env.factory)), "supports_num_envs", False):
         # the orchard pipeline batches its n envs in this process (env i seeded seed + i)
-        return functools.partial(make_env, {**env_config(cfg, seed), "num_envs": n})
+        return functools.partial(rollout_env, {**env_config(cfg, seed), "num_envs": n})
     return functools.partial(_make_parallel_env, [env_config(cfg, seed + i) for i in range(n)])
 
 
+def rollout_env(env_cfg: dict[str, Any]) -> EnvBase:
+    """``make_env`` without ``pipeline.ROLLOUT_EXCLUDED_KEYS`` (camera frames, the Gaussian map) in its
+    outputs: their transforms keep that state themselves, the replay buffer drops it anyway, and a
+    collector's batch would otherwise hold 2.8 MB of map a frame (about 10 GB peak RSS in a run)."""
+    env = make_env(env_cfg)
+    keys = set(env.observation_spec.keys())
+    drop = [k for k in ROLLOUT_EXCLUDED_KEYS if k in keys]
+    if not drop:
+        return env
+    if isinstance(env, TransformedEnv):
+        env.append_transform(ExcludeSubtrees(*drop))
+        return env
+    return TransformedEnv(env, ExcludeSubtrees(*drop))
+
+
 def _make_parallel_env(env_cfgs: list[dict[str, Any]]) -> EnvBase:
-    return ParallelEnv(len(env_cfgs), [functools.partial(make_env, c) for c in env_cfgs], mp_start_method="spawn")
+    return ParallelEnv(len(env_cfgs), [functools.partial(rollout_env, c) for c in env_cfgs],
+                       mp_start_method="spawn")
 
 
 # --------------------------------------------------------------------------------------------

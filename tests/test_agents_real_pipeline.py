@@ -65,3 +65,37 @@ def test_committed_ae_td3_actor_loads_and_runs_one_evaluation_episode():
     assert r["observation"].shape[-1] == 425 and 1 <= r.shape[0] <= 20
     assert torch.isfinite(r["action"]).all() and r["action"].abs().max() <= 1.0
     assert torch.isfinite(r["next", "reward"]).all()
+
+
+def test_collector_env_drops_the_map_and_camera_and_steps_exactly_as_the_full_env():
+    """A collector's env leaves out ``pipeline.ROLLOUT_EXCLUDED_KEYS`` (the 2.8 MB-a-frame map, the camera
+    frames): their transforms keep that state, so every other key of every step is unchanged."""
+    from tensordict.nn import TensorDictModule  # noqa: F401  (torchrl import order)
+    from torchrl.envs.utils import step_mdp
+
+    from pushavoid_trl.pipeline import ROLLOUT_EXCLUDED_KEYS
+    from recipes import utils
+
+    cfg = compose(["algo=td3", "preset=smoke", "scenario=hybrid", "env.max_steps=25", "collector.envs_per_worker=2",
+                   "progress=false"])
+    full = utils.make_env({**utils.env_config(cfg, 3), "num_envs": 2})
+    lean = utils.make_env_fn(cfg, 3)()
+    gen = torch.Generator().manual_seed(0)
+    tds = [full.reset(), lean.reset()]
+    for step in range(6):
+        action = torch.rand(2, 8, generator=gen) * 2 - 1
+        outs = []
+        for i, env in enumerate((full, lean)):
+            tds[i]["action"] = action.clone()
+            outs.append(env.step(tds[i]))
+            tds[i] = step_mdp(outs[-1])
+        a, b = outs
+        for key in ROLLOUT_EXCLUDED_KEYS:
+            assert key in a.keys() and key in a["next"].keys()
+            assert key not in b.keys() and key not in b["next"].keys(), key
+        kept = set(b.keys(True, True))
+        assert kept and kept <= set(a.keys(True, True))
+        for key in kept:
+            assert torch.equal(a[key], b[key]), (step, key)
+    full.close()
+    lean.close()

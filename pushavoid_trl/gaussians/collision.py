@@ -334,12 +334,25 @@ def select_near_capsules(
     n = mean.shape[-2]
     if valid.dtype != torch.bool:
         raise TypeError(f"gaussians valid must be bool, got {valid.dtype}")
-    u = b - a  # (..., Cap, 3)
-    w = mean.unsqueeze(-3) - a.unsqueeze(-2)  # (..., Cap, N, 3)
-    uu = (u * u).sum(-1, keepdim=True).clamp_min(1e-20)  # (..., Cap, 1)
-    t = ((w * u.unsqueeze(-2)).sum(-1) / uu).clamp(0.0, 1.0)  # (..., Cap, N)
-    dist = (w - t.unsqueeze(-1) * u.unsqueeze(-2)).norm(dim=-1)
-    reach = envelope_reach(cov, radius, k=k, inflation=inflation)  # (..., Cap, N)
-    slack = (dist - spread.unsqueeze(-1) - reach).amin(-2)  # (..., N)
-    ok = valid & (sem[..., class_index] > threshold) & (slack <= 0)
+    lead = valid.shape[:-1]
+    cap = a.shape[-2]
+    cls = valid & (sem[..., class_index] > threshold)
+    if opacity is not None:
+        cls = cls & (opacity >= min_opacity)
+    # The slack only matters for the class Gaussians (the rest are masked below), and a map holds a few
+    # hundred of them in 16,384 slots: compute it on those alone, gathered flat over the batch.
+    B = max(1, int(torch.Size(lead).numel()))
+    bi, ni = cls.reshape(B, n).nonzero(as_tuple=True)
+    a_f = a.expand(*lead, cap, 3).reshape(B, cap, 3).index_select(0, bi)  # (M, Cap, 3)
+    u = b.expand(*lead, cap, 3).reshape(B, cap, 3).index_select(0, bi) - a_f
+    w = mean.reshape(B, n, 3)[bi, ni].unsqueeze(-2) - a_f  # (M, Cap, 3)
+    uu = (u * u).sum(-1).clamp_min(1e-20)  # (M, Cap)
+    t = ((w * u).sum(-1) / uu).clamp(0.0, 1.0)
+    dist = (w - t.unsqueeze(-1) * u).norm(dim=-1)
+    reach = envelope_reach(cov.reshape(B, n, 3, 3)[bi, ni], radius, k=k, inflation=inflation).transpose(0, 1)
+    sp = spread.expand(*lead, cap).reshape(B, cap).index_select(0, bi)
+    slack = torch.full((B, n), float("inf"), dtype=mean.dtype, device=mean.device)
+    slack[bi, ni] = (dist - sp - reach).amin(-1)
+    slack = slack.reshape(*lead, n)
+    ok = cls & (slack <= 0)
     return _gather_smallest(slack, ok, mean, cov, opacity, min_opacity, max_count, n, adaptive)
