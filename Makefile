@@ -20,7 +20,7 @@ $(STAMP): pyproject.toml
 # The main job: evaluate the committed checkpoints (assets/checkpoints/) and the planners on the paper's four
 # lab scenarios, print Table 3 / pooled tables, write figure12.png and videos under runs/evaluate/.
 # The paper's protocol: 20 paired trials per scenario and method; the learned methods' episodes run batched
-# (envs_per_worker=8 in recipes/conf/evaluate.yaml), two worker processes; only the reference method (AE-TD3) is
+# (envs_per_worker=10 in recipes/conf/evaluate.yaml), two worker processes; only the reference method (AE-TD3) is
 # filmed (a filmed episode runs on its own unbatched env). ARGS="trials=5" is a quick look, ARGS="video=true" films all.
 RUN_DEFAULTS := trials=20 workers=2 "video=[ae_td3]"
 run: setup

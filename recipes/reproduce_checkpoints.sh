@@ -8,7 +8,8 @@
 #      ae_td3 -> ddpg and bc -> td3 -> dqn -> sac (AE-TD3 runs the same BC
 #      pre-training itself, so it need not wait for bc), the same frame budget (FRAMES) for
 #      every agent, each run resumable (rerun this script: finished runs are skipped, a killed run continues
-#      from its checkpoint; ONLY="bc ae_td3" limits a rerun to those agents), each keeping its best evaluated
+#      from its checkpoint, and a larger FRAMES extends finished runs from their last checkpoint;
+#      ONLY="bc ae_td3" limits a rerun to those agents), each keeping its best evaluated
 #      actor (eval.keep_best: best_actor.pt, the starting actor included);
 #   4. the actors copied to assets/checkpoints/ and their table and training curves written.
 # Every run batches its 8 envs in one process (collector.envs_per_worker=8) with one torch thread.
@@ -43,9 +44,15 @@ common=(preset=cpu scenario=$SCENARIO seed=0 num_threads=1 progress=false resume
         collector.envs_per_worker=8 train.total_frames=$FRAMES eval.keep_best=true
         eval.interval_frames=10000 eval.episodes=10 checkpoint.interval_frames=10000)
 ONLY=${ONLY:-bc ae_td3 td3 dqn ddpg sac}
-train() {  # train ALGO [extra overrides...]: skipped once <run_dir>/actor.pt exists
+trained_frames() {  # frames behind <run_dir>/actor.pt (-1: none yet)
+  [ -f "$1/actor.pt" ] || { echo -1; return; }
+  $PY -c "import sys, torch; print(torch.load(sys.argv[1], weights_only=True)['counters']['frames'])" "$1/actor.pt"
+}
+train() {  # train ALGO [extra overrides...]: skipped once its actor.pt holds FRAMES (bc: once it exists); a run
+  # that finished with fewer frames resumes from its last checkpoint up to FRAMES
   local algo=$1; shift
-  [ -f "$RUNS/$algo/actor.pt" ] && return 0
+  local done_frames; done_frames=$(trained_frames "$RUNS/$algo")
+  if [ "$done_frames" -ge 0 ] && { [ "$algo" = bc ] || [ "$done_frames" -ge "$FRAMES" ]; }; then return 0; fi
   case $algo in bc|ae_td3) set -- "algo.bc.expert_path=$EXPERT" "$@" ;; esac
   $PY -m recipes.train algo=$algo run_dir="$RUNS/$algo" "${common[@]}" "$@" > "$RUNS/$algo.log" 2>&1
 }

@@ -8,7 +8,8 @@ alpha: 0.05
 time_basis: localized                          # localized | harvested (see evaluation/metrics.py)
 max_steps: 600
 workers: 1                                     # >1: episodes in parallel workers
-envs_per_worker: 8                             # learned methods' episodes (no video) batched N envs a process; 1 = one env each
+envs_per_worker: 10                            # learned methods' episodes (no video) batched N envs a process; 1 = one env each.
+                                               # 10: the 20 trials of a (method, scenario) fill two waves (8 left a third, half-empty one)
 backend: process                               # process (spawned local processes) | ray (Ray tasks)
 ray_address: null                              # backend=ray: null = a local Ray instance, else the cluster
 video: true                                    # film trial 0 of each scenario: true (every method), false, or [methods]
