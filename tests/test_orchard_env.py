@@ -292,3 +292,15 @@ def test_make_orchard_env_injects_its_entities_into_the_task():
         HarvestTask("rigid", entities=ents)
     with pytest.raises(ValueError, match="camera_width"):
         HarvestTask("rigid", camera_width=32, entities=make_entities())
+
+
+def test_every_entry_point_names_an_unknown_scenario_before_building_anything():
+    import pushavoid_trl
+    from pushavoid_trl.envs.orchard.task import HarvestTask
+
+    for build in (lambda: sc.sample_scene("orchard", np.random.RandomState(0)),
+                  lambda: HarvestTask(scenario="orchard"),
+                  lambda: make_orchard_env("orchard"),
+                  lambda: pushavoid_trl.make_env("orchard", 0, num_envs=2)):
+        with pytest.raises(ValueError, match=r"unknown scenario 'orchard'; expected one of .*'lab'"):
+            build()

@@ -15,7 +15,7 @@ from torchrl.envs import EnvBase
 from torchrl.envs.libs.dm_control import DMControlWrapper
 
 from pushavoid_trl.envs.orchard.entities import make_entities
-from pushavoid_trl.envs.orchard.scenarios import SCENE_SOURCES
+from pushavoid_trl.envs.orchard.scenarios import check_scenario
 from pushavoid_trl.envs.orchard.task import HarvestTask, RewardConfig
 from pushavoid_trl.kinematics import OPEN
 
@@ -112,8 +112,7 @@ def make_orchard_env(scenario: str = "random", seed: int = 0, max_steps: int = M
     camera's (``camera_width``, ``camera_height``, ``camera_backend``), which go to ``make_entities``: the
     entities are built here and handed to the task, as dm_control's manipulation tasks receive theirs.
     """
-    if scenario not in SCENE_SOURCES:
-        raise ValueError(f"unknown scenario {scenario!r}; expected one of {SCENE_SOURCES}")
+    check_scenario(scenario)
     if not isinstance(max_steps, int) or max_steps <= 0:
         raise ValueError(f"max_steps must be a positive int, got {max_steps!r}")
     if isinstance(reward, dict):

@@ -164,11 +164,17 @@ def _visible_rigid_near_path(rng: np.random.RandomState, trunk: np.ndarray, frui
     raise RuntimeError(f"no visible rigid branch found in {tries} draws for fruit at {fruit}")
 
 
+def check_scenario(name: str) -> str:
+    """``name`` if an env accepts it (a family or a mixture), else the error every entry point raises."""
+    if name not in SCENE_SOURCES:
+        raise ValueError(f"unknown scenario {name!r}; expected one of {SCENE_SOURCES}")
+    return name
+
+
 def sample_scene(name: str, rng: np.random.RandomState) -> Scene:
     """Sample a scene of scenario ``name`` from ``rng`` (the env's seeded random state). A mixture
     (``MIXTURES``) first draws its family from ``rng``; the scene's ``name`` is that family."""
-    if name not in SCENE_SOURCES:
-        raise ValueError(f"unknown scenario {name!r}; expected one of {SCENE_SOURCES}")
+    check_scenario(name)
     if name in MIXTURES:
         family = MIXTURES[name]
         name = family[rng.randint(len(family))]

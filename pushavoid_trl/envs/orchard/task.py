@@ -112,8 +112,7 @@ class HarvestTask(composer.Task):
         """``entities`` are the task's arm, gripper, camera, tree, bin and fruit (``make_orchard_env`` builds them
         with :func:`make_entities`); without them the task builds its own from ``camera_*`` (defaults
         ``EYE_IN_HAND``, ray-cast backend). Camera options go to the factory, so they are refused with entities."""
-        if scenario not in sc.SCENE_SOURCES:
-            raise ValueError(f"unknown scenario {scenario!r}; expected one of {sc.SCENE_SOURCES}")
+        sc.check_scenario(scenario)
         if isinstance(severe_entrapment_s, bool) or not isinstance(severe_entrapment_s, (int, float)) \
                 or not math.isfinite(severe_entrapment_s) or severe_entrapment_s <= 0:
             raise ValueError(f"severe_entrapment_s must be a finite number of seconds > 0, got {severe_entrapment_s!r}")
