@@ -98,6 +98,11 @@ def train(cfg: DictConfig) -> dict:
         print(f"resumed from {ckpt}: frames={counters['frames']} updates={counters['updates']} "
               f"episodes={counters['episodes']} buffer={len(replay_buffer)}", flush=True)
     counters["process_start_frames"] = counters["frames"]
+    # the code that trained the actor: the revision of every process of the run, with the frame it started at
+    # (read now, not when a file is saved, so a commit made while the run trains is not named)
+    revision = ckpt_io.git_revision()
+    history["git_revisions"] = [*history.get("git_revisions", []),
+                                {"from_frames": int(counters["frames"]), "git_revision": revision}]
 
     logger = utils.make_logger(cfg, run_dir)
 
@@ -113,7 +118,8 @@ def train(cfg: DictConfig) -> dict:
 
     def save_actor(path: Path, ev: dict) -> None:
         ckpt_io.save_actor(path, agent.actor.state_dict(), algo=algo, config=OmegaConf.to_container(cfg, resolve=True),
-                           git_revision=ckpt_io.git_revision(), counters=dict(counters), final_eval=ev)
+                           git_revision=revision, git_revisions=list(history["git_revisions"]),
+                           counters=dict(counters), final_eval=ev)
 
     def keep_if_best(ev: dict) -> None:
         """eval.keep_best: the actor with the best held-out (success, return) so far, the starting actor

@@ -98,3 +98,9 @@ def test_resume_after_sigkill_continues_counters_buffer_and_optimisers(tmp_path:
     # BC pre-training ran once: its log has the single row written at step 0
     rows = (run_dir / "logs" / "ae_td3" / "scalars" / "pretrain" / "bc_error.csv").read_text().splitlines()
     assert len(rows) == 1
+    # the actor names the code of both processes, each with the frame it started from
+    from pushavoid_trl.checkpoint import git_revision, load_actor_file
+
+    actor = load_actor_file(run_dir / "actor.pt")
+    assert [r["from_frames"] for r in actor["git_revisions"]] == [0, frames]
+    assert actor["git_revision"] == actor["git_revisions"][-1]["git_revision"] == git_revision()
