@@ -3,8 +3,7 @@ from __future__ import annotations
 
 from typing import Any, Literal
 
-from torchrl.data import Composite
-from torchrl.envs import ActionMask, ExcludeTransform, InitTracker, RewardSum, StepCounter, TransformedEnv
+from torchrl.envs import ActionMask, InitTracker, RewardSum, StepCounter, TransformedEnv
 
 from pushavoid_trl.gaussians import GaussianMapConfig, RenderConfig
 from pushavoid_trl.perception.segmenter import SegmenterNoise
@@ -21,20 +20,6 @@ HEAVY_KEYS = REPLAY_EXCLUDED_KEYS  # the earlier name
 # 16,384-slot map alone is 2.8 MB a frame (``gaussians`` and ``next/gaussians``), so a 1,000-frame batch held
 # about 3 GB of it before the replay buffer's exclusion ran.
 ROLLOUT_EXCLUDED_KEYS = ("camera", "gaussians")
-
-
-class ExcludeSubtrees(ExcludeTransform):
-    """``ExcludeTransform`` for whole subtrees (``"gaussians"``, not its leaves): torchrl's spec transform looks
-    the excluded keys up among the spec's leaves only and raises for a sub-``Composite``, while its ``_call`` and
-    ``_reset`` already drop the subtree (``TensorDict.exclude``)."""
-
-    def transform_output_spec(self, output_spec: Composite) -> Composite:
-        obs = output_spec["full_observation_spec"]
-        for key in self.excluded_keys:
-            if key not in obs.keys(True):
-                raise KeyError(f"ExcludeSubtrees: {key!r} is not among the env's observations")
-            del obs[key]
-        return output_spec
 
 
 def make_env(

@@ -36,7 +36,8 @@ from pushavoid_trl.algorithms.ae_td3 import check_expert_paths
 from pushavoid_trl.distributed import ray_init_config
 from pushavoid_trl.evaluation.metrics import episode_any
 from pushavoid_trl.evaluation.seeding import seed_pipeline
-from pushavoid_trl.pipeline import REPLAY_EXCLUDED_KEYS, ROLLOUT_EXCLUDED_KEYS, ExcludeSubtrees
+from pushavoid_trl.pipeline import REPLAY_EXCLUDED_KEYS, ROLLOUT_EXCLUDED_KEYS
+from pushavoid_trl.transforms import ExcludeSubtrees
 
 ALGOS = LEARNED
 COLLECTORS = ("single", "multi", "ray")

@@ -1,4 +1,5 @@
 """TorchRL transforms of the pipeline."""
+from pushavoid_trl.transforms.exclude import ExcludeSubtrees
 from pushavoid_trl.transforms.gripper_mask import GripperNoOpMask
 from pushavoid_trl.transforms.perception import (
     PROPRIO_DIM,
@@ -11,6 +12,7 @@ from pushavoid_trl.transforms.perception import (
 )
 
 __all__ = [
+    "ExcludeSubtrees",
     "GripperNoOpMask",
     "PROPRIO_DIM",
     "PROPRIO_SLOTS",
