@@ -11,7 +11,8 @@
 #      from its checkpoint, and a larger FRAMES extends finished runs from their last checkpoint;
 #      ONLY="bc ae_td3" limits a rerun to those agents), each keeping its best evaluated
 #      actor (eval.keep_best: best_actor.pt, the starting actor included);
-#   4. the actors copied to assets/checkpoints/ and their table and training curves written.
+#   4. AE-TD3's shipped actor chosen on 80 validation trials between its starting actor and keep_best's (below);
+#   5. the actors copied to assets/checkpoints/ and their table and training curves written.
 # Every run batches its 8 envs in one process (collector.envs_per_worker=8) with one torch thread.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -64,10 +65,28 @@ lane() { for a in "$@"; do [[ " $ONLY " == *" $a "* ]] && train $a "${extra[@]}"
 (extra=(); lane bc td3 dqn sac) &
 wait
 
+# AE-TD3's pick. keep_best ranks actors on 10 held-out episodes (standard error ~0.15): session 6's keep_best
+# actor (0.7 there, against 0.6 at the start) harvested 42/80 validation trials, its starting actor 55/80. So the
+# shipped file is the better of the two on 80 validation trials (evaluate seed=1: paired scenes disjoint from
+# make run's seed=0), the starting actor on a tie.
+harvests() { $PY -c "import csv, sys; print(sum(r['harvested'] == 'True' for r in csv.DictReader(open(sys.argv[1]))))" "$1"; }
+ae_pick="$RUNS/ae_td3/best_actor.pt"
+if [[ " $ONLY " == *" ae_td3 "* ]] && [ -f "$RUNS/ae_td3/start_actor.pt" ] && [ -f "$ae_pick" ]; then
+  for c in start best; do
+    [ -f "$RUNS/validation/ae_td3_$c/records.csv" ] || $PY recipes/evaluate.py methods=[ae_td3] reference=ae_td3 seed=1 \
+      trials=20 video=false workers=2 checkpoints.ae_td3="$RUNS/ae_td3/${c}_actor.pt" \
+      run_dir="$RUNS/validation/ae_td3_$c" > "$RUNS/validation_ae_td3_$c.log" 2>&1
+  done
+  if [ "$(harvests "$RUNS/validation/ae_td3_start/records.csv")" -ge "$(harvests "$RUNS/validation/ae_td3_best/records.csv")" ]; then
+    ae_pick="$RUNS/ae_td3/start_actor.pt"
+  fi
+fi
+
 curves=()
 for a in bc ae_td3 td3 dqn ddpg sac; do
   if [ -f "$RUNS/$a/actor.pt" ]; then
     best="$RUNS/$a/best_actor.pt"; [ -f "$best" ] || best="$RUNS/$a/actor.pt"
+    [ $a = ae_td3 ] && best="$ae_pick"
     cp "$best" assets/checkpoints/$a.pt
     [ $a = bc ] || curves+=("$RUNS/$a")
   fi

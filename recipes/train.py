@@ -166,6 +166,7 @@ def train(cfg: DictConfig) -> dict:
             and history.get("best_score") is None and int(cfg.eval.episodes) > 0:
         start = utils.evaluate(cfg, eval_env, agent.eval_policy)  # the actor the online phase starts from
         log({f"eval/{k}": v for k, v in start.items()}, 0)
+        save_actor(run_dir / "start_actor.pt", start)  # kept whatever wins later: a candidate for validation
         keep_if_best(start)
         checkpoint()
 

@@ -203,6 +203,9 @@ def test_keep_best_writes_the_best_evaluated_actor_the_starting_one_included(tmp
     saved = torch.load(run / "best_actor.pt", weights_only=True)
     assert saved["counters"]["frames"] == best[0]
     assert (saved["final_eval"]["success"], saved["final_eval"]["return"]) == pytest.approx((best[1], best[2]))
+    # the starting actor is kept on its own too, whatever wins later (a candidate for validation)
+    start = torch.load(run / "start_actor.pt", weights_only=True)
+    assert start["counters"]["frames"] == 0 and start["final_eval"]["success"] == pytest.approx(evals[0][1])
 
 
 def test_final_eval_reuses_the_periodic_eval_run_at_the_same_frame(tmp_path: Path, expert_path: Path, monkeypatch):
