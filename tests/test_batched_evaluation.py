@@ -10,7 +10,8 @@ import torch
 
 from pushavoid_trl.evaluation import runner
 from pushavoid_trl.evaluation.methods import load_policy as _REAL_LOAD_POLICY
-from pushavoid_trl.evaluation.runner import EpisodeSpec, check_config, make_jobs, orchard_episode, orchard_episodes
+from pushavoid_trl.evaluation.runner import (EpisodeSpec, check_config, dispatch_order, make_jobs, orchard_episode,
+                                             orchard_episodes)
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -115,6 +116,20 @@ def test_jobs_batch_learned_episodes_without_video_and_keep_the_rest_single():
     two = [_spec(t, 5, m) for t in range(5) for m in ("td3", "ae_td3")]
     jobs = make_jobs(two, "f:g", envs_per_worker=3, workers=2)
     assert [(j[1][0].method, len(j[1]), j[2]) for j in jobs] == [("td3", 5, 3), ("ae_td3", 5, 3)]
+
+
+def test_dispatch_sends_the_longest_jobs_first_batched_then_filmed_then_planners():
+    specs = ([_spec(t, 5, "rrt_connect") for t in range(3)] + [_spec(t, 5, "td3", video=t == 0) for t in range(7)]
+             + [_spec(t, 5, "ae_td3", video=t == 0) for t in range(4)])
+    jobs = make_jobs(specs, "f:g", envs_per_worker=8, workers=2)
+    order = dispatch_order(jobs)
+    assert sorted(map(id, order)) == sorted(map(id, jobs))  # the same jobs, reordered
+    kinds = [("batched", len(j[1])) if j[2] is not None else ("video" if j[1][0].record_video else "single", 1)
+             for j in order]
+    assert kinds == [("batched", 6), ("batched", 3), ("video", 1), ("video", 1),
+                     ("single", 1), ("single", 1), ("single", 1)]
+    assert [j[1][0].method for j in order if j[2] is not None] == ["td3", "ae_td3"]
+    assert [j[1][0].trial for j in order if j[2] is None and not j[1][0].record_video] == [0, 1, 2]  # stable
 
 
 def test_run_evaluation_writes_the_same_records_batched_as_one_env_per_episode(tmp_path):

@@ -189,6 +189,19 @@ def make_jobs(specs: Sequence[EpisodeSpec], fn_path: str, envs_per_worker: int, 
     return [j for _, j in sorted(singles + batched, key=lambda t: t[0])]
 
 
+def dispatch_order(jobs: Sequence[Job]) -> list[Job]:
+    """Longest jobs first, so that no worker is left running a long job alone at the end (LPT scheduling): the
+    batched jobs by number of episodes, then the filmed single episodes (unbatched, rendered), then the rest (the
+    planners' short episodes), each group in its original order. Only the dispatch changes: outcomes go back to
+    spec order."""
+    def rank(job: Job) -> tuple[int, int]:
+        _, specs, num_envs = job
+        if num_envs is not None:
+            return 0, -len(specs)
+        return (1, 0) if any(s.record_video for s in specs) else (2, 0)
+    return sorted(jobs, key=rank)  # stable
+
+
 def _checked(out: EpisodeOutcome, spec: EpisodeSpec) -> EpisodeOutcome:
     r = out.record
     if (r.method, r.scenario, r.seed) != (spec.method, spec.scenario, spec.seed):
@@ -271,7 +284,7 @@ def run_evaluation(cfg: Mapping, run_dir: str | Path, episode_fn: EpisodeFn | No
         raise ValueError(f"backend={backend!r}; expected 'process' or 'ray'")
     # batching is orchard_episode's, on a batched env: a custom episode function keeps one call per spec
     default_fn = episode_fn is None and fn_path == DEFAULT_EPISODE_FN
-    jobs = make_jobs(specs, fn_path, int(cfg.get("envs_per_worker", 1)) if default_fn else 1, workers)
+    jobs = dispatch_order(make_jobs(specs, fn_path, int(cfg.get("envs_per_worker", 1)) if default_fn else 1, workers))
     if episode_fn is not None:
         for spec in specs:
             outcomes.append(_checked(episode_fn(spec), spec))
