@@ -208,6 +208,39 @@ def test_swept_selection_is_lossless_for_the_capsule_test():
         assert int(n_found) < int(rigid.sum())  # and it did filter
 
 
+def test_swept_selection_equals_the_slack_computed_over_every_slot():
+    """select_near_capsules computes its slack on the class Gaussians only: the same selection, bit for bit, as
+    the expression over all slots x capsules (batched maps, both inflations, with and without opacity)."""
+    from pushavoid_trl.gaussians.collision import _gather_smallest, envelope_reach, select_near_capsules
+
+    gen = torch.Generator().manual_seed(3)
+    B, N, cap = 3, 500, 5
+    selected = 0
+    for trial in range(6):
+        mean = torch.rand(B, N, 3, generator=gen)
+        cov = _random_cov(gen, B * N, 0.002, 0.03).float().reshape(B, N, 3, 3)
+        sem = torch.softmax(torch.randn(B, N, 4, generator=gen) * 3, -1)
+        valid = torch.rand(B, N, generator=gen) < 0.3
+        a = torch.rand(B, cap, 3, generator=gen)
+        b = a + torch.randn(B, cap, 3, generator=gen) * 0.2
+        r, spread = torch.rand(cap, generator=gen) * 0.05, torch.rand(B, cap, generator=gen) * 0.05
+        opacity = torch.rand(B, N, generator=gen) if trial % 2 else None
+        inflation = "outer" if trial % 3 else "additive"
+        u = b - a  # the expression over every slot, as the prefilter was first written
+        w = mean.unsqueeze(-3) - a.unsqueeze(-2)
+        t = ((w * u.unsqueeze(-2)).sum(-1) / (u * u).sum(-1, keepdim=True).clamp_min(1e-20)).clamp(0.0, 1.0)
+        dist = (w - t.unsqueeze(-1) * u.unsqueeze(-2)).norm(dim=-1)
+        slack = (dist - spread.unsqueeze(-1) - envelope_reach(cov, r, inflation=inflation)).amin(-2)
+        ok = valid & (sem[..., 3] > 0.2) & (slack <= 0)
+        want = _gather_smallest(slack, ok, mean, cov, opacity, 0.4, 16, N, False)
+        got = select_near_capsules(mean, cov, sem, valid, a, b, r, spread, max_count=16, inflation=inflation,
+                                   threshold=0.2, opacity=opacity, min_opacity=0.4)
+        for x, y in zip(want, got):
+            assert torch.equal(x, y)
+        selected += int(want[2].sum())
+    assert selected > 0  # not vacuous
+
+
 def test_adaptive_slots_keep_every_qualifying_gaussian():
     gen = torch.Generator().manual_seed(6)
     N = 300
