@@ -131,11 +131,11 @@ def env_config(cfg: DictConfig, seed: int) -> dict[str, Any]:
     return env_cfg
 
 
-def make_env(env_cfg: dict[str, Any]) -> EnvBase:
-    """Build one env from the factory and add the bookkeeping transforms it may lack.
-
-    Module-level and fed a plain dict so that ``ParallelEnv``/``MultiSyncCollector`` can pickle it.
-    """
+def make_env(env_cfg: dict[str, Any], rollout: bool = False) -> EnvBase:
+    """Build one env from the factory and add the bookkeeping transforms it may lack (module-level and fed a plain
+    dict, so that ``ParallelEnv``/``MultiSyncCollector`` can pickle it). ``rollout``: a collector's env, without
+    ``pipeline.ROLLOUT_EXCLUDED_KEYS`` (camera frames, the map: their transforms keep that state, and a collected
+    batch would otherwise carry 2.8 MB of map a frame, ~10 GB peak RSS in a run)."""
     env = resolve_factory(env_cfg["factory"])(OmegaConf.create(env_cfg))
     keys = set(env.observation_spec.keys(True, True))
     transforms = []
@@ -145,6 +145,8 @@ def make_env(env_cfg: dict[str, Any]) -> EnvBase:
         transforms.append(RewardSum())
     if "is_init" not in keys:
         transforms.append(InitTracker())  # the OU noise resets on it
+    drop = [k for k in ROLLOUT_EXCLUDED_KEYS if k in env.observation_spec.keys()] if rollout else []
+    transforms += [ExcludeSubtrees(*drop)] if drop else []
     if transforms:
         env = TransformedEnv(env, Compose(*transforms))
     env.set_seed(int(env_cfg["seed"]))
@@ -153,34 +155,18 @@ def make_env(env_cfg: dict[str, Any]) -> EnvBase:
 
 def make_env_fn(cfg: DictConfig, seed: int) -> Callable[[], EnvBase]:
     """A picklable zero-argument constructor of a collector's env (one env, a batched one, or a
-    ``ParallelEnv`` of several), without the subtrees a rollout need not carry (``rollout_env``)."""
+    ``ParallelEnv`` of several), without the subtrees a rollout need not carry (``make_env(rollout=True)``)."""
     n = int(cfg.collector.envs_per_worker)
     if n == 1:
-        return functools.partial(rollout_env, env_config(cfg, seed))
+        return functools.partial(make_env, env_config(cfg, seed), rollout=True)
     if getattr(resolve_factory(str(cfg.env.factory)), "supports_num_envs", False):
         # the orchard pipeline batches its n envs in this process (env i seeded seed + i)
-        return functools.partial(rollout_env, {**env_config(cfg, seed), "num_envs": n})
+        return functools.partial(make_env, {**env_config(cfg, seed), "num_envs": n}, rollout=True)
     return functools.partial(_make_parallel_env, [env_config(cfg, seed + i) for i in range(n)])
 
 
-def rollout_env(env_cfg: dict[str, Any]) -> EnvBase:
-    """``make_env`` without ``pipeline.ROLLOUT_EXCLUDED_KEYS`` (camera frames, the Gaussian map) in its
-    outputs: their transforms keep that state themselves, the replay buffer drops it anyway, and a
-    collector's batch would otherwise hold 2.8 MB of map a frame (about 10 GB peak RSS in a run)."""
-    env = make_env(env_cfg)
-    keys = set(env.observation_spec.keys())
-    drop = [k for k in ROLLOUT_EXCLUDED_KEYS if k in keys]
-    if not drop:
-        return env
-    if isinstance(env, TransformedEnv):
-        env.append_transform(ExcludeSubtrees(*drop))
-        return env
-    return TransformedEnv(env, ExcludeSubtrees(*drop))
-
-
 def _make_parallel_env(env_cfgs: list[dict[str, Any]]) -> EnvBase:
-    return ParallelEnv(len(env_cfgs), [functools.partial(rollout_env, c) for c in env_cfgs],
-                       mp_start_method="spawn")
+    return ParallelEnv(len(env_cfgs), [functools.partial(make_env, c, rollout=True) for c in env_cfgs], mp_start_method="spawn")
 
 
 # --------------------------------------------------------------------------------------------
