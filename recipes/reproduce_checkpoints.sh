@@ -68,12 +68,13 @@ wait
 # AE-TD3's pick. keep_best ranks actors on 10 held-out episodes (standard error ~0.15): session 6's keep_best
 # actor (0.7 there, against 0.6 at the start) harvested 42/80 validation trials, its starting actor 55/80. So the
 # shipped file is the better of the two on 80 validation trials (evaluate seed=1: paired scenes disjoint from
-# make run's seed=0), the starting actor on a tie.
+# make run's seed=0), the starting actor on a tie. It runs whatever ONLY says (the copy below copies every run), and
+# a validation is redone once its actor file is newer than its records (an extended run's new best).
 harvests() { $PY -c "import csv, sys; print(sum(r['harvested'] == 'True' for r in csv.DictReader(open(sys.argv[1]))))" "$1"; }
 ae_pick="$RUNS/ae_td3/best_actor.pt"
-if [[ " $ONLY " == *" ae_td3 "* ]] && [ -f "$RUNS/ae_td3/start_actor.pt" ] && [ -f "$ae_pick" ]; then
+if [ -f "$RUNS/ae_td3/start_actor.pt" ] && [ -f "$ae_pick" ]; then
   for c in start best; do
-    [ -f "$RUNS/validation/ae_td3_$c/records.csv" ] || $PY recipes/evaluate.py methods=[ae_td3] reference=ae_td3 seed=1 \
+    [ "$RUNS/validation/ae_td3_$c/records.csv" -nt "$RUNS/ae_td3/${c}_actor.pt" ] || $PY recipes/evaluate.py methods=[ae_td3] reference=ae_td3 seed=1 \
       trials=20 video=false workers=2 checkpoints.ae_td3="$RUNS/ae_td3/${c}_actor.pt" \
       run_dir="$RUNS/validation/ae_td3_$c" > "$RUNS/validation_ae_td3_$c.log" 2>&1
   done
