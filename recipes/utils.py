@@ -145,7 +145,7 @@ def make_env(env_cfg: dict[str, Any], rollout: bool = False) -> EnvBase:
         transforms.append(RewardSum())
     if "is_init" not in keys:
         transforms.append(InitTracker())  # the OU noise resets on it
-    drop = [k for k in ROLLOUT_EXCLUDED_KEYS if k in env.observation_spec.keys()] if rollout else []
+    drop = [k for k in ROLLOUT_EXCLUDED_KEYS if rollout and any(isinstance(x, tuple) and x[0] == k for x in keys)]
     transforms += [ExcludeSubtrees(*drop)] if drop else []
     if transforms:
         env = TransformedEnv(env, Compose(*transforms))

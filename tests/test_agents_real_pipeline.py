@@ -70,7 +70,6 @@ def test_committed_ae_td3_actor_loads_and_runs_one_evaluation_episode():
 def test_collector_env_drops_the_map_and_camera_and_steps_exactly_as_the_full_env():
     """A collector's env leaves out ``pipeline.ROLLOUT_EXCLUDED_KEYS`` (the 2.8 MB-a-frame map, the camera
     frames): their transforms keep that state, so every other key of every step is unchanged."""
-    from tensordict.nn import TensorDictModule  # noqa: F401  (torchrl import order)
     from torchrl.envs.utils import step_mdp
 
     from pushavoid_trl.pipeline import ROLLOUT_EXCLUDED_KEYS

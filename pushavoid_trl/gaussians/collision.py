@@ -354,5 +354,5 @@ def select_near_capsules(
     slack = torch.full((B, n), float("inf"), dtype=mean.dtype, device=mean.device)
     slack[bi, ni] = (dist - sp - reach).amin(-1)
     slack = slack.reshape(*lead, n)
-    ok = cls & (slack <= 0)
-    return _gather_smallest(slack, ok, mean, cov, opacity, min_opacity, max_count, n, adaptive)
+    ok = cls & (slack <= 0)  # the opacity filter is already in cls
+    return _gather_smallest(slack, ok, mean, cov, None, min_opacity, max_count, n, adaptive)
