@@ -23,7 +23,7 @@ import pushavoid_trl
 from pushavoid_trl.envs import make_orchard_env
 from pushavoid_trl.envs.orchard.scenarios import SCENARIOS
 from pushavoid_trl.evaluation.seeding import seed_pipeline
-from pushavoid_trl.modules.expert import PushAndGraspExpert
+from pushavoid_trl.modules.expert import ExpertConfig, PushAndGraspExpert
 from pushavoid_trl.modules.pilot import ScriptedPilot
 
 
@@ -47,6 +47,7 @@ def run_episode(env, policy, seed: int, max_steps: int = 600) -> dict:
            "rigid": rig, "sim_time": float(nxt["info", "sim_time"]), "wall": time.perf_counter() - t0}
     if isinstance(policy, PushAndGraspExpert):  # the planned path's clearance to rigid geometry (m)
         out["clearance"] = float(policy.plan_info.get("clearance", float("nan")))
+        out["grasp_height"] = float(policy.plan_info.get("candidate", {}).get("e_final", float("nan")))
     return out
 
 
@@ -108,8 +109,11 @@ def main() -> None:
     ap.add_argument("--table", help="print the table and the targets of an --out file and exit")
     ap.add_argument("--shield", default="{}", help="JSON dict of make_env shield_options (full pipeline), "
                     "e.g. '{\"horizon\": 1}', for measuring shield variants")
+    ap.add_argument("--expert", default="{}", help="JSON dict of ExpertConfig fields, e.g. "
+                    "'{\"grasp_heights\": [0, -0.01, 0.01, -0.02, 0.02, -0.03, 0.03]}', for measuring expert variants")
     args = ap.parse_args()
     torch.set_num_threads(1)
+    expert_cfg = ExpertConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in json.loads(args.expert).items()})
     if args.table:
         with open(args.table) as f:
             rows = [json.loads(line) for line in f if line.strip()]
@@ -128,16 +132,18 @@ def main() -> None:
         if args.pipeline == "full":
             env = pushavoid_trl.make_env(name, seed=0, shield=True, action="preference",
                                          shield_options=json.loads(args.shield))
-            policies = {"expert": PushAndGraspExpert(env, action_key="expert_index", pref_key="action")}
+            policies = {"expert": PushAndGraspExpert(env, action_key="expert_index", pref_key="action",
+                                                          config=expert_cfg)}
         else:
             env = make_orchard_env(name, seed=0, render_camera=not args.no_camera)
-            policies = {"expert": PushAndGraspExpert(env)}
+            policies = {"expert": PushAndGraspExpert(env, config=expert_cfg)}
             if not args.no_baseline:
                 policies["pilot"] = ScriptedPilot()
         for label, policy in policies.items():
             rows = []
             for s in seeds:
                 r = {"scenario": name, "policy": label, "seed": s, "pipeline": args.pipeline, "shield": args.shield,
+                     "expert": args.expert,
                      **run_episode(env, policy, s)}
                 rows.append(r)
                 print(json.dumps(r), flush=True)

@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Reproduce assets/checkpoints/*.pt on 2 cores, two heavy processes at a time (docs/agents.md, "Training here"):
-#   1. the paper's 600 expert demonstrations on `random` plus 160 on the four lab families, through the full
-#      pipeline, in shards two at a time, merged into data/expert/mixed;
+#   1. the paper's 600 expert demonstrations on `random` plus 320 on the four lab families, through the full
+#      pipeline, in shards two at a time, merged into data/expert/random600_lab320;
 #   2. bc (AE-TD3's BC pre-training alone: the ladder's BC rung and AE-TD3's starting actor);
 #   3. the online phase on SCENARIO (default `lab`: each episode draws one of the four lab families that make run
 #      evaluates; held-out evals and keep_best on the same mixture), two lanes, one process each:
@@ -19,7 +19,7 @@ cd "$(dirname "$0")/.."
 PY=${PY:-.venv/bin/python}
 export PYTHONPATH=. OMP_NUM_THREADS=1
 FRAMES=${FRAMES:-40000}
-EXPERT=${EXPERT:-data/expert/mixed}
+EXPERT=${EXPERT:-data/expert/random600_lab320}
 RUNS=${RUNS:-runs/train}
 SCENARIO=${SCENARIO:-lab}
 mkdir -p "$RUNS" assets/checkpoints
@@ -31,13 +31,13 @@ collect() {  # collect NAME FIRST LAST SCENARIOS: one shard of demos (skipped on
     > "$RUNS/collect_$1.log" 2>&1
 }
 if [ ! -f "$EXPERT/episodes.csv" ]; then
-  # the paper's 600 on `random` (episodes 0-599), then 160 on the four lab families (episodes 600-759, seeds
-  # 600-759; the evaluation trials' seeds are SeedSequence hashes, runner.paired_seed), two shards at a time
+  # the paper's 600 on `random` (episodes 0-599), then 320 on the four lab families (episodes 600-919, seeds
+  # 600-919; the evaluation trials' seeds are SeedSequence hashes, runner.paired_seed), two shards at a time
   lab="[single_flexible,multi_flexible,rigid,hybrid]"
-  (collect random_0 0 300 "[random]"; collect lab_0 600 680 "$lab") &
-  (collect random_1 300 600 "[random]"; collect lab_1 680 760 "$lab") &
+  (collect random_0 0 300 "[random]"; collect lab320_0 600 760 "$lab") &
+  (collect random_1 300 600 "[random]"; collect lab320_1 760 920 "$lab") &
   wait
-  $PY recipes/collect_expert.py "+merge=[data/expert/random_0,data/expert/random_1,data/expert/lab_0,data/expert/lab_1]" \
+  $PY recipes/collect_expert.py "+merge=[data/expert/random_0,data/expert/random_1,data/expert/lab320_0,data/expert/lab320_1]" \
     out_dir="$EXPERT" max_transitions=300000
 fi
 

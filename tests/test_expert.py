@@ -112,19 +112,19 @@ def test_keys_are_configurable_and_must_differ():
         env.close()
 
 
-@pytest.mark.parametrize("scenario, max_contact_steps", [("rigid", 30), ("hybrid", 30)])
-def test_rigid_contact_stays_rare(scenario, max_contact_steps):
-    """Measured on seeds 0-4: rigid 10 contact steps in all (one episode), hybrid 9 (two episodes), against
-    the pilot's hundreds (it pushes the palm into the branch)."""
+@pytest.mark.parametrize("scenario, max_contact_steps, max_episodes", [("rigid", 0, 0), ("hybrid", 8, 3)])
+def test_rigid_contact_stays_rare(scenario, max_contact_steps, max_episodes):
+    """Measured on seeds 0-4, all five harvested: rigid 0 contact steps; hybrid 7 steps in three episodes (4, 1, 2:
+    the open top finger grazes the rigid branch while the gripper presses on into the fruit, past the planned
+    grasp point), against the pilot's hundreds (it pushes the palm into the branch)."""
     env = make_orchard_env(scenario, seed=0, render_camera=False)
     expert = PushAndGraspExpert(env)
     rows = [_episode(env, expert, s) for s in range(5)]
     env.close()
     contact = sum(r["rigid"] for r in rows)
-    steps = sum(r["steps"] for r in rows)
-    assert sum(r["harvested"] for r in rows) >= 4, rows
-    assert contact <= max_contact_steps and contact / steps < 0.03, rows
-    assert sum(r["rigid"] > 0 for r in rows) <= 2, rows
+    assert all(r["harvested"] for r in rows), rows
+    assert contact <= max_contact_steps, rows
+    assert sum(r["rigid"] > 0 for r in rows) <= max_episodes, rows
 
 
 def test_guide_point_follows_the_paper_construction():
@@ -159,5 +159,26 @@ def test_expert_refuses_batched_input():
         td = env.reset().expand(2).clone()
         with pytest.raises(ValueError, match="one env"):
             PushAndGraspExpert(env, config=ExpertConfig())(td)
+    finally:
+        env.close()
+
+
+@pytest.mark.parametrize("scenario, seeds", [("rigid", (1, 3, 7, 8)), ("hybrid", (0, 2, 3, 4))])
+def test_expert_plans_a_detour_that_clears_the_rigid_branch(scenario, seeds):
+    """Scenes whose best detour cleared the rigid branch by less than the old 1 cm margin with grasp heights up to
+    +-2 cm (through the full pipeline such plans failed against the shield, docs/learning_signal.md): the +-3 cm
+    grasp heights buy each about 1 cm more (the shield's own capsule model, retreat included)."""
+    env = make_orchard_env(scenario, seed=0, render_camera=False)
+    try:
+        narrow = PushAndGraspExpert(env, config=ExpertConfig(grasp_heights=(0.0, -0.01, 0.01, -0.02, 0.02)))
+        expert = PushAndGraspExpert(env)
+        for s in seeds:
+            env.set_seed(s)
+            td = env.reset()
+            narrow(td.clone())
+            expert(td)
+            assert narrow.plan_info["clearance"] < 0.01, (s, narrow.plan_info)
+            assert expert.plan_info["clearance"] >= max(narrow.plan_info["clearance"] + 0.009, 0.009), (s, expert.plan_info)
+            assert abs(expert.plan_info["candidate"]["e_final"]) <= 0.03 + 1e-9
     finally:
         env.close()

@@ -34,7 +34,7 @@ and ``z``):
    goes straight in to the live fruit position, closes until the task reports the grasp, retreats along the
    reverse of its approach (the stem breaks on the pull), flies to the bin drop point and opens.
 6. **Rigid branches** (``rigid``, ``hybrid``, ``random``) are avoided by planning: the push path and a
-   family of detours (pass height -0.133..+0.13 m, rise depth, grasp height offset -0.02..+0.02 m on the
+   family of detours (pass height -0.133..+0.13 m, rise depth, grasp height offset -0.03..+0.03 m on the
    primitive lattice) are checked, retreat included, against the trunk, the rigid branches and the
    neighbour trunks with the robot's bounding capsules (:meth:`ArmKinematics.capsules` at the path's
    closed-form joint configurations). The least-deviating path with ``rigid_margin`` clearance is taken
@@ -80,7 +80,12 @@ class ExpertConfig:
     open_at_sweep: bool = False  # open at the top of the sweep, settle onto the axis open (measured worse)
     open_below: bool = False  # open under the branches and rise into them open (measured worse)
     max_close_steps: int = 12  # closes at the fruit without a grasp: re-open and retry
-    rigid_margin: float = 0.01  # required capsule clearance to rigid geometry (m): covers the 0.01 m staircase
+    rigid_margin: float = 0.015  # required capsule clearance to rigid geometry (m): the 0.01 m staircase plus
+                                 # room for the shield's pad and cache margin (0.01 left rigid/hybrid plans at
+                                 # 1.0-1.3 cm where 1.6-2.4 cm existed, docs/learning_signal.md)
+    grasp_heights: tuple[float, ...] = (0.0, -0.01, 0.01, -0.02, 0.02, -0.03, 0.03)  # grasp offsets above the
+                              # fruit centre (m) a detour may take, on the 0.01 m primitive lattice; +-0.03 still
+                              # grasps (fruit radius 0.035-0.045) and clears the rigid branch by 1-2.4 cm
     lift_back: float = 0.095  # TCP depth (m before the fruit) of the lift: the closed bundle's tip stays in
                               # front of the fruit (0.035 m finger reach + 0.009 m finger radius + 0.045 m fruit)
 
@@ -332,7 +337,7 @@ class PushAndGraspExpert(TensorDictModuleBase):
             over = float(np.clip((g["guide"] - fruit) @ z, cfg.sweep_overshoot, 0.09))
         default = (-b, cfg.lift_back, 0.0, over)
         cands = [default]
-        for e_final in (0.0, -0.01, 0.01, -0.02, 0.02):  # on the 0.01 m primitive lattice through the fruit
+        for e_final in cfg.grasp_heights:
             for e_pass in (-b, -0.10, -0.07, -0.05, -0.03, 0.0, 0.03, 0.05, 0.07, 0.10, 0.13):
                 for d_rise in (cfg.lift_back, cfg.lift_back + 0.03):
                     cands.append((e_pass, d_rise, e_final, over if e_pass <= -0.05 else 0.0))
