@@ -72,7 +72,9 @@ wait
 # a validation is redone once its actor file is newer than its records (an extended run's new best).
 harvests() { $PY -c "import csv, sys; print(sum(r['harvested'] == 'True' for r in csv.DictReader(open(sys.argv[1]))))" "$1"; }
 ae_pick="$RUNS/ae_td3/best_actor.pt"
-if [ -f "$RUNS/ae_td3/start_actor.pt" ] && [ -f "$ae_pick" ]; then
+if [ -f "$RUNS/ae_td3/start_actor.pt" ] && cmp -s "$RUNS/ae_td3/start_actor.pt" "$ae_pick"; then
+  ae_pick="$RUNS/ae_td3/start_actor.pt"  # keep_best kept the start: nothing to choose between
+elif [ -f "$RUNS/ae_td3/start_actor.pt" ] && [ -f "$ae_pick" ]; then
   for c in start best; do
     [ "$RUNS/validation/ae_td3_$c/records.csv" -nt "$RUNS/ae_td3/${c}_actor.pt" ] || $PY recipes/evaluate.py methods=[ae_td3] reference=ae_td3 seed=1 \
       trials=20 video=false workers=2 checkpoints.ae_td3="$RUNS/ae_td3/${c}_actor.pt" \
