@@ -27,7 +27,7 @@ def main() -> None:
                     help="JSON dict of the ExpertConfig fields to compare the defaults with")
     args = ap.parse_args()
     torch.set_num_threads(1)
-    old_cfg = ExpertConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in json.loads(args.old).items()})
+    old_cfg = ExpertConfig.from_mapping(json.loads(args.old))
     env = make_orchard_env(args.scenario, seed=0, render_camera=False)
     old, new = PushAndGraspExpert(env, config=old_cfg), PushAndGraspExpert(env)
     seeds = range(args.first_seed, args.first_seed + args.seeds)

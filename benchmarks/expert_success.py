@@ -113,7 +113,7 @@ def main() -> None:
                     "'{\"grasp_heights\": [0, -0.01, 0.01, -0.02, 0.02, -0.03, 0.03]}', for measuring expert variants")
     args = ap.parse_args()
     torch.set_num_threads(1)
-    expert_cfg = ExpertConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in json.loads(args.expert).items()})
+    expert_cfg = ExpertConfig.from_mapping(json.loads(args.expert))
     if args.table:
         with open(args.table) as f:
             rows = [json.loads(line) for line in f if line.strip()]

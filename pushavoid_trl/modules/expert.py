@@ -89,6 +89,11 @@ class ExpertConfig:
     lift_back: float = 0.095  # TCP depth (m before the fruit) of the lift: the closed bundle's tip stays in
                               # front of the fruit (0.035 m finger reach + 0.009 m finger radius + 0.045 m fruit)
 
+    @classmethod
+    def from_mapping(cls, fields: dict) -> "ExpertConfig":
+        """From parsed JSON or YAML (lists become the tuples the fields hold); an unknown field raises its name."""
+        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in fields.items()})
+
 
 def _unit(v: np.ndarray) -> np.ndarray:
     n = np.linalg.norm(v)
