@@ -22,6 +22,15 @@ steps executed it: such a folder trains BC (``algo.bc.dagger_paths``), never a c
 
     python recipes/collect_expert.py learner=assets/checkpoints/bc.pt expert_share=0.25 only_successful=false \
         first_episode=1000 episodes=1100 out_dir=data/dagger/round1
+
+Noise-injected demonstrations (DART, Laskey et al. 2017; ``perturb_share=p``): the expert drives, but a seeded
+share ``p`` of its steps execute a uniformly random Cartesian primitive instead, and every step stores the
+expert's label. The expert stays in control (its waypoint tracking is closed-loop on the TCP, so a 1 cm nudge
+leaves its plan valid, unlike a learner that drives it off), and BC sees how the expert recovers from the small
+errors a cloned actor makes. Such a folder is BC data too (``algo.bc.dagger_paths``)::
+
+    python recipes/collect_expert.py perturb_share=0.15 first_episode=3000 episodes=3240 \
+        scenarios=[single_flexible,multi_flexible,rigid,hybrid] out_dir=data/dart/lab240
 """
 from __future__ import annotations
 
@@ -43,6 +52,7 @@ from pushavoid_trl.envs.orchard.scenarios import SCENARIOS
 from pushavoid_trl.evaluation.methods import load_actor
 from pushavoid_trl.modules.dagger import ExpertLabelledPolicy
 from pushavoid_trl.modules.expert import PushAndGraspExpert
+from pushavoid_trl.modules.random_policy import RandomPolicy
 from pushavoid_trl.pipeline import REPLAY_EXCLUDED_KEYS
 
 CSV_FIELDS = ("episode", "seed", "scenario", "harvested", "steps", "entrapment_steps", "rigid_contact_steps")
@@ -77,6 +87,13 @@ def check_config(cfg) -> None:
                              "pass only_successful=false")
     if not 0.0 <= float(cfg.get("expert_share", 1.0)) <= 1.0:
         raise ValueError(f"expert_share must lie in [0, 1], got {cfg.expert_share!r}")
+    perturb = cfg.get("perturb_share", 0.0)
+    if not isinstance(perturb, (int, float)) or not 0.0 <= float(perturb) < 1.0:
+        raise ValueError(f"perturb_share must lie in [0, 1), got {perturb!r}")
+    if perturb and cfg.get("learner"):
+        raise ValueError("perturb_share and learner both replace the expert's executed action; pass one of them")
+    if perturb and cfg.pipeline != "full":
+        raise ValueError("perturb_share: noise-injected demos need pipeline=full (the shield executes the perturbation)")
     if cfg.max_transitions < cfg.max_steps:
         raise ValueError(f"max_transitions ({cfg.max_transitions}) must hold at least one episode ({cfg.max_steps})")
 
@@ -139,6 +156,7 @@ def collect(cfg) -> dict:
             writer.writeheader()
         bar = tqdm(range(start, cfg.episodes), initial=start - first, total=cfg.episodes - first,
                    desc="DAgger round: learner drives, expert labels" if cfg.get("learner")
+                   else "noise-injected expert demonstrations" if cfg.get("perturb_share", 0.0)
                    else "collecting expert demonstrations")
         for i in bar:
             scenario = cfg.scenarios[i % len(cfg.scenarios)]
@@ -148,12 +166,16 @@ def collect(cfg) -> dict:
                     # the expert's graded preference vector is the action that the shield executes
                     envs[scenario] = pushavoid_trl.make_env(scenario, seed=cfg.seed, max_steps=cfg.max_steps,
                                                             shield=True, action="preference")
-                    if cfg.get("learner"):  # DAgger: the learner drives, the expert labels
-                        learner, _ = load_actor(str(cfg.learner), envs[scenario])
+                    if cfg.get("learner") or cfg.get("perturb_share", 0.0):
+                        # DAgger (the learner drives) or DART (random Cartesian steps): the expert labels
+                        if cfg.get("learner"):
+                            other, share = load_actor(str(cfg.learner), envs[scenario])[0], float(cfg.expert_share)
+                        else:
+                            other, share = RandomPolicy("one_hot", n=6), 1.0 - float(cfg.perturb_share)
                         expert = PushAndGraspExpert(envs[scenario], action_key="expert_index",
                                                     pref_key="expert_action")
-                        experts[scenario] = ExpertLabelledPolicy(expert, learner, seed=int(cfg.seed),
-                                                                 expert_share=float(cfg.expert_share))
+                        experts[scenario] = ExpertLabelledPolicy(expert, other, seed=int(cfg.seed),
+                                                                 expert_share=share)
                     else:
                         experts[scenario] = PushAndGraspExpert(envs[scenario], action_key="expert_index",
                                                                pref_key="action")
@@ -166,6 +188,8 @@ def collect(cfg) -> dict:
             env.set_seed(seed)
             if isinstance(expert, ExpertLabelledPolicy):
                 expert.generator.manual_seed(seed)  # per episode: a resumed round draws the same steps
+                if isinstance(expert.learner, RandomPolicy):  # and the same perturbations
+                    expert.learner._gen.manual_seed(seed + 1)
             with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
                 r = env.rollout(cfg.max_steps, expert, break_when_any_done=True)
             harvested = bool(r["next", "info", "harvested"][-1])
@@ -248,6 +272,9 @@ def ensure_expert_demos(cfg: DictConfig) -> Path:
 
 @hydra.main(version_base="1.3", config_path="conf", config_name="collect_expert")
 def main(cfg: DictConfig) -> None:
+    # small per-step tensors: extra threads only contend. Two shards on 2 cores, each with torch's default pool,
+    # ran 44 s an episode; pinned to one thread each, 7-9 s (recipes/train.py's own collection uses num_threads)
+    torch.set_num_threads(1)
     if cfg.get("merge"):
         merge(list(cfg.merge), cfg.out_dir, int(cfg.max_transitions))
     else:

@@ -16,6 +16,7 @@ from tensordict.nn import TensorDictModuleBase
 from pushavoid_trl.algorithms.ae_td3 import load_bc_buffer, load_expert_buffer
 from pushavoid_trl.algorithms.base import ConfigError
 from pushavoid_trl.modules.dagger import ExpertLabelledPolicy
+from pushavoid_trl.modules.random_policy import RandomPolicy
 from recipes.utils import validate_config
 from tests.toy_env import compose, toy_overrides
 
@@ -93,9 +94,36 @@ def test_dagger_round_stores_the_experts_label_on_the_states_the_learner_drove_t
     assert ((a == 1).sum(-1) == 1).all() and (a.argmax(-1) == share0["expert_index"].reshape(-1)).all()
 
 
+def test_noise_injected_demos_store_the_experts_label_where_a_random_step_was_executed(tmp_path):
+    collect_expert.collect(_collect_cfg(tmp_path, "expert", max_steps=60, max_transitions=200))
+    collect_expert.collect(_collect_cfg(tmp_path, "dart", perturb_share=0.5, max_steps=60, max_transitions=200))
+    expert, dart = (_stored(tmp_path, n) for n in ("expert", "dart"))
+    executed = dart["expert_executed"]
+    assert 0 < int((~executed).sum()) < len(executed)  # 60 steps at share 0.5: both kinds occur
+    # the perturbed steps took the arm elsewhere: other states than the expert's own episode
+    assert not torch.equal(dart["next", "observation"], expert["next", "observation"][: len(dart)])
+    # every stored action is the expert's graded label, its +1 on the primitive the expert chose
+    a = dart["action"]
+    assert ((a == 1).sum(-1) == 1).all() and (a.argmax(-1) == dart["expert_index"].reshape(-1)).all()
+
+
+def test_one_hot_random_policy_draws_cartesian_steps_from_its_seed():
+    td = TensorDict({}, batch_size=[4000])
+    a = RandomPolicy("one_hot", n=6, seed=3)(td.clone())["action"]
+    assert ((a == 1).sum(-1) == 1).all() and ((a == -1).sum(-1) == 7).all()
+    counts = torch.bincount(a.argmax(-1), minlength=8)
+    assert counts[6:].sum() == 0 and (counts[:6] > 4000 / 6 * 0.85).all()  # uniform over the six motions
+    assert torch.equal(a, RandomPolicy("one_hot", n=6, seed=3)(td.clone())["action"])
+    with pytest.raises(ValueError, match="n must lie in"):
+        RandomPolicy("one_hot", n=9)
+
+
 @pytest.mark.parametrize(
     ("over", "match"),
-    [({"learner": "no/such/actor.pt"}, "learner='no/such/actor.pt'"),
+    [({"perturb_share": 1.0}, r"perturb_share must lie in \[0, 1\)"),
+     ({"perturb_share": 0.2, "learner": str(BC_ACTOR), "only_successful": False}, "pass one of them"),
+     ({"perturb_share": 0.2, "pipeline": "raw"}, "perturb_share: .*pipeline=full"),
+     ({"learner": "no/such/actor.pt"}, "learner='no/such/actor.pt'"),
      ({"learner": str(BC_ACTOR), "only_successful": True}, "only_successful=false"),
      ({"learner": str(BC_ACTOR), "pipeline": "raw"}, "pipeline=full")],
 )

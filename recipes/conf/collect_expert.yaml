@@ -24,6 +24,8 @@ store_keys:                       # stored keys ("a/b" = nested); pipeline.REPLA
 learner: null                     # an actor checkpoint: a DAgger round (the learner drives, the expert labels;
                                   # the stored action is the expert's label; needs only_successful=false)
 expert_share: 1.0                 # DAgger's beta: share of steps that execute the expert's action (learner only)
+perturb_share: 0.0                # DART: share of the expert's steps that execute a random Cartesian primitive
+                                  # instead; every step stores the expert's label (BC data: algo.bc.dagger_paths)
 resume: true                      # continue from what out_dir holds (false: refuse a non-empty out_dir)
 
 hydra:
