@@ -2,6 +2,9 @@
 # Reproduce assets/checkpoints/*.pt on 2 cores, two heavy processes at a time (docs/agents.md, "Training here"):
 #   1. the paper's 600 expert demonstrations on `random` plus 320 on the four lab families, through the full
 #      pipeline, in shards two at a time, merged into data/expert/random600_lab320;
+#   1b. 320 noise-injected expert episodes on the lab families, rigid and hybrid twice as often (DART: 20% of
+#      the expert's steps execute a random Cartesian primitive, every step stores its label; episodes 3000-3319),
+#      BC data beside the demos (algo.bc.dagger_paths);
 #   2. bc (AE-TD3's BC pre-training alone: the ladder's BC rung and AE-TD3's starting actor);
 #   3. the online phase on SCENARIO (default `lab`: each episode draws one of the four lab families that make run
 #      evaluates; held-out evals and keep_best on the same mixture), two lanes, one process each:
@@ -41,6 +44,23 @@ if [ ! -f "$EXPERT/episodes.csv" ]; then
     out_dir="$EXPERT" max_transitions=300000
 fi
 
+# DART shards (skipped once finished, resumed otherwise); DART="" trains BC on the demos alone (session 7's campaign)
+DART=${DART-data/dart/lab320}
+if [ -n "$DART" ]; then
+  dart_collect() {
+    local rows=0; [ -f "$1/episodes.csv" ] && rows=$(($(wc -l < "$1/episodes.csv") - 1))
+    [ "$rows" -ge 160 ] && return 0
+    $PY recipes/collect_expert.py perturb_share=0.2 first_episode=$2 episodes=$(($2 + 160)) \
+      "scenarios=[single_flexible,multi_flexible,rigid,hybrid,rigid,hybrid]" out_dir="$1" max_transitions=100000 \
+      > "$RUNS/collect_$(basename "$1").log" 2>&1
+  }
+  dart_collect "${DART}_0" 3000 & dart_collect "${DART}_1" 3160 &
+  wait
+  bc_data=("algo.bc.dagger_paths=[${DART}_0,${DART}_1]")
+else
+  bc_data=()
+fi
+
 common=(preset=cpu scenario=$SCENARIO seed=0 num_threads=1 progress=false resume=true
         collector.envs_per_worker=8 train.total_frames=$FRAMES eval.keep_best=true
         eval.interval_frames=10000 eval.episodes=10 checkpoint.interval_frames=10000)
@@ -54,11 +74,11 @@ train() {  # train ALGO [extra overrides...]: skipped once its actor.pt holds FR
   local algo=$1; shift
   local done_frames; done_frames=$(trained_frames "$RUNS/$algo")
   if [ "$done_frames" -ge 0 ] && { [ "$algo" = bc ] || [ "$done_frames" -ge "$FRAMES" ]; }; then return 0; fi
-  case $algo in bc|ae_td3) set -- "algo.bc.expert_path=$EXPERT" "$@" ;; esac
+  case $algo in bc|ae_td3) set -- "algo.bc.expert_path=$EXPERT" "${bc_data[@]}" "$@" ;; esac
   $PY -m recipes.train algo=$algo run_dir="$RUNS/$algo" "${common[@]}" "$@" > "$RUNS/$algo.log" 2>&1
 }
-# DAgger rounds (algo.bc.dagger_paths) are an option, not part of this campaign: round 1 lowered BC's held-out
-# success (docs/agents.md, "Training here").
+# Learner-driven DAgger rounds (collect_expert.py learner=...) are an option, not part of this campaign: round 1
+# lowered BC's held-out success (docs/agents.md, "Training here"); the DART shards above are expert-driven.
 lane() { for a in "$@"; do [[ " $ONLY " == *" $a "* ]] && train $a "${extra[@]}"; done; return 0; }
 # AE-TD3 starts from the BC actor: no random-action warm-up (the baselines keep preset=cpu's 5,000 frames)
 (extra=(train.init_random_frames=0); lane ae_td3; extra=(); lane ddpg) &
