@@ -2,9 +2,10 @@
 # Reproduce assets/checkpoints/*.pt on 2 cores, two heavy processes at a time (docs/agents.md, "Training here"):
 #   1. the paper's 600 expert demonstrations on `random` plus 320 on the four lab families, through the full
 #      pipeline, in shards two at a time, merged into data/expert/random600_lab320;
-#   1b. 320 noise-injected expert episodes on the lab families, rigid and hybrid twice as often (DART: 20% of
-#      the expert's steps execute a random Cartesian primitive, every step stores its label; episodes 3000-3319),
-#      BC data beside the demos (algo.bc.dagger_paths);
+#   1b. only with DART=<folder prefix>: 320 noise-injected expert episodes on the lab families, rigid and hybrid
+#      twice as often (20% of the expert's steps execute a random Cartesian primitive, every step stores its
+#      label; episodes 3000-3319), BC data beside the demos (algo.bc.dagger_paths). Measured worse, so off:
+#      DART=data/dart/lab320 gave BC 53/80 validation trials against the demos alone's 62/80 (docs/agents.md);
 #   2. bc (AE-TD3's BC pre-training alone: the ladder's BC rung and AE-TD3's starting actor);
 #   3. the online phase on SCENARIO (default `lab`: each episode draws one of the four lab families that make run
 #      evaluates; held-out evals and keep_best on the same mixture), two lanes, one process each:
@@ -44,8 +45,8 @@ if [ ! -f "$EXPERT/episodes.csv" ]; then
     out_dir="$EXPERT" max_transitions=300000
 fi
 
-# DART shards (skipped once finished, resumed otherwise); DART="" trains BC on the demos alone (session 7's campaign)
-DART=${DART-data/dart/lab320}
+# DART shards (skipped once finished, resumed otherwise); unset (the default): BC on the demos alone
+DART=${DART:-}
 if [ -n "$DART" ]; then
   dart_collect() {
     local rows=0; [ -f "$1/episodes.csv" ] && rows=$(($(wc -l < "$1/episodes.csv") - 1))
