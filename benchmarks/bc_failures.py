@@ -1,0 +1,100 @@
+"""Where a learned actor's failed trials end: the last TCP position relative to the fruit, the phase, and the cycle
+that its last 200 executed primitives run in.
+
+A deterministic memoryless actor on the 1 cm primitive lattice fails in a recognisable way: it enters a 2-cycle
+(state A -> primitive a -> state B -> primitive b -> A), a pair of opposite moves or open/close, and stays there
+until the 600-step limit. This script counts those cycles, so that a change to imitation can be aimed at them.
+
+It reads an evaluation's ``records.csv``, reruns each non-harvested trial of ``--method`` on one env per episode
+(``orchard_episode``'s seeding: ``make_method_env`` + ``seed_pipeline``), and prints one markdown row per trial and
+a count per kind. An evaluation that ran batched (``envs_per_worker > 1``) rounds the batched actor's and map's
+float ops differently, which can flip a near-tie, so a rerun can end differently from its record; such rows say so.
+
+Run: ``OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bc_failures.py --records
+docs/figures/records_validation_bc_s7.csv --method bc --checkpoint assets/checkpoints/bc.pt``
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+import torch
+from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
+
+from pushavoid_trl.envs.orchard.task import PHASES
+from pushavoid_trl.evaluation.methods import load_policy, make_method_env
+from pushavoid_trl.evaluation.seeding import seed_pipeline
+from pushavoid_trl.kinematics import PRIMITIVE_NAMES
+
+OPPOSITE = {frozenset(p) for p in (("+x", "-x"), ("+y", "-y"), ("+z", "-z"), ("open", "close"))}
+TAIL = 200  # the steps whose primitives are classified
+
+
+def cycle_kind(names: list[str]) -> str:
+    """'open/close cycle', 'motion 2-cycle' (two opposite moves are >= 60% of the tail) or 'wander'."""
+    top = Counter(names).most_common(2)
+    if len(top) == 2 and frozenset((top[0][0], top[1][0])) in OPPOSITE and top[0][1] + top[1][1] >= 0.6 * len(names):
+        return "open/close cycle" if {top[0][0], top[1][0]} == {"open", "close"} else "motion 2-cycle"
+    return "wander"
+
+
+def trace(method: str, scenario: str, seed: int, checkpoint: str, max_steps: int) -> dict:
+    """One episode, one env: the final TCP in the approach frame (cm), the phase, the tail's primitives."""
+    env = make_method_env(method, scenario, seed)
+    policy = load_policy(method, env=env, checkpoint=checkpoint, seed=seed)
+    executed = []
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        seed_pipeline(env, seed, scene=False)
+        td = env.reset()
+        for _ in range(max_steps):
+            td = env.step(policy(td))
+            nxt = td["next"]
+            executed.append(PRIMITIVE_NAMES[int(nxt["shield", "action_index"].reshape(()))])
+            if bool(nxt["done"].any()):
+                break
+            td = step_mdp(td)
+    env.close()
+    tcp = nxt["arm", "ee_pos"].reshape(3).double().numpy()
+    fruit = nxt["info", "fruit_pos"].reshape(3).double().numpy()
+    h = np.array([fruit[0], fruit[1], 0.0]) / np.hypot(fruit[0], fruit[1])  # approach axis, horizontal
+    lat = np.cross([0.0, 0.0, 1.0], h)
+    rel = (tcp - fruit) * 100.0
+    return {"steps": len(executed), "harvested": bool(nxt["info", "harvested"].reshape(())),
+            "phase": PHASES[int(nxt["task", "phase"].reshape(()))], "along": float(rel @ h),
+            "lateral": float(rel @ lat), "dz": float(rel[2]), "dist": float(np.linalg.norm(rel)),
+            "kind": cycle_kind(executed[-TAIL:]), "top": Counter(executed[-TAIL:]).most_common(2)}
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--records", required=True, help="an evaluation's records.csv")
+    p.add_argument("--method", default="bc")
+    p.add_argument("--checkpoint", default=None, help="default: assets/checkpoints/<method>.pt")
+    p.add_argument("--max-steps", type=int, default=600)
+    a = p.parse_args()
+    torch.set_num_threads(1)
+    ckpt = a.checkpoint or str(Path(__file__).resolve().parents[1] / "assets" / "checkpoints" / f"{a.method}.pt")
+    with open(a.records) as f:
+        rows = [r for r in csv.DictReader(f) if r["method"] == a.method and r["harvested"] != "True"]
+    if not rows:
+        raise SystemExit(f"{a.records}: no failed {a.method!r} trial")
+    print("| scenario | seed | steps | phase | along / lateral / dz (cm) | dist (cm) | last 200 steps | kind |")
+    print("|---|---|---|---|---|---|---|---|")
+    kinds: Counter = Counter()
+    for r in rows:
+        t = trace(a.method, r["scenario"], int(r["seed"]), ckpt, a.max_steps)
+        kind = t["kind"] if not t["harvested"] else "harvested when rerun unbatched"
+        kinds[(t["phase"], kind)] += 1
+        top = ", ".join(f"{n} {c}" for n, c in t["top"])
+        print(f"| {r['scenario']} | {r['seed']} | {t['steps']} | {t['phase']} | {t['along']:.1f} / {t['lateral']:.1f} / "
+              f"{t['dz']:.1f} | {t['dist']:.1f} | {top} | {kind} |", flush=True)
+    print()
+    for (phase, kind), n in sorted(kinds.items()):
+        print(f"{n:3d}  {phase}: {kind}")
+
+
+if __name__ == "__main__":
+    main()
