@@ -10,6 +10,9 @@ It reads an evaluation's ``records.csv``, reruns each non-harvested trial of ``-
 a count per kind. An evaluation that ran batched (``envs_per_worker > 1``) rounds the batched actor's and map's
 float ops differently, which can flip a near-tie, so a rerun can end differently from its record; such rows say so.
 
+``--by-grasp-height`` instead tabulates every trial of the records by the grasp offset that the expert plans for
+its scene (``plan_info["candidate"]["e_final"]``, on the bare env: no episode is run), harvested or not.
+
 Run: ``OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bc_failures.py --records
 docs/figures/records_validation_bc_s7.csv --method bc --checkpoint assets/checkpoints/bc.pt``
 """
@@ -24,10 +27,12 @@ import numpy as np
 import torch
 from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
 
+from pushavoid_trl.envs import make_orchard_env
 from pushavoid_trl.envs.orchard.task import PHASES
 from pushavoid_trl.evaluation.methods import load_policy, make_method_env
 from pushavoid_trl.evaluation.seeding import seed_pipeline
 from pushavoid_trl.kinematics import PRIMITIVE_NAMES
+from pushavoid_trl.modules.expert import PushAndGraspExpert
 
 OPPOSITE = {frozenset(p) for p in (("+x", "-x"), ("+y", "-y"), ("+z", "-z"), ("open", "close"))}
 TAIL = 200  # the steps whose primitives are classified
@@ -68,17 +73,42 @@ def trace(method: str, scenario: str, seed: int, checkpoint: str, max_steps: int
             "kind": cycle_kind(executed[-TAIL:]), "top": Counter(executed[-TAIL:]).most_common(2)}
 
 
+def planned_grasp_height(scenario: str, seed: int) -> float:
+    """The grasp offset above the fruit centre (m) that the expert's first plan takes in this trial's scene."""
+    env = make_orchard_env(scenario, seed=seed, render_camera=False)
+    env.set_seed(seed)
+    expert = PushAndGraspExpert(env)
+    expert(env.reset())
+    env.close()
+    return round(float(expert.plan_info["candidate"]["e_final"]), 3)
+
+
+def by_grasp_height(rows: list[dict]) -> None:
+    table: Counter = Counter()
+    for r in rows:
+        table[(r["scenario"], planned_grasp_height(r["scenario"], int(r["seed"])), r["harvested"] == "True")] += 1
+    print("| scenario | planned grasp offset (cm) | harvested | trials |")
+    print("|---|---|---|---|")
+    for scenario, height in sorted({(s, h) for s, h, _ in table}):
+        n_ok, n_all = table[(scenario, height, True)], table[(scenario, height, True)] + table[(scenario, height, False)]
+        print(f"| {scenario} | {height * 100:+.0f} | {n_ok} | {n_all} |")
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--records", required=True, help="an evaluation's records.csv")
     p.add_argument("--method", default="bc")
     p.add_argument("--checkpoint", default=None, help="default: assets/checkpoints/<method>.pt")
     p.add_argument("--max-steps", type=int, default=600)
+    p.add_argument("--by-grasp-height", action="store_true", help="tabulate all trials by the expert's planned grasp offset")
     a = p.parse_args()
     torch.set_num_threads(1)
     ckpt = a.checkpoint or str(Path(__file__).resolve().parents[1] / "assets" / "checkpoints" / f"{a.method}.pt")
     with open(a.records) as f:
-        rows = [r for r in csv.DictReader(f) if r["method"] == a.method and r["harvested"] != "True"]
+        rows = [r for r in csv.DictReader(f) if r["method"] == a.method]
+    if a.by_grasp_height:
+        return by_grasp_height(rows)
+    rows = [r for r in rows if r["harvested"] != "True"]
     if not rows:
         raise SystemExit(f"{a.records}: no failed {a.method!r} trial")
     print("| scenario | seed | steps | phase | along / lateral / dz (cm) | dist (cm) | last 200 steps | kind |")
