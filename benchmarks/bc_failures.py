@@ -13,6 +13,10 @@ float ops differently, which can flip a near-tie, so a rerun can end differently
 ``--by-grasp-height`` instead tabulates every trial of the records by the grasp offset that the expert plans for
 its scene (``plan_info["candidate"]["e_final"]``, on the bare env: no episode is run), harvested or not.
 
+``--demos FOLDER`` instead counts, per scenario, the demo episodes of a ``recipes/collect_expert.py`` folder in
+which the expert opens more than once in the approach phase (a re-open at the fruit: its ``max_close_steps``
+retry), i.e. how often the demos themselves show an open/close cycle.
+
 Run: ``OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bc_failures.py --records
 docs/figures/records_validation_bc_s7.csv --method bc --checkpoint assets/checkpoints/bc.pt``
 """
@@ -94,15 +98,42 @@ def by_grasp_height(rows: list[dict]) -> None:
         print(f"| {scenario} | {height * 100:+.0f} | {n_ok} | {n_all} |")
 
 
+def demo_reopens(folder: Path) -> None:
+    from torchrl.data import LazyMemmapStorage, ReplayBuffer
+
+    rb = ReplayBuffer(storage=LazyMemmapStorage(1, scratch_dir=folder / "buffer" / "storage"))
+    rb.loads(folder / "buffer")
+    td = rb[: len(rb)]
+    with open(folder / "episodes.csv") as f:
+        scenario = {int(r["episode"]): r["scenario"] for r in csv.DictReader(f)}
+    episode, action, phase = td["episode"], td["expert_index"].reshape(-1), td["task", "phase"].reshape(-1)
+    counts: dict = {}
+    for e in episode.unique().tolist():
+        a = action[(episode == e) & (phase == PHASES.index("approach"))]
+        starts = (a == PRIMITIVE_NAMES.index("open")) & torch.cat([torch.ones(1, dtype=torch.bool), a[:-1] != a[1:]])
+        n = counts.setdefault(scenario[e], [0, 0])
+        n[0] += int(starts.sum()) > 1
+        n[1] += 1
+    print("| scenario | demo episodes re-opening in the approach phase |")
+    print("|---|---|")
+    for s, (k, n) in counts.items():
+        print(f"| {s} | {k}/{n} ({100 * k / n:.0f}%) |")
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--records", required=True, help="an evaluation's records.csv")
+    p.add_argument("--records", help="an evaluation's records.csv")
+    p.add_argument("--demos", type=Path, help="a collect_expert.py folder: count its re-opens instead")
     p.add_argument("--method", default="bc")
     p.add_argument("--checkpoint", default=None, help="default: assets/checkpoints/<method>.pt")
     p.add_argument("--max-steps", type=int, default=600)
     p.add_argument("--by-grasp-height", action="store_true", help="tabulate all trials by the expert's planned grasp offset")
     a = p.parse_args()
     torch.set_num_threads(1)
+    if a.demos is not None:
+        return demo_reopens(a.demos)
+    if a.records is None:
+        p.error("--records (or --demos) is required")
     ckpt = a.checkpoint or str(Path(__file__).resolve().parents[1] / "assets" / "checkpoints" / f"{a.method}.pt")
     with open(a.records) as f:
         rows = [r for r in csv.DictReader(f) if r["method"] == a.method]
