@@ -27,10 +27,11 @@ Noise-injected demonstrations (DART, Laskey et al. 2017; ``perturb_share=p``): t
 share ``p`` of its steps execute a uniformly random Cartesian primitive instead, and every step stores the
 expert's label. The expert stays in control (its waypoint tracking is closed-loop on the TCP, so a 1 cm nudge
 leaves its plan valid, unlike a learner that drives it off), and BC sees how the expert recovers from the small
-errors a cloned actor makes. Such a folder is BC data too (``algo.bc.dagger_paths``)::
+errors a cloned actor makes. Such a folder is BC data too (``algo.bc.dagger_paths``); measured, 320 episodes
+at p = 0.2 lowered BC's validation harvest (docs/agents.md, "Session 8")::
 
-    python recipes/collect_expert.py perturb_share=0.15 first_episode=3000 episodes=3240 \
-        scenarios=[single_flexible,multi_flexible,rigid,hybrid] out_dir=data/dart/lab240
+    python recipes/collect_expert.py perturb_share=0.2 first_episode=3000 episodes=3160 \
+        scenarios=[single_flexible,multi_flexible,rigid,hybrid,rigid,hybrid] out_dir=data/dart/lab320_0
 """
 from __future__ import annotations
 
@@ -189,7 +190,7 @@ def collect(cfg) -> dict:
             if isinstance(expert, ExpertLabelledPolicy):
                 expert.generator.manual_seed(seed)  # per episode: a resumed round draws the same steps
                 if isinstance(expert.learner, RandomPolicy):  # and the same perturbations
-                    expert.learner._gen.manual_seed(seed + 1)
+                    expert.learner.manual_seed(seed + 1)
             with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
                 r = env.rollout(cfg.max_steps, expert, break_when_any_done=True)
             harvested = bool(r["next", "info", "harvested"][-1])

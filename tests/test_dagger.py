@@ -114,6 +114,9 @@ def test_one_hot_random_policy_draws_cartesian_steps_from_its_seed():
     counts = torch.bincount(a.argmax(-1), minlength=8)
     assert counts[6:].sum() == 0 and (counts[:6] > 4000 / 6 * 0.85).all()  # uniform over the six motions
     assert torch.equal(a, RandomPolicy("one_hot", n=6, seed=3)(td.clone())["action"])
+    reseeded = RandomPolicy("one_hot", n=6, seed=9)
+    reseeded.manual_seed(3)
+    assert torch.equal(a, reseeded(td.clone())["action"])
     with pytest.raises(ValueError, match="n must lie in"):
         RandomPolicy("one_hot", n=9)
 

@@ -27,6 +27,11 @@ class RandomPolicy(TensorDictModuleBase):
         self.mode, self.n, self.seed = mode, n, seed
         self._gen = torch.Generator().manual_seed(seed)
 
+    def manual_seed(self, seed: int) -> None:
+        """Restart the draws from ``seed`` (e.g. per episode, so a resumed collection draws the same actions)."""
+        self.seed = seed
+        self._gen.manual_seed(seed)
+
     def forward(self, td: TensorDictBase) -> TensorDictBase:
         if self.mode == "index":
             td.set("action", torch.randint(0, self.n, td.batch_size, generator=self._gen))
