@@ -5,6 +5,8 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
+from pushavoid_trl.modules.expert import preference_vector
+
 
 class RandomPolicy(TensorDictModuleBase):
     """Uniform random actions from its own seeded generator (picklable, so it ships to Ray/worker processes).
@@ -36,8 +38,7 @@ class RandomPolicy(TensorDictModuleBase):
         if self.mode == "index":
             td.set("action", torch.randint(0, self.n, td.batch_size, generator=self._gen))
         elif self.mode == "one_hot":
-            index = torch.randint(0, self.n, td.batch_size, generator=self._gen)
-            td.set("action", torch.nn.functional.one_hot(index, 8).float() * 2.0 - 1.0)
+            td.set("action", preference_vector(torch.randint(0, self.n, td.batch_size, generator=self._gen)))
         else:
             td.set("action", torch.rand((*td.batch_size, 8), generator=self._gen) * 2 - 1)
         return td
