@@ -188,9 +188,7 @@ def collect(cfg) -> dict:
             seed = int(cfg.seed) + i
             env.set_seed(seed)
             if isinstance(expert, ExpertLabelledPolicy):
-                expert.generator.manual_seed(seed)  # per episode: a resumed round draws the same steps
-                if isinstance(expert.learner, RandomPolicy):  # and the same perturbations
-                    expert.learner.manual_seed(seed + 1)
+                expert.manual_seed(seed)  # per episode: a resumed round draws the same steps and perturbations
             with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
                 r = env.rollout(cfg.max_steps, expert, break_when_any_done=True)
             harvested = bool(r["next", "info", "harvested"][-1])

@@ -59,6 +59,20 @@ def test_mixture_draws_are_reproducible_from_the_seed():
     assert not torch.equal(_mix(0.5, seed=3)[1]["expert_executed"], _mix(0.5, seed=4)[1]["expert_executed"])
 
 
+def test_manual_seed_restarts_the_draws_and_a_seeded_learners_from_the_next_seed():
+    policy, first = _mix(0.5, seed=3)
+    perturbed = ExpertLabelledPolicy(_Writes("expert_action", 1.0), RandomPolicy("one_hot", n=6, seed=0),
+                                     expert_share=0.5, seed=0)
+    td = TensorDict({"observation": torch.zeros(20000, 3)}, batch_size=[20000])
+    policy.manual_seed(3)
+    perturbed.manual_seed(3)
+    assert torch.equal(policy(td.clone())["expert_executed"], first["expert_executed"])
+    out = perturbed(td.clone())
+    assert torch.equal(out["expert_executed"], first["expert_executed"])
+    assert torch.equal(out["action"][~out["expert_executed"]],
+                       RandomPolicy("one_hot", n=6, seed=4)(td.clone())["action"][~out["expert_executed"]])
+
+
 def test_expert_share_outside_unit_interval_is_named():
     with pytest.raises(ValueError, match="expert_share"):
         _mix(1.5)

@@ -58,6 +58,14 @@ class ExpertLabelledPolicy(TensorDictModuleBase):
         self.in_keys = list(dict.fromkeys([*expert.in_keys, *learner.in_keys]))
         self.out_keys = [action_key, label_key, executed_key]
 
+    def manual_seed(self, seed: int) -> None:
+        """Restart the per-step draws from ``seed``, and a seeded learner's (one with ``manual_seed``: the random
+        perturbation of a noise-injected collection) from ``seed + 1``, so that a resumed collection draws the
+        same steps."""
+        self.generator.manual_seed(int(seed))
+        if callable(getattr(self.learner, "manual_seed", None)):
+            self.learner.manual_seed(int(seed) + 1)
+
     def forward(self, td: TensorDictBase) -> TensorDictBase:
         self.expert(td)
         self.learner(td)
