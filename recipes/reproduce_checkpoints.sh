@@ -28,18 +28,19 @@ RUNS=${RUNS:-runs/train}
 SCENARIO=${SCENARIO:-lab}
 mkdir -p "$RUNS" assets/checkpoints
 
-collect() {  # collect NAME FIRST LAST SCENARIOS: one shard of demos (skipped once finished; resumes otherwise)
-  local rows=0; [ -f "data/expert/$1/episodes.csv" ] && rows=$(($(wc -l < "data/expert/$1/episodes.csv") - 1))
-  [ "$rows" -ge $(($3 - $2)) ] && return 0
-  $PY recipes/collect_expert.py first_episode=$2 episodes=$3 "scenarios=$4" out_dir="data/expert/$1" \
-    > "$RUNS/collect_$1.log" 2>&1
+collect() {  # collect OUT_DIR FIRST LAST SCENARIOS [overrides...]: one shard (skipped once finished; resumes otherwise)
+  local out=$1 first=$2 last=$3 scenarios=$4; shift 4
+  local rows=0; [ -f "$out/episodes.csv" ] && rows=$(($(wc -l < "$out/episodes.csv") - 1))
+  [ "$rows" -ge $((last - first)) ] && return 0
+  $PY recipes/collect_expert.py first_episode=$first episodes=$last "scenarios=$scenarios" out_dir="$out" "$@" \
+    > "$RUNS/collect_$(basename "$out").log" 2>&1
 }
 if [ ! -f "$EXPERT/episodes.csv" ]; then
   # the paper's 600 on `random` (episodes 0-599), then 320 on the four lab families (episodes 600-919, seeds
   # 600-919; the evaluation trials' seeds are SeedSequence hashes, runner.paired_seed), two shards at a time
   lab="[single_flexible,multi_flexible,rigid,hybrid]"
-  (collect random_0 0 300 "[random]"; collect lab320_0 600 760 "$lab") &
-  (collect random_1 300 600 "[random]"; collect lab320_1 760 920 "$lab") &
+  (collect data/expert/random_0 0 300 "[random]"; collect data/expert/lab320_0 600 760 "$lab") &
+  (collect data/expert/random_1 300 600 "[random]"; collect data/expert/lab320_1 760 920 "$lab") &
   wait
   $PY recipes/collect_expert.py "+merge=[data/expert/random_0,data/expert/random_1,data/expert/lab320_0,data/expert/lab320_1]" \
     out_dir="$EXPERT" max_transitions=300000
@@ -48,14 +49,9 @@ fi
 # DART shards (skipped once finished, resumed otherwise); unset (the default): BC on the demos alone
 DART=${DART:-}
 if [ -n "$DART" ]; then
-  dart_collect() {
-    local rows=0; [ -f "$1/episodes.csv" ] && rows=$(($(wc -l < "$1/episodes.csv") - 1))
-    [ "$rows" -ge 160 ] && return 0
-    $PY recipes/collect_expert.py perturb_share=0.2 first_episode=$2 episodes=$(($2 + 160)) \
-      "scenarios=[single_flexible,multi_flexible,rigid,hybrid,rigid,hybrid]" out_dir="$1" max_transitions=100000 \
-      > "$RUNS/collect_$(basename "$1").log" 2>&1
-  }
-  dart_collect "${DART}_0" 3000 & dart_collect "${DART}_1" 3160 &
+  dart=(perturb_share=0.2 max_transitions=100000)
+  lab2="[single_flexible,multi_flexible,rigid,hybrid,rigid,hybrid]"
+  collect "${DART}_0" 3000 3160 "$lab2" "${dart[@]}" & collect "${DART}_1" 3160 3320 "$lab2" "${dart[@]}" &
   wait
   bc_data=("algo.bc.dagger_paths=[${DART}_0,${DART}_1]")
 else
