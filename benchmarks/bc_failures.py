@@ -31,6 +31,7 @@ import numpy as np
 import torch
 from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
 
+from pushavoid_trl.algorithms.ae_td3 import read_buffer_folder
 from pushavoid_trl.envs import make_orchard_env
 from pushavoid_trl.envs.orchard.task import PHASES
 from pushavoid_trl.evaluation.methods import load_policy, make_method_env
@@ -99,11 +100,7 @@ def by_grasp_height(rows: list[dict]) -> None:
 
 
 def demo_reopens(folder: Path) -> None:
-    from torchrl.data import LazyMemmapStorage, ReplayBuffer
-
-    rb = ReplayBuffer(storage=LazyMemmapStorage(1, scratch_dir=folder / "buffer" / "storage"))
-    rb.loads(folder / "buffer")
-    td = rb[: len(rb)]
+    td = read_buffer_folder(folder, "--demos")  # what BC reads: the stored rows of the collection, in RAM
     with open(folder / "episodes.csv") as f:
         scenario = {int(r["episode"]): r["scenario"] for r in csv.DictReader(f)}
     episode, action, phase = td["episode"], td["expert_index"].reshape(-1), td["task", "phase"].reshape(-1)

@@ -48,7 +48,7 @@ def check_expert_paths(cfg: DictConfig) -> None:
                               "recipes/collect_expert.py learner=...)")
 
 
-def _read_buffer_folder(path: Path, key: str) -> TensorDict:
+def read_buffer_folder(path: Path, key: str) -> TensorDict:
     """The transitions in a ``ReplayBuffer.dumps`` folder (what ``recipes/collect_expert.py`` writes, directly or
     as an out_dir with ``buffer/``) or a ``TensorDict.memmap`` folder, flat, in RAM. ``key`` names the config
     entry in errors."""
@@ -81,7 +81,7 @@ def _in_ram_buffer(data: TensorDict, batch_size: int, seed: int) -> TensorDictRe
 def load_expert_buffer(cfg: DictConfig) -> TensorDictReplayBuffer:
     """The expert demos at ``algo.bc.expert_path``, in RAM, sampled with a generator seeded from ``seed + 1``.
     Real expert transitions: BC, the critic warm-up and the demo share of online batches read them."""
-    data = _read_buffer_folder(Path(str(cfg.algo.bc.expert_path)), "algo.bc.expert_path")
+    data = read_buffer_folder(Path(str(cfg.algo.bc.expert_path)), "algo.bc.expert_path")
     return _in_ram_buffer(data, int(cfg.algo.bc.batch_size), int(cfg.seed) + 1)
 
 
@@ -96,7 +96,7 @@ def load_bc_buffer(cfg: DictConfig, expert_buffer: TensorDictReplayBuffer) -> Te
     keys = ("observation", "action")
     parts = [expert_buffer[: len(expert_buffer)].select(*keys)]
     for i, p in enumerate(paths):
-        data = _read_buffer_folder(Path(str(p)), f"algo.bc.dagger_paths[{i}]")
+        data = read_buffer_folder(Path(str(p)), f"algo.bc.dagger_paths[{i}]")
         if data["observation"].shape[-1] != parts[0]["observation"].shape[-1]:
             raise ConfigError(f"algo.bc.dagger_paths[{i}]={str(p)!r}: observation width "
                               f"{data['observation'].shape[-1]} != the demos' {parts[0]['observation'].shape[-1]}")
