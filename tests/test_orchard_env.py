@@ -13,7 +13,7 @@ from torchrl.envs.utils import check_env_specs
 
 from pushavoid_trl.envs import make_orchard_env
 from pushavoid_trl.envs.orchard import scenarios as sc
-from pushavoid_trl.envs.orchard.task import RewardConfig
+from pushavoid_trl.envs.orchard.task import APPROACH, GRASPING, PLACING, RewardConfig
 from pushavoid_trl.kinematics import PRIMITIVE_DIRECTIONS, ArmKinematics
 
 
@@ -136,6 +136,31 @@ def test_entrapment_fires_when_a_branch_lies_between_the_fingers(env):
     env.reset()
 
 
+@pytest.mark.parametrize("grasp_radius, offset, graspable", [
+    (None, -0.004, True),   # the TCP 4 mm inside the fruit's surface (3.8 cm from its centre): graspable
+    (None, 0.004, False),   # 4 mm outside it: not
+    (0.03, -0.004, False),  # the same inside point with the gate fixed at 3 cm (the old default): not
+])
+def test_close_enters_grasping_exactly_when_the_tcp_is_inside_the_graspable_region(grasp_radius, offset, graspable):
+    env = make_orchard_env("single_flexible", seed=0, grasp_radius=grasp_radius)
+    env.reset()
+    task, physics = env.task, env.physics
+    _step(env, 6)
+    assert task._phase == APPROACH
+    # staged: the open gripper in front of the fruit on its approach ray, `offset` from the fruit's surface
+    fruit = physics.bind(task.fruit.body).xpos.copy()
+    q = task.kin.observation_configuration(fruit, standoff=task.scene.fruit_radius + offset)
+    physics.bind(task.arm.joints).qpos = q
+    physics.bind(task.arm.actuators).ctrl = q
+    task._q_cmd = q.copy()
+    physics.forward()
+    distance = np.linalg.norm(physics.bind(task.arm.tcp_site).xpos - fruit)
+    assert distance == pytest.approx(task.scene.fruit_radius + offset, abs=1e-3)
+    _step(env, 7)
+    assert (task._phase in (GRASPING, PLACING)) is graspable
+    env.close()
+
+
 @pytest.mark.parametrize("name", sc.SCENARIOS)
 def test_scenario_invariants_hold_over_50_seeds(name):
     kin = ArmKinematics()
@@ -225,6 +250,8 @@ def test_bad_inputs_raise_value_errors_that_name_the_value(env):
         RewardConfig(k_sc=1.0)
     with pytest.raises(ValueError, match="camera_widht"):
         make_orchard_env("rigid", camera_widht=3)
+    with pytest.raises(ValueError, match="grasp_radius"):
+        make_orchard_env("rigid", grasp_radius=-0.01)
     env.reset()
 
 

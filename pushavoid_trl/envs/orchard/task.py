@@ -105,7 +105,7 @@ class HarvestTask(composer.Task):
 
     def __init__(self, scenario: str = "random", reward: RewardConfig | None = None, camera_width: int | None = None,
                  camera_height: int | None = None, control_timestep: float = 0.05, physics_timestep: float = 0.002,
-                 grasp_radius: float = 0.03, stem_break_force: float = 15.0, stem_break_distance: float = 0.015,
+                 grasp_radius: float | None = None, stem_break_force: float = 15.0, stem_break_distance: float = 0.015,
                  pregrasp_standoff: float = 0.12, render_camera: bool = True,
                  camera_backend: str | None = None, severe_entrapment_s: float = 1.0,
                  entities: OrchardEntities | None = None):
@@ -124,6 +124,14 @@ class HarvestTask(composer.Task):
         self.severe_entrapment_steps = max(1, math.ceil(severe_entrapment_s / control_timestep - 1e-9))
         self.scenario = scenario
         self.reward_cfg = reward or RewardConfig()
+        # the graspable region (paper section 2.4: "the end-effector is in the graspable region"; its size is not
+        # given): by default the TCP inside the fruit (distance < its radius, 35-45 mm), so that every grasp point
+        # the expert plans (up to 3 cm off the centre for rigid clearance) lies inside it with margin; the 3 cm
+        # sphere used until session 9 put those grasps on its edge (docs/world.md). A number fixes it in metres.
+        if grasp_radius is not None and (isinstance(grasp_radius, bool) or not isinstance(grasp_radius, (int, float))
+                                         or not math.isfinite(grasp_radius) or grasp_radius <= 0):
+            raise ValueError(f"grasp_radius must be None (the fruit's radius) or a finite number of metres > 0, "
+                             f"got {grasp_radius!r}")
         self.grasp_radius = grasp_radius
         self.stem_break_force = stem_break_force
         self.stem_break_distance = stem_break_distance
@@ -438,12 +446,13 @@ class HarvestTask(composer.Task):
             completed += 1
         tcp = physics.bind(self.arm.tcp_site).xpos
         fruit = physics.bind(self.fruit.body).xpos
+        gate = self.scene.fruit_radius if self.grasp_radius is None else self.grasp_radius
         if a == CLOSE and not self._grasped and self._phase == APPROACH:
-            if np.linalg.norm(tcp - fruit) < self.grasp_radius:
+            if np.linalg.norm(tcp - fruit) < gate:
                 self._phase = GRASPING
                 completed += 1
         if (not self._grasped and self._phase == GRASPING and a == CLOSE and self._fingers_on_fruit(physics) >= 2
-                and np.linalg.norm(tcp - fruit) < self.grasp_radius + 0.01):
+                and np.linalg.norm(tcp - fruit) < gate + 0.01):
             self._grasped = self._ever_grasped = True
             self._set_weld(physics, self._grasp_id, self.gripper.palm, self.fruit.body)
             d.eq_active[self._grasp_id] = 1
