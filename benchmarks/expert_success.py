@@ -7,12 +7,14 @@ through ``pushavoid_trl.make_env`` (perception with the default detector noise, 
 its graded preference vector as the action). ``--out FILE`` appends one JSON line per episode, and
 ``--table FILE`` prints the table of such a file (chunked runs), with the issue-10 targets: at most 3
 entrapment steps per episode on average on every scenario, severe entrapment in at most 2% of episodes,
-harvest >= 98% (bare) / >= 95% (full).
+harvest >= 98% (bare) / >= 95% (full), and where the expert's entrapment happens: its steps by the stage of
+the expert's plan they served (``PushAndGraspExpert.stage``: approach waypoints, ``grasp``, ``place``).
 Run: ``MUJOCO_GL=egl .venv/bin/python benchmarks/expert_success.py [--episodes 20] [--pipeline full] [--no-camera]``
 """
 from __future__ import annotations
 
 import argparse
+import collections
 import json
 import time
 
@@ -31,15 +33,20 @@ def run_episode(env, policy, seed: int, max_steps: int = 600) -> dict:
     seed_pipeline(env, seed)
     td = env.reset()
     steps = ent = sev = rig = 0
+    by_stage = {"entrapment": collections.Counter(), "severe": collections.Counter()}
     t0 = time.perf_counter()
     with torch.no_grad():
         while True:
             td = env.step(policy(td))
             nxt = td["next"]
             steps += 1
-            ent += int(nxt["info", "entrapment"])
-            sev += int(nxt["info", "severe_entrapment"])
+            e, s = int(nxt["info", "entrapment"]), int(nxt["info", "severe_entrapment"])
+            ent += e
+            sev += s
             rig += int(nxt["info", "rigid_contact"])
+            if isinstance(policy, PushAndGraspExpert):  # which part of the expert's plan the step served
+                by_stage["entrapment"][policy.stage] += e
+                by_stage["severe"][policy.stage] += s
             if bool(nxt["done"]) or steps >= max_steps:
                 break
             td = nxt
@@ -48,7 +55,25 @@ def run_episode(env, policy, seed: int, max_steps: int = 600) -> dict:
     if isinstance(policy, PushAndGraspExpert):  # the planned path's clearance to rigid geometry (m)
         out["clearance"] = float(policy.plan_info.get("clearance", float("nan")))
         out["grasp_height"] = float(policy.plan_info.get("candidate", {}).get("e_final", float("nan")))
+        out.update({f"{k}_by_stage": {st: n for st, n in c.items() if n} for k, c in by_stage.items()})
     return out
+
+
+def print_stage_table(rows: list[dict]) -> None:
+    """Entrapment and severe-entrapment steps per episode by the expert's stage (rows with ``*_by_stage``)."""
+    ex = [r for r in rows if r["policy"] == "expert" and "entrapment_by_stage" in r]
+    if not ex:
+        return
+    stages = sorted({st for r in ex for st in r["entrapment_by_stage"]})
+    print("\nExpert entrapment / severe-entrapment steps per episode, by the stage of its plan the step served\n")
+    print("| scenario | " + " | ".join(stages) + " |")
+    print("|---|" + "---|" * len(stages))
+    for name in SCENARIOS:
+        sc_rows = [r for r in ex if r["scenario"] == name]
+        if sc_rows:
+            cells = [f"{np.mean([r['entrapment_by_stage'].get(st, 0) for r in sc_rows]):.1f} / "
+                     f"{np.mean([r['severe_by_stage'].get(st, 0) for r in sc_rows]):.1f}" for st in stages]
+            print(f"| {name} | " + " | ".join(cells) + " |")
 
 
 def summarise(rows: list[dict]) -> dict:
@@ -125,6 +150,7 @@ def main() -> None:
                            f"seeds {min(r['seed'] for r in rows)}..{max(r['seed'] for r in rows)}")
         for p in sorted(pipes):
             print("\n".join(check_targets([r for r in rows if r["pipeline"] == p], p)))
+        print_stage_table(rows)
         return
     seeds = range(args.first_seed, args.first_seed + args.episodes)
     table, all_rows = [], []
@@ -156,6 +182,7 @@ def main() -> None:
     print_table(table, f"seeds {seeds.start}..{seeds.stop - 1}, pipeline {args.pipeline}, camera "
                        f"{'off' if args.no_camera else 'on'}")
     print("\n".join(check_targets(all_rows, args.pipeline)))
+    print_stage_table(all_rows)
 
 
 if __name__ == "__main__":

@@ -182,3 +182,19 @@ def test_expert_plans_a_detour_that_clears_the_rigid_branch(scenario, seeds):
             assert abs(expert.plan_info["candidate"]["e_final"]) <= 0.03 + 1e-9
     finally:
         env.close()
+
+
+def test_stage_follows_the_plan_then_grasps_then_places():
+    env = make_orchard_env("single_flexible", seed=0, render_camera=False)
+    expert = PushAndGraspExpert(env)
+    seen = []
+
+    def record(td):
+        if not seen or seen[-1] != expert.stage:
+            seen.append(expert.stage)
+
+    out = _episode(env, expert, 0, check=record)
+    env.close()
+    assert out["harvested"]
+    planned = [label for _, _, label in expert.waypoints]
+    assert seen == [s for i, s in enumerate(planned) if i == 0 or planned[i - 1] != s] + ["grasp", "place"], seen

@@ -412,8 +412,24 @@ class PushAndGraspExpert(TensorDictModuleBase):
             return None
         return cmd
 
+    @property
+    def stage(self) -> str:
+        """What the last action pursued, for diagnostics (``benchmarks/expert_success.py``): the approach
+        waypoint's label (``descend``, ``pregrasp``, ``under``/``pass``, ``sweep``, ``axis``, ``open``),
+        ``recover`` (backing off to replan), ``grasp`` (the final approach and the close) or ``place``."""
+        if getattr(self, "_last_phase", None) is None:
+            return "none"
+        if self._last_phase == PLACING:
+            return "place"
+        if self._recover:
+            return "recover"
+        if 0 <= self._wp < len(self.waypoints):
+            return self.waypoints[self._wp][2]
+        return "grasp"
+
     def act(self, tcp: np.ndarray, fruit: np.ndarray, phase: int, closure: float) -> int:
         cfg = self.cfg
+        self._last_phase = phase
         if self._task.scene is not self._scene:
             self._reset_episode()
         if not self._planned:
