@@ -124,10 +124,10 @@ class HarvestTask(composer.Task):
         self.severe_entrapment_steps = max(1, math.ceil(severe_entrapment_s / control_timestep - 1e-9))
         self.scenario = scenario
         self.reward_cfg = reward or RewardConfig()
-        # the graspable region (paper section 2.4: "the end-effector is in the graspable region"; its size is not
+        # the graspable region (paper section 3.2: "the end-effector is in the graspable region"; its size is not
         # given): by default the TCP inside the fruit (distance < its radius, 35-45 mm), so that every grasp point
         # the expert plans (up to 3 cm off the centre for rigid clearance) lies inside it with margin; the 3 cm
-        # sphere used until session 9 put those grasps on its edge (docs/world.md). A number fixes it in metres.
+        # sphere used before put those grasps on its edge (docs/world.md). A number fixes it in metres.
         if grasp_radius is not None and (isinstance(grasp_radius, bool) or not isinstance(grasp_radius, (int, float))
                                          or not math.isfinite(grasp_radius) or grasp_radius <= 0):
             raise ValueError(f"grasp_radius must be None (the fruit's radius) or a finite number of metres > 0, "
