@@ -37,7 +37,7 @@ from pushavoid_trl.envs.orchard.task import PHASES
 from pushavoid_trl.evaluation.methods import load_policy, make_method_env
 from pushavoid_trl.evaluation.seeding import seed_pipeline
 from pushavoid_trl.kinematics import PRIMITIVE_NAMES
-from pushavoid_trl.modules.expert import PushAndGraspExpert
+from pushavoid_trl.modules.expert import PushAndGraspExpert, approach_frame
 
 OPPOSITE = {frozenset(p) for p in (("+x", "-x"), ("+y", "-y"), ("+z", "-z"), ("open", "close"))}
 TAIL = 200  # the steps whose primitives are classified
@@ -69,8 +69,7 @@ def trace(method: str, scenario: str, seed: int, checkpoint: str, max_steps: int
     env.close()
     tcp = nxt["arm", "ee_pos"].reshape(3).double().numpy()
     fruit = nxt["info", "fruit_pos"].reshape(3).double().numpy()
-    h = np.array([fruit[0], fruit[1], 0.0]) / np.hypot(fruit[0], fruit[1])  # approach axis, horizontal
-    lat = np.cross([0.0, 0.0, 1.0], h)
+    h, lat, _ = approach_frame(fruit)
     rel = (tcp - fruit) * 100.0
     return {"steps": len(executed), "harvested": bool(nxt["info", "harvested"].reshape(())),
             "phase": PHASES[int(nxt["task", "phase"].reshape(()))], "along": float(rel @ h),

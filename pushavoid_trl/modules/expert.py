@@ -100,6 +100,14 @@ def _unit(v: np.ndarray) -> np.ndarray:
     return v / n if n > 1e-12 else v
 
 
+def approach_frame(fruit: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The fruit's approach frame (h, lat, z): h the horizontal ray from the arm's base through the fruit (the
+    RPPR arm's only approach line), lat = z x h, z up."""
+    h = _unit(np.array([fruit[0], fruit[1], 0.0]))
+    z = np.array([0.0, 0.0, 1.0])
+    return h, np.cross(z, h), z
+
+
 def closest_segment_points(p0, p1, q0, q1):
     """Closest points between segments p0p1 and q0q1 (broadcast over leading dims): returns (s, t, dist)."""
     d1, d2, r = p1 - p0, q1 - q0, p0 - q0
@@ -233,17 +241,10 @@ class PushAndGraspExpert(TensorDictModuleBase):
         return (d - rad[None, :, None] - rr[None, None]).min(axis=(1, 2))
 
     # --------------------------------------------------------------------------------------- planning
-    def _frame(self, fruit):
-        h = np.array([fruit[0], fruit[1], 0.0])
-        h = _unit(h)
-        z = np.array([0.0, 0.0, 1.0])
-        lat = np.cross(z, h)
-        return h, lat, z
-
     def guide(self, fruit: np.ndarray) -> dict:
         """Key points, baseline, XOZ normal and guide point of the two flexible branches nearest the
         approach corridor (empty dict when there is no flexible branch)."""
-        h, lat, z = self._frame(fruit)
+        h, lat, z = approach_frame(fruit)
         skel = self.branch_skeletons()
         if not skel:
             return {}
@@ -280,7 +281,7 @@ class PushAndGraspExpert(TensorDictModuleBase):
 
     def _candidate(self, tcp, fruit, e_pass, d_rise, e_final, overshoot):
         """One approach polyline: (points (K, 3), gripper per leg, labels) and its retreat."""
-        h, _, z = self._frame(fruit)
+        h, _, z = approach_frame(fruit)
         a = self.cfg.pregrasp_scale * PAPER_PREGRASP_OFFSET[0]
         pts = [tcp + e_pass * z, fruit - a * h + e_pass * z, fruit - d_rise * h + e_pass * z]
         grip = ["closed", "closed", "closed"]
@@ -332,7 +333,7 @@ class PushAndGraspExpert(TensorDictModuleBase):
         """Choose the approach: the push-from-below path when it keeps clear of rigid geometry, else the
         least-deviating detour that does (or, when none does, the one with the largest clearance)."""
         cfg = self.cfg
-        h, lat, z = self._frame(fruit)
+        h, lat, z = approach_frame(fruit)
         self._h = h
         b = cfg.pregrasp_scale * PAPER_PREGRASP_OFFSET[1]
         g = self.guide(fruit)
