@@ -178,6 +178,7 @@ class PushAndGraspExpert(TensorDictModuleBase):
         p0 = self.kin.ee_pose(torch.zeros(4))[:3, 3].double().numpy()
         self._tcp_radial0, self._tcp_z0 = float(p0[0]), float(p0[2])  # TCP at q = 0 (yaw 0, lift 0, reach 0)
         self._scene = None  # the episode's Scene object (held, so a new episode is a new object)
+        self._last_phase: int | None = None  # the task phase the last action was chosen in (``stage``)
         self.plan_info: dict = {}
 
     # ------------------------------------------------------------------------------ privileged geometry
@@ -418,7 +419,7 @@ class PushAndGraspExpert(TensorDictModuleBase):
         """What the last action pursued, for diagnostics (``benchmarks/expert_success.py``): the approach
         waypoint's label (``descend``, ``pregrasp``, ``under``/``pass``, ``sweep``, ``axis``, ``open``),
         ``recover`` (backing off to replan), ``grasp`` (the final approach and the close) or ``place``."""
-        if getattr(self, "_last_phase", None) is None:
+        if self._last_phase is None:
             return "none"
         if self._last_phase == PLACING:
             return "place"
