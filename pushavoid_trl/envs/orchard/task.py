@@ -29,6 +29,11 @@ PHASES = ("observation", "approach", "grasping", "placing")
 BIN_POS = np.array([0.35, -0.55, 0.0])
 
 
+def _is_number(v) -> bool:
+    """A real int or float (a bool is an int to Python, but never a coefficient or a length here)."""
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
 @dataclass
 class RewardConfig:
     """Coefficients of section 2.6; their order must respect k_sc > sigma_danger > (k_g, k_p, k_t, gamma_t).
@@ -53,8 +58,7 @@ class RewardConfig:
         for f in fields(self):
             v = getattr(self, f.name)
             finite_ok = f.name == "danger_cap" and v == math.inf
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) or finite_ok) \
-                    or v < 0:
+            if not _is_number(v) or not (math.isfinite(v) or finite_ok) or v < 0:
                 raise ValueError(f"reward.{f.name} must be a finite number >= 0, got {v!r}")
         if not self.k_sc > self.sigma_danger > max(self.k_g, self.k_p, self.k_t, self.gamma_t):
             raise ValueError(
@@ -113,8 +117,7 @@ class HarvestTask(composer.Task):
         with :func:`make_entities`); without them the task builds its own from ``camera_*`` (defaults
         ``EYE_IN_HAND``, ray-cast backend). Camera options go to the factory, so they are refused with entities."""
         sc.check_scenario(scenario)
-        if isinstance(severe_entrapment_s, bool) or not isinstance(severe_entrapment_s, (int, float)) \
-                or not math.isfinite(severe_entrapment_s) or severe_entrapment_s <= 0:
+        if not _is_number(severe_entrapment_s) or not math.isfinite(severe_entrapment_s) or severe_entrapment_s <= 0:
             raise ValueError(f"severe_entrapment_s must be a finite number of seconds > 0, got {severe_entrapment_s!r}")
         if not isinstance(control_timestep, (int, float)) or not control_timestep > 0:
             raise ValueError(f"control_timestep must be > 0, got {control_timestep!r}")
@@ -128,8 +131,8 @@ class HarvestTask(composer.Task):
         # given): by default the TCP inside the fruit (distance < its radius, 35-45 mm), so that every grasp point
         # the expert plans (up to 3 cm off the centre for rigid clearance) lies inside it with margin; the 3 cm
         # sphere used before put those grasps on its edge (docs/world.md). A number fixes it in metres.
-        if grasp_radius is not None and (isinstance(grasp_radius, bool) or not isinstance(grasp_radius, (int, float))
-                                         or not math.isfinite(grasp_radius) or grasp_radius <= 0):
+        if grasp_radius is not None and (not _is_number(grasp_radius) or not math.isfinite(grasp_radius)
+                                         or grasp_radius <= 0):
             raise ValueError(f"grasp_radius must be None (the fruit's radius) or a finite number of metres > 0, "
                              f"got {grasp_radius!r}")
         self.grasp_radius = grasp_radius
