@@ -38,7 +38,8 @@ def make_env(
     **overrides: Any,
 ) -> TransformedEnv:
     """Raw orchard env (``make_orchard_env(scenario, seed, **overrides)``) + SemanticProbabilities,
-    GaussianMap, GaussianRender, ProprioState, the 425-d ``observation``, the ActionShield, and
+    GaussianMap, GaussianRender, ProprioState, the 425-d ``observation``, the ActionShield,
+    ``previous_primitive`` (:class:`~pushavoid_trl.transforms.previous_primitive.PreviousPrimitive`) and
     StepCounter / RewardSum / InitTracker.
 
     ``action="preference"`` (TD3, DDPG, SAC, AE-TD3): the outer action is the preference vector
@@ -60,6 +61,7 @@ def make_env(
     from pushavoid_trl.envs.torchrl_env import make_batched_orchard_env, make_orchard_env  # heavy; import late
     from pushavoid_trl.transforms.gripper_mask import GripperNoOpMask
     from pushavoid_trl.transforms.orchard_shield import make_orchard_shield
+    from pushavoid_trl.transforms.previous_primitive import PreviousPrimitive
 
     if action not in ("preference", "index"):
         raise ValueError(f"action must be 'preference' or 'index', got {action!r}")
@@ -78,6 +80,7 @@ def make_env(
         env.append_transform(GripperNoOpMask())
     if action == "index" and shield:
         env.append_transform(ActionMask())
+    env.append_transform(PreviousPrimitive())  # the step's executed primitive, one-hot (read by actors that want it)
     env.append_transform(StepCounter(max_steps))
     env.append_transform(RewardSum())
     env.append_transform(InitTracker())

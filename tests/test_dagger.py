@@ -157,14 +157,16 @@ def _folder(path: Path, n: int, width: int = 16) -> Path:
 
 def test_bc_buffer_is_the_demos_plus_every_dagger_round_and_the_critics_buffer_the_demos_alone(tmp_path):
     demos, r1, r2 = _folder(tmp_path / "demos", 30), _folder(tmp_path / "r1", 20), _folder(tmp_path / "r2", 10)
-    cfg = compose(toy_overrides("ae_td3", tmp_path / "run", demos) + [f"algo.bc.dagger_paths=[{r1},{r2}]"])
+    # the rounds here store observation and action only, as the paper's actor reads them
+    paper_actor = ["algo.previous_primitive=false"]
+    cfg = compose(toy_overrides("ae_td3", tmp_path / "run", demos) + [f"algo.bc.dagger_paths=[{r1},{r2}]"] + paper_actor)
     expert = load_expert_buffer(cfg)
     bc = load_bc_buffer(cfg, expert)
     assert len(expert) == 30 and len(bc) == 60
     rows = {tuple(o.tolist()) for o in bc[:60]["observation"]}
     for part in (demos, r1, r2):
         assert {tuple(o.tolist()) for o in TensorDict.load_memmap(part)["observation"]} <= rows
-    no_rounds = compose(toy_overrides("ae_td3", tmp_path / "run", demos))
+    no_rounds = compose(toy_overrides("ae_td3", tmp_path / "run", demos) + paper_actor)
     assert load_bc_buffer(no_rounds, expert) is expert
 
 
@@ -174,6 +176,7 @@ def test_missing_or_mismatched_dagger_round_is_named(tmp_path):
     with pytest.raises(ConfigError, match=r"algo\.bc\.dagger_paths\[0\]=.*nope.*does not exist"):
         validate_config(cfg)
     wide = _folder(tmp_path / "wide", 5, width=17)
-    cfg = compose(toy_overrides("ae_td3", tmp_path / "run", demos) + [f"algo.bc.dagger_paths=[{wide}]"])
+    cfg = compose(toy_overrides("ae_td3", tmp_path / "run", demos) + [f"algo.bc.dagger_paths=[{wide}]",
+                                                                      "algo.previous_primitive=false"])
     with pytest.raises(ConfigError, match=r"dagger_paths\[0\].*observation width 17"):
         load_bc_buffer(cfg, load_expert_buffer(cfg))

@@ -1,6 +1,6 @@
 """A seconds-fast stand-in for the orchard pipeline, with the same keys and specs.
 
-``observation`` (425,) f32, ``action_mask`` (8,) bool, outer ``action`` = preference vector
+``observation`` (425,) f32, ``action_mask`` (8,) bool, ``previous_primitive`` (8,) f32, outer ``action`` = preference vector
 Bounded(-1, 1, (8,)) (or ``OneHot(8)`` for DQN), ``reward``, ``done``/``terminated``/``truncated``,
 and the privileged ``info/harvested`` and ``info/rigid_contact`` flags the metrics read.
 
@@ -56,6 +56,7 @@ class ToyHarvestEnv(EnvBase):
         self.observation_spec = Composite(
             observation=Unbounded((obs_dim,), dtype=torch.float32),
             action_mask=Binary(n=N_PRIMITIVES, dtype=torch.bool),
+            previous_primitive=Bounded(0.0, 1.0, (N_PRIMITIVES,)),
             info=Composite(
                 harvested=Binary(n=1, dtype=torch.bool),
                 rigid_contact=Binary(n=1, dtype=torch.bool),
@@ -94,6 +95,7 @@ class ToyHarvestEnv(EnvBase):
         self._t = 0
         self._hits = 0
         out = self._draw()
+        out["previous_primitive"] = torch.zeros(N_PRIMITIVES)
         out["info"] = TensorDict(
             harvested=torch.zeros(1, dtype=torch.bool), rigid_contact=torch.zeros(1, dtype=torch.bool)
         )
@@ -123,6 +125,7 @@ class ToyHarvestEnv(EnvBase):
         harvested = self._hits >= self.hits_to_harvest
         truncated = (not harvested) and self._t >= self.max_steps
         out = self._draw()
+        out["previous_primitive"] = torch.eye(N_PRIMITIVES)[executed]
         out["reward"] = torch.tensor([reward], dtype=torch.float32)
         out["terminated"] = torch.tensor([harvested])
         out["truncated"] = torch.tensor([truncated])

@@ -18,6 +18,7 @@ from torchrl.objectives import LossModule, SoftUpdate
 from pushavoid_trl.algorithms import td3
 from pushavoid_trl.algorithms.base import Agent, Algorithm, ConfigError
 from pushavoid_trl.objectives import AETD3Loss
+from pushavoid_trl.transforms.previous_primitive import PREVIOUS_PRIMITIVE_KEY, previous_primitive_from_transitions
 
 
 def make_loss(cfg: DictConfig, agent: Agent, env: EnvBase) -> tuple[LossModule, SoftUpdate]:
@@ -82,7 +83,17 @@ def load_expert_buffer(cfg: DictConfig) -> TensorDictReplayBuffer:
     """The expert demos at ``algo.bc.expert_path``, in RAM, sampled with a generator seeded from ``seed + 1``.
     Real expert transitions: BC, the critic warm-up and the demo share of online batches read them."""
     data = read_buffer_folder(Path(str(cfg.algo.bc.expert_path)), "algo.bc.expert_path")
+    if _reads_previous_primitive(cfg) and PREVIOUS_PRIMITIVE_KEY not in data.keys():
+        if "action_mask" not in data.keys():
+            raise ConfigError(f"algo.bc.expert_path={str(cfg.algo.bc.expert_path)!r} has neither "
+                              f"{PREVIOUS_PRIMITIVE_KEY!r} nor the 'action_mask' to rebuild it from, which "
+                              "algo.previous_primitive=true needs (collect the demos again, or set it false)")
+        previous_primitive_from_transitions(data)  # demos collected before the key existed
     return _in_ram_buffer(data, int(cfg.algo.bc.batch_size), int(cfg.seed) + 1)
+
+
+def _reads_previous_primitive(cfg: DictConfig) -> bool:
+    return bool(cfg.algo.get("previous_primitive", False))
 
 
 def load_bc_buffer(cfg: DictConfig, expert_buffer: TensorDictReplayBuffer) -> TensorDictReplayBuffer:
@@ -93,10 +104,14 @@ def load_bc_buffer(cfg: DictConfig, expert_buffer: TensorDictReplayBuffer) -> Te
     paths = list(cfg.algo.bc.get("dagger_paths", None) or [])
     if not paths:
         return expert_buffer
-    keys = ("observation", "action")
+    keys = ("observation", "action") + ((PREVIOUS_PRIMITIVE_KEY,) if _reads_previous_primitive(cfg) else ())
     parts = [expert_buffer[: len(expert_buffer)].select(*keys)]
     for i, p in enumerate(paths):
         data = read_buffer_folder(Path(str(p)), f"algo.bc.dagger_paths[{i}]")
+        if PREVIOUS_PRIMITIVE_KEY in keys and PREVIOUS_PRIMITIVE_KEY not in data.keys():
+            # a round's stored action is the expert's label, not what ran, so it cannot be rebuilt from the rows
+            raise ConfigError(f"algo.bc.dagger_paths[{i}]={str(p)!r} has no {PREVIOUS_PRIMITIVE_KEY!r} entry, "
+                              "which algo.previous_primitive=true needs (collect the round again)")
         if data["observation"].shape[-1] != parts[0]["observation"].shape[-1]:
             raise ConfigError(f"algo.bc.dagger_paths[{i}]={str(p)!r}: observation width "
                               f"{data['observation'].shape[-1]} != the demos' {parts[0]['observation'].shape[-1]}")

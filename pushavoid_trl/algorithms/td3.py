@@ -12,12 +12,15 @@ from torchrl.objectives import LossModule, SoftUpdate, TD3Loss
 from pushavoid_trl.algorithms.base import Agent, Algorithm, UpdateFn, adam, mlp_sizes, optimizer_step
 from pushavoid_trl.modules.exploration import PrimitiveSwitch
 from pushavoid_trl.modules.models import make_exploration, make_qvalue, make_td3_actor
+from pushavoid_trl.transforms.previous_primitive import PREVIOUS_PRIMITIVE_KEY
 
 
 def make_actor(cfg: DictConfig, obs_dim: int, action_spec: TensorSpec) -> nn.Module:
-    """MLP -> tanh into the action bounds (also DDPG's and AE-TD3's actor)."""
+    """MLP -> tanh into the action bounds (also DDPG's and AE-TD3's actor); ``algo.previous_primitive`` adds the
+    last executed primitive as an input (docs/agents.md)."""
     cells, act = mlp_sizes(cfg)
-    return make_td3_actor(obs_dim, action_spec, cells, act)
+    prev = PREVIOUS_PRIMITIVE_KEY if bool(cfg.algo.get("previous_primitive", False)) else None
+    return make_td3_actor(obs_dim, action_spec, cells, act, previous_primitive_key=prev)
 
 
 def make_agent(cfg: DictConfig, env: EnvBase) -> Agent:

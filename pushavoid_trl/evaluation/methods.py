@@ -91,11 +91,13 @@ def _rrt_connect_policy(env: EnvBase, seed: int, method: str = "rrt_connect",
                           true_fruit=true_fruit)
 
 
-def build_actor(algo: str, obs_dim: int, action_spec, model_cfg: dict[str, Any], *, action_mask: bool = False):
+def build_actor(algo: str, obs_dim: int, action_spec, model_cfg: dict[str, Any], *, action_mask: bool = False,
+                previous_primitive: bool = False):
     """The same network the registry's ``make_agent`` builds for ``algo`` (no exploration module)."""
     model = {"num_cells": list(model_cfg.get("num_cells", (512, 512))),
              "activation": str(model_cfg.get("activation", "relu"))}
-    cfg = OmegaConf.create({"model": model, "algo": {"use_action_mask": bool(action_mask)}})
+    cfg = OmegaConf.create({"model": model, "algo": {"use_action_mask": bool(action_mask),
+                                                     "previous_primitive": bool(previous_primitive)}})
     return get_algorithm(algo).make_actor(cfg, obs_dim, action_spec)
 
 
@@ -108,8 +110,10 @@ def load_actor(checkpoint: str | Path, env: EnvBase) -> tuple[TensorDictModuleBa
     algo, cfg = saved["algo"], saved["config"]
     obs_dim = env.observation_spec["observation"].shape[-1]
     mask = bool(cfg["algo"].get("use_action_mask", False))  # only DQN's actor reads it
+    prev = bool(cfg["algo"].get("previous_primitive", False))  # absent in files saved before the option existed
     # the unbatched spec: an actor for a batched env (make_env(num_envs=N)) holds (8,) bounds, as trained
-    actor = build_actor(algo, obs_dim, env.action_spec_unbatched, cfg["model"], action_mask=mask)
+    actor = build_actor(algo, obs_dim, env.action_spec_unbatched, cfg["model"], action_mask=mask,
+                        previous_primitive=prev)
     actor.load_state_dict(saved["actor"])
     actor.eval()
     return actor, saved

@@ -63,22 +63,26 @@ def make_td3_actor(
     *,
     obs_key: NestedKey = "observation",
     action_key: NestedKey = "action",
+    previous_primitive_key: NestedKey | None = None,
 ) -> TensorDictSequential:
     """Deterministic actor: MLP -> tanh squashed into the action bounds (TD3, AE-TD3, DDPG).
 
     The MLP writes an unbounded ``param``; ``TanhModule`` maps it into ``action_spec`` so the
     output is always a valid preference vector, which is what the BC target (+-1) lives in.
+    ``previous_primitive_key`` (e.g. ``"previous_primitive"``) adds the last executed primitive, one-hot over
+    the action's dims, as a second input (torchrl's ``MLP`` concatenates its inputs).
     """
     spec = _bounded(action_spec)
     act_dim = spec.shape[-1]
+    in_keys = [obs_key] if previous_primitive_key is None else [obs_key, previous_primitive_key]
     mlp = MLP(
-        in_features=obs_dim,
+        in_features=obs_dim + (0 if previous_primitive_key is None else act_dim),
         out_features=act_dim,
         num_cells=list(num_cells),
         activation_class=_activation(activation),
     )
     return TensorDictSequential(
-        TensorDictModule(mlp, in_keys=[obs_key], out_keys=["param"]),
+        TensorDictModule(mlp, in_keys=in_keys, out_keys=["param"]),
         TanhModule(in_keys=["param"], out_keys=[action_key], spec=spec),
     )
 

@@ -48,7 +48,8 @@ class DecayingBCLoss(LossModule):
 
         Attributes:
             action: the expert's action (the target). Defaults to ``"action"``.
-            observation: the expert observation fed to the actor. Defaults to ``"observation"``.
+            observation: the expert observation fed to the actor (its first input; any further actor input
+                is read from the batch under its own key). Defaults to ``"observation"``.
             prediction: where the actor writes its action. Defaults to ``"action"``.
         """
 
@@ -110,6 +111,11 @@ class DecayingBCLoss(LossModule):
             batch_size=tensordict.batch_size,
             device=tensordict.device,
         )
+        for key in self.actor_network.in_keys[1:]:  # further actor inputs (e.g. ``previous_primitive``), as stored
+            value = tensordict.get(key, None)
+            if value is None:
+                raise KeyError(f"DecayingBCLoss: the expert batch lacks {key!r}, which the actor reads")
+            actor_td.set(key, value)
         with self.actor_network_params.to_module(self.actor_network, preserve_module_state=False):
             actor_td = self.actor_network(actor_td)
         pred = actor_td.get(self.tensor_keys.prediction)
