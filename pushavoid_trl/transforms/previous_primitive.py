@@ -2,9 +2,9 @@
 
 A memoryless actor over discrete primitives can fall into a two-move limit cycle: in state A it prefers +y,
 which leads to a state B where it prefers -y, which leads back to A. The cloned actor's failures were mostly such
-cycles (docs/figures/bc_failures_s9.md: 5 of its 8 failed validation trials). The expert almost never reverses its
-last move, so an actor that sees the move it just made learns that a reversal is out of character, which breaks
-the cycle. The key is beside ``observation`` (425-d, unchanged), so actors that do not read it are untouched.
+cycles (docs/figures/bc_failures_s9.md: 5 of its 8 failed validation trials). The expert reverses its last move on
+0.6% of its demo steps, so an actor that sees the move it just made learns that a reversal is out of character,
+which breaks the cycle (docs/agents.md, ``algo.previous_primitive``). The key is beside ``observation`` (425-d, unchanged), so actors that do not read it are untouched.
 
 torchrl has no such transform: its ``CatFrames`` stacks past observations, not past actions, and the executed
 primitive exists only after the shield's masked argmax, which writes it to ``shield/action_index`` (-1 before the
