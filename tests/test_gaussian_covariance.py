@@ -18,7 +18,7 @@ def test_eq1_coefficients_are_the_papers():
     assert torch.allclose(sigma_axial(d), 4.48e-4 * d**2 + 6.65e-3)
 
 
-@settings(max_examples=25, deadline=None)
+@settings(max_examples=25, deadline=None, derandomize=True)
 @given(
     d=st.floats(0.05, 3.0),
     u=st.floats(0.0, 63.99),

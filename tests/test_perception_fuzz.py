@@ -17,7 +17,9 @@ from tests.mujoco_scene import Scene
 from tests.perception_helpers import scene_tensordict
 
 H, W = 40, 64
-SPECIAL = st.sampled_from([0.0, -0.0, np.nan, np.inf, -np.inf, 1e30, -1e30, 1e-30, -1.0, 4.0, 1e6])
+# float32 values exactly (hypothesis refuses an element that the array's dtype would round, e.g. 1e30)
+SPECIAL = st.sampled_from([float(np.float32(v)) for v in
+                           (0.0, -0.0, np.nan, np.inf, -np.inf, 1e30, -1e30, 1e-30, -1.0, 4.0, 1e6)])
 DEPTH_VALUES = st.one_of(st.floats(0.0, 5.0, width=32), SPECIAL)
 
 
@@ -40,7 +42,8 @@ def _run(scene, frames):
     return out
 
 
-@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@settings(max_examples=25, deadline=None, derandomize=True,  # the same 25 frames on every run
+          suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(depth=arrays(np.float32, (H, W), elements=DEPTH_VALUES),
        seg=arrays(np.int64, (H, W), elements=st.integers(-5, 40)),
        second_good=st.booleans())

@@ -7,7 +7,7 @@ from pushavoid_trl.gaussians import RenderConfig, empty_map, render_gaussians
 from pushavoid_trl.perception.camera import intrinsics_from_fovy
 
 
-@settings(max_examples=15, deadline=None)
+@settings(max_examples=15, deadline=None, derandomize=True)
 @given(u=st.floats(8.0, 56.0), v=st.floats(6.0, 34.0), z=st.floats(0.3, 2.0), work=st.sampled_from([(40, 40), (20, 32), (40, 64)]))
 def test_single_gaussian_peaks_at_its_projection(u, v, z, work):
     K = torch.tensor(intrinsics_from_fovy(56.0, 64, 40), dtype=torch.float32)
