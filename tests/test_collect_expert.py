@@ -43,6 +43,14 @@ def test_full_pipeline_collection_stores_the_425_observation_and_the_preference_
     assert a.shape[1:] == (8,) and (a >= -1).all() and ((a == 1).sum(-1) == 1).all()
     assert (a.argmax(-1) == data["expert_index"].reshape(-1)).all()
     assert "camera" not in data.keys() and "gaussians" not in data.keys()
+    # the executed primitive before each step is stored, and rebuilding it from action and action_mask (what
+    # older demos need) gives the same rows
+    from pushavoid_trl.transforms import previous_primitive_from_transitions
+    stored = data["previous_primitive"]
+    assert stored[0].sum() == 0 and (stored[1:].sum(-1) == 1).all()
+    rebuilt = previous_primitive_from_transitions(data.exclude("previous_primitive", ("next", "previous_primitive")))
+    assert torch.equal(rebuilt["previous_primitive"], stored)
+    assert torch.equal(rebuilt["next", "previous_primitive"], data["next", "previous_primitive"])
 
 
 def test_collects_resumes_and_stores_only_the_configured_keys(tmp_path):

@@ -15,8 +15,10 @@ store_keys:                       # stored keys ("a/b" = nested); pipeline.REPLA
   - action                        # the expert's +1/-1 preference vector (what BC regresses the actor on)
   - expert_index
   - action_mask
+  - previous_primitive            # the primitive executed at the step before (what a learner with the input saw)
   - task
   - next/observation
+  - next/previous_primitive
   - next/reward
   - next/done
   - next/terminated
