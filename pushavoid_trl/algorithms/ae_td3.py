@@ -83,17 +83,13 @@ def load_expert_buffer(cfg: DictConfig) -> TensorDictReplayBuffer:
     """The expert demos at ``algo.bc.expert_path``, in RAM, sampled with a generator seeded from ``seed + 1``.
     Real expert transitions: BC, the critic warm-up and the demo share of online batches read them."""
     data = read_buffer_folder(Path(str(cfg.algo.bc.expert_path)), "algo.bc.expert_path")
-    if _reads_previous_primitive(cfg) and PREVIOUS_PRIMITIVE_KEY not in data.keys():
+    if td3.reads_previous_primitive(cfg) and PREVIOUS_PRIMITIVE_KEY not in data.keys():
         if "action_mask" not in data.keys():
             raise ConfigError(f"algo.bc.expert_path={str(cfg.algo.bc.expert_path)!r} has neither "
                               f"{PREVIOUS_PRIMITIVE_KEY!r} nor the 'action_mask' to rebuild it from, which "
                               "algo.previous_primitive=true needs (collect the demos again, or set it false)")
         previous_primitive_from_transitions(data)  # demos collected before the key existed
     return _in_ram_buffer(data, int(cfg.algo.bc.batch_size), int(cfg.seed) + 1)
-
-
-def _reads_previous_primitive(cfg: DictConfig) -> bool:
-    return bool(cfg.algo.get("previous_primitive", False))
 
 
 def load_bc_buffer(cfg: DictConfig, expert_buffer: TensorDictReplayBuffer) -> TensorDictReplayBuffer:
@@ -104,7 +100,7 @@ def load_bc_buffer(cfg: DictConfig, expert_buffer: TensorDictReplayBuffer) -> Te
     paths = list(cfg.algo.bc.get("dagger_paths", None) or [])
     if not paths:
         return expert_buffer
-    keys = ("observation", "action") + ((PREVIOUS_PRIMITIVE_KEY,) if _reads_previous_primitive(cfg) else ())
+    keys = ("observation", "action") + ((PREVIOUS_PRIMITIVE_KEY,) if td3.reads_previous_primitive(cfg) else ())
     parts = [expert_buffer[: len(expert_buffer)].select(*keys)]
     for i, p in enumerate(paths):
         data = read_buffer_folder(Path(str(p)), f"algo.bc.dagger_paths[{i}]")

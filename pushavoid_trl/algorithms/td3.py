@@ -19,8 +19,14 @@ def make_actor(cfg: DictConfig, obs_dim: int, action_spec: TensorSpec) -> nn.Mod
     """MLP -> tanh into the action bounds (also DDPG's and AE-TD3's actor); ``algo.previous_primitive`` adds the
     last executed primitive as an input (docs/agents.md)."""
     cells, act = mlp_sizes(cfg)
-    prev = PREVIOUS_PRIMITIVE_KEY if bool(cfg.algo.get("previous_primitive", False)) else None
+    prev = PREVIOUS_PRIMITIVE_KEY if reads_previous_primitive(cfg) else None
     return make_td3_actor(obs_dim, action_spec, cells, act, previous_primitive_key=prev)
+
+
+def reads_previous_primitive(cfg: DictConfig) -> bool:
+    """Whether the actor reads ``previous_primitive`` beside ``observation`` (``algo.previous_primitive``;
+    absent, as in the algos that do not declare it: no)."""
+    return bool(cfg.algo.get("previous_primitive", False))
 
 
 def make_agent(cfg: DictConfig, env: EnvBase) -> Agent:

@@ -4,7 +4,8 @@ A memoryless actor over discrete primitives can fall into a two-move limit cycle
 which leads to a state B where it prefers -y, which leads back to A. The cloned actor's failures were mostly such
 cycles (docs/figures/bc_failures_s9.md: 5 of its 8 failed validation trials). The expert reverses its last move on
 0.6% of its demo steps, so an actor that sees the move it just made learns that a reversal is out of character,
-which breaks the cycle (docs/agents.md, ``algo.previous_primitive``). The key is beside ``observation`` (425-d, unchanged), so actors that do not read it are untouched.
+which breaks the cycle (docs/agents.md, ``algo.previous_primitive``). The key is beside ``observation`` (425-d,
+unchanged), so actors that do not read it are untouched.
 
 torchrl has no such transform: its ``CatFrames`` stacks past observations, not past actions, and the executed
 primitive exists only after the shield's masked argmax, which writes it to ``shield/action_index`` (-1 before the
@@ -14,6 +15,7 @@ its neighbours with :func:`previous_primitive_from_transitions`.
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 from tensordict import TensorDict, TensorDictBase
 from tensordict.utils import NestedKey
 from torchrl.data import Bounded, Composite
@@ -33,8 +35,7 @@ def _one_hot(index: torch.Tensor, n: int) -> torch.Tensor:
         raise ValueError(f"PreviousPrimitive: the executed index must end in dim 1, got shape {tuple(index.shape)}")
     if ((index < -1) | (index >= n)).any():
         raise ValueError(f"PreviousPrimitive: executed index outside [-1, {n}): {index.flatten()[:8].tolist()}")
-    hot = torch.zeros(*index.shape[:-1], n, dtype=torch.float32, device=index.device)
-    return hot.scatter_(-1, index.clamp(min=0), (index >= 0).float())
+    return F.one_hot(index.clamp(min=0).squeeze(-1), n).float() * (index >= 0).float()
 
 
 class PreviousPrimitive(Transform):
@@ -92,12 +93,11 @@ def previous_primitive_from_transitions(data: TensorDict, num_actions: int = 8) 
                          f"{tuple(mask.shape)} must both end in {num_actions}")
     executed = action.float().masked_fill(~mask.bool(), float("-inf")).argmax(-1, keepdim=True)
     n = data.shape[0]
+    first = torch.ones(n, dtype=torch.bool)  # rows that start an episode
     if "episode" in data.keys():
         ep = data["episode"].reshape(n)
-        first = torch.ones(n, dtype=torch.bool)
         first[1:] = ep[1:] != ep[:-1]
     else:
-        first = torch.ones(n, dtype=torch.bool)
         first[1:] = data["next", "done"].reshape(n)[:-1].bool()
     previous = torch.cat([torch.full((1, 1), -1, dtype=torch.int64), executed[:-1]])
     previous[first] = -1
