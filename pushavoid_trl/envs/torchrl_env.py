@@ -15,6 +15,7 @@ from torchrl.envs import EnvBase
 from torchrl.envs.libs.dm_control import DMControlWrapper
 
 from pushavoid_trl.envs.orchard.entities import make_entities
+from pushavoid_trl.envs.orchard.environment import FastSubstepEnvironment
 from pushavoid_trl.envs.orchard.scenarios import check_scenario
 from pushavoid_trl.envs.orchard.task import HarvestTask, RewardConfig
 from pushavoid_trl.kinematics import OPEN
@@ -123,7 +124,7 @@ def make_orchard_env(scenario: str = "random", seed: int = 0, max_steps: int = M
         task = HarvestTask(scenario=scenario, reward=reward, entities=make_entities(**camera), **task_overrides)
     except TypeError as e:
         raise ValueError(f"unknown env option in {sorted(task_overrides)}: {e}") from None
-    env = composer.Environment(
+    env = FastSubstepEnvironment(
         task,
         time_limit=(max_steps - 0.5) * task.control_timestep,
         random_state=seed,

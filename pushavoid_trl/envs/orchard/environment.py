@@ -1,0 +1,92 @@
+"""A composer ``Environment`` whose control step runs its physics substeps without per-substep Python plumbing.
+
+Why not composer's own ``step``: at 25 substeps per control step, composer spends about as long in Python per
+substep as MuJoCo spends stepping (the substep hook dispatch, ``Physics.check_invalid_state`` around every
+``mj_step``, and an observation-updater pass over every observable at every substep, although with
+``buffer_size=1`` nothing is observed before the last substep). Here each substep is MuJoCo's own
+``mj_step2`` + ``mj_step1`` (exactly what dm_control's legacy ``Physics.step`` calls) and the task's
+``after_substep`` contact scan; the observation updater runs once, after ``after_step``. The trajectory is
+bit-identical to composer's (``tests/test_fast_substep.py``).
+
+The shortcut holds only when nothing else needs the substeps: no ``before_substep`` hook anywhere, no entity or
+extra ``after_substep`` hook, a non-RK4 integrator, and no observable scheduled before the control step's last
+substep. Where any of these fails, the control step is composer's own. Physics errors are the task's to
+handle: ``HarvestTask`` suppresses them for the step and restores its last good state on divergence, so
+composer's ``PhysicsError`` branch never fires on this task.
+"""
+from __future__ import annotations
+
+import dm_env
+import mujoco
+from absl import logging
+from dm_control import composer
+from dm_control.rl import control
+from dm_control.composer.environment import _callable_is_trivial
+
+
+class FastSubstepEnvironment(composer.Environment):
+    """``composer.Environment`` with a control step whose substeps call MuJoCo directly (see module docstring)."""
+
+    def _substeps_are_plain(self) -> bool:
+        hooks = self._hooks
+        task = self._task
+        no_entity_hooks = not (hooks._before_substep.entity_hooks or hooks._before_substep.extra_hooks
+                               or hooks._after_substep.entity_hooks or hooks._after_substep.extra_hooks)
+        return (no_entity_hooks and _callable_is_trivial(task.before_substep)
+                and self._physics.legacy_step
+                and self._physics.model.opt.integrator != mujoco.mjtIntegrator.mjINT_RK4)
+
+    def _observed_only_at_the_end(self) -> bool:
+        """Every scheduled observation of this control step falls on its last substep."""
+        last = self._observation_updater._step_counter + self._n_sub_steps
+        return all(entry[0] >= last for enabled in self._observation_updater._enabled_list
+                   for entry in enabled.update_schedule)
+
+    def step(self, action) -> dm_env.TimeStep:
+        if self._reset_next_step or not self._substeps_are_plain():
+            return super().step(action)
+        self._hooks.before_step(self._physics_proxy, action, self._random_state)
+        updater = self._observation_updater
+        updater.prepare_for_next_control_step()
+        if not self._observed_only_at_the_end():
+            return self._composer_substeps(action)
+        model, data = self._physics.model.ptr, self._physics.data.ptr
+        after_substep, proxy, rs = self._task.after_substep, self._physics_proxy, self._random_state
+        for _ in range(self._n_sub_steps):
+            mujoco.mj_step2(model, data)
+            mujoco.mj_step1(model, data)
+            after_substep(proxy, rs)
+        # the substeps composer's loop would have counted (each of its updater passes adds one)
+        updater._step_counter += self._n_sub_steps - 1
+        return self._finish_step()
+
+    def _composer_substeps(self, action) -> dm_env.TimeStep:
+        """The rest of composer's own control step (before_step already ran), for a mid-step observation."""
+        try:
+            for i in range(self._n_sub_steps):
+                self._substep(action)
+                if i < self._n_sub_steps - 1:
+                    self._observation_updater.update()
+        except control.PhysicsError as e:
+            if self._raise_exception_on_physics_error:
+                raise
+            logging.warning(e)
+            return self._finish_step(divergent=True)
+        return self._finish_step()
+
+    def _finish_step(self, divergent: bool = False) -> dm_env.TimeStep:
+        """Composer's end of a control step: after_step, the observation, reward, discount and termination."""
+        self._hooks.after_step(self._physics_proxy, self._random_state)
+        self._observation_updater.update()
+        if divergent:
+            reward, discount, terminating = 0.0, 0.0, True
+        else:
+            reward = self._task.get_reward(self._physics_proxy)
+            discount = self._task.get_discount(self._physics_proxy)
+            terminating = (self._task.should_terminate_episode(self._physics_proxy)
+                           or self._physics.time() >= self._time_limit)
+        obs = self._observation_updater.get_observation()
+        if not terminating:
+            return dm_env.TimeStep(dm_env.StepType.MID, reward, discount, obs)
+        self._reset_next_step = True
+        return dm_env.TimeStep(dm_env.StepType.LAST, reward, discount, obs)
