@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 from dm_control import composer
-from tensordict import TensorDictBase
+from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 from torchrl.envs.libs.dm_control import DMControlWrapper
@@ -155,7 +155,10 @@ class BatchedOrchardEnv(EnvBase):
         self.full_action_spec = e0.full_action_spec.expand(n).clone()
         self.full_reward_spec = e0.full_reward_spec.expand(n).clone()
         self.full_done_spec = e0.full_done_spec.expand(n).clone()
-        self._last: list[TensorDictBase | None] = [None] * n
+        # env i's latest observation: its reset's TensorDict, or row i of the last batched step
+        self._last: list[TensorDictBase | int | None] = [None] * n
+        self._last_step: TensorDictBase | None = None
+        self._obs_names = dict(e0._key_map)  # composer observation name -> nested key
 
     @property
     def num_envs(self) -> int:
@@ -188,7 +191,8 @@ class BatchedOrchardEnv(EnvBase):
             if mask is None or mask[i] or self._last[i] is None:
                 self._last[i] = env._reset().select(*obs_keys)
             # an env that is not reset shows its latest observation; neither is done (a done env is reset)
-            td = self._last[i].select(*obs_keys)
+            last = self._last[i]
+            td = (self._last_step[last] if isinstance(last, int) else last).select(*obs_keys)
             for key, spec in self.envs[0].full_done_spec.items(True, True):
                 td.set(key, spec.zero())
             out.append(td)
@@ -206,12 +210,29 @@ class BatchedOrchardEnv(EnvBase):
             q = self.envs[0].task.kin.ik_step(torch.stack([r[0] for r in reqs]), torch.stack([r[1] for r in reqs]))
             for k, i in enumerate(arm):
                 self.envs[i].task.set_ik_solution(q[k])
-        out = []
-        for i, env in enumerate(self.envs):
-            td = env._step(tensordict[i].select("action"))
-            self._last[i] = td.select(*td.keys())  # a shallow copy: the stacked output is new memory anyway
-            out.append(td)
-        return torch.stack(out, 0)
+        # Each env's composer step, its outputs stacked per key into one batched TensorDict. Done by hand rather
+        # than through each OrchardEnv's own ``_step``: that builds a TensorDict per env (spec encodes, nested
+        # sets) only for them to be stacked again, ~0.8 ms per env-step, as long as the substeps themselves.
+        # The values are the same (the composer observations already have the specs' dtypes and shapes;
+        # tests/test_batched_env.py checks the trajectories against single envs).
+        obs: dict[str, list] = {name: [] for name in self._obs_names}
+        reward, terminated, truncated = [], [], []
+        for env, a in zip(self.envs, prims):
+            o, r, term, trunc, _, _ = env._output_transform(env._env.step(a))
+            for name in self._obs_names:
+                obs[name].append(o[name])
+            reward.append(r)
+            terminated.append(term)
+            truncated.append(trunc)
+        out = {key: torch.from_numpy(np.stack(obs[name])) for name, key in self._obs_names.items()}
+        out["reward"] = torch.tensor(reward, dtype=torch.float32)[:, None]
+        out["terminated"] = torch.tensor(terminated)[:, None]
+        out["truncated"] = torch.tensor(truncated)[:, None]
+        out["done"] = out["terminated"] | out["truncated"]
+        td = TensorDict(out, batch_size=self.batch_size, device=self.device)
+        self._last_step = td
+        self._last = [i for i in range(self.num_envs)]  # env i's latest observation is row i of this step
+        return td
 
     def close(self, *, raise_if_closed: bool = True) -> None:
         for env in self.envs:

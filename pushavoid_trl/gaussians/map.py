@@ -202,8 +202,31 @@ def _min_pool_valid_depth(depth: torch.Tensor, valid: torch.Tensor, window: int)
 
 
 def _rotate_inv(R: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
-    """R^T x for (P, 3, 3) and (P, 3), elementwise (a batched matvec of 3x3 is slower as bmm)."""
-    return (x[:, :, None] * R).sum(1)
+    """R^T x for (P, 3, 3) and (P, 3), elementwise (a batched matvec of 3x3 is slower as bmm), the three terms
+    added in the order ``sum(1)`` adds them (the same bits) without its strided reduction, ~10x slower here."""
+    return (x[:, 0, None] * R[:, 0] + x[:, 1, None] * R[:, 1]) + x[:, 2, None] * R[:, 2]
+
+
+def _sorted_position(skey: torch.Tensor, s_cell: torch.Tensor, q: torch.Tensor, q_cell: torch.Tensor,
+                     n_cells: int) -> torch.Tensor:
+    """``torch.searchsorted(skey, q)`` for keys sorted by cell, then depth, each query inside its own cell's range.
+
+    A query only ever lands among its own cell's keys (the cells' key ranges are disjoint and ordered), so its
+    position is the cell's start plus the number of that cell's keys below it. Cells hold a handful of
+    Gaussians, so a few gathers replace a binary search per query, whose cache misses cost ~80 ns each on
+    tens of thousands of queries a frame. Falls back to the binary search when a cell holds many keys."""
+    count = torch.bincount(s_cell, minlength=n_cells)
+    most = int(count.max()) if count.numel() else 0
+    if most > 16:
+        return torch.searchsorted(skey, q)
+    start = torch.cumsum(count, 0) - count
+    qc = q_cell.clamp(0, n_cells - 1)
+    base, n_in = start[qc], count[qc]
+    pos = base.clone()
+    last = max(skey.numel() - 1, 0)
+    for k in range(most):
+        pos += (n_in > k) & (skey[(base + k).clamp_max(last)] < q)
+    return pos
 
 
 def _sym(c: torch.Tensor) -> torch.Tensor:
@@ -376,7 +399,8 @@ def update_map(
         inb = (r_ >= 0) & (r_ < H) & (c_ >= 0) & (c_ < W)
         cell = (vb[None] * H + r_) * W + c_
         q = cell.to(f64) * zs + v_z.clamp(0.0, zs - 1.0)[None]
-        pos = torch.searchsorted(skey, q.reshape(-1)).reshape(9, J)
+        # out-of-image cells (inb False) get any position: they never pass the checks below
+        pos = _sorted_position(skey, s_cell, q.reshape(-1), cell.reshape(-1), B * H * W).reshape(9, J)
         n_sorted = skey.numel()
         cand = torch.cat([pos - 1, pos], 0)  # (18, J)
         cc = cand.clamp(0, n_sorted - 1).reshape(-1)
