@@ -207,21 +207,19 @@ def _rotate_inv(R: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
     return (x[:, 0, None] * R[:, 0] + x[:, 1, None] * R[:, 1]) + x[:, 2, None] * R[:, 2]
 
 
-def _sorted_position(skey: torch.Tensor, s_cell: torch.Tensor, q: torch.Tensor, q_cell: torch.Tensor,
-                     n_cells: int) -> torch.Tensor:
-    """``torch.searchsorted(skey, q)`` for keys sorted by cell, then depth, each query inside its own cell's range.
+def _sorted_position(skey: torch.Tensor, count: torch.Tensor, q: torch.Tensor, q_cell: torch.Tensor) -> torch.Tensor:
+    """``torch.searchsorted(skey, q)`` for keys sorted by cell, then depth (``count`` keys per cell), each query
+    inside its own cell's key range.
 
     A query only ever lands among its own cell's keys (the cells' key ranges are disjoint and ordered), so its
     position is the cell's start plus the number of that cell's keys below it. Cells hold a handful of
     Gaussians, so a few gathers replace a binary search per query, whose cache misses cost ~80 ns each on
     tens of thousands of queries a frame. Falls back to the binary search when a cell holds many keys."""
-    count = torch.bincount(s_cell, minlength=n_cells)
     most = int(count.max()) if count.numel() else 0
     if most > 16:
         return torch.searchsorted(skey, q)
     start = torch.cumsum(count, 0) - count
-    qc = q_cell.clamp(0, n_cells - 1)
-    base, n_in = start[qc], count[qc]
+    base, n_in = start[q_cell], count[q_cell]
     pos = base.clone()
     last = max(skey.numel() - 1, 0)
     for k in range(most):
@@ -391,29 +389,38 @@ def update_map(
         v_uv, v_z = project_points(v_cam, K.index_select(0, vb))
         v_col = torch.floor(v_uv[:, 0]).long().clamp(0, W - 1)
         v_row = torch.floor(v_uv[:, 1]).long().clamp(0, H - 1)
-        # the 3x3 neighbourhood as one vectorised search: 9 cells x 2 sorted neighbours per candidate
+        # the 3x3 neighbourhood as one vectorised search: 9 cells x 2 sorted neighbours (the existing Gaussians
+        # just nearer and just farther than the candidate in that cell) per candidate, a (18, J) table of which
+        # only the in-image cells that hold an existing Gaussian are searched
         off = torch.tensor([-1, 0, 1], device=dev)
         dy = off.repeat_interleave(3)[:, None]
         dx = off.repeat(3)[:, None]
         r_, c_ = v_row[None] + dy, v_col[None] + dx  # (9, J)
         inb = (r_ >= 0) & (r_ < H) & (c_ >= 0) & (c_ < W)
-        cell = (vb[None] * H + r_) * W + c_
-        q = cell.to(f64) * zs + v_z.clamp(0.0, zs - 1.0)[None]
-        # out-of-image cells (inb False) get any position: they never pass the checks below
-        pos = _sorted_position(skey, s_cell, q.reshape(-1), cell.reshape(-1), B * H * W).reshape(9, J)
+        cell = ((vb[None] * H + r_) * W + c_).reshape(-1)
+        n_cells = B * H * W
+        count = torch.bincount(s_cell, minlength=n_cells)
+        sel = (inb.reshape(-1) & (count[cell.clamp(0, n_cells - 1)] > 0)).nonzero(as_tuple=True)[0]  # k * J + j
+        j_sel = sel % J
+        cell_sel = cell[sel]
+        q = cell_sel.to(f64) * zs + v_z.clamp(0.0, zs - 1.0)[j_sel]
+        pos = _sorted_position(skey, count, q, cell_sel)
         n_sorted = skey.numel()
-        cand = torch.cat([pos - 1, pos], 0)  # (18, J)
-        cc = cand.clamp(0, n_sorted - 1).reshape(-1)
+        cand = torch.cat([pos - 1, pos])
+        row = torch.cat([sel, sel + 9 * J])  # flat index into the (18, J) table
+        j2 = torch.cat([j_sel, j_sel])
+        cc = cand.clamp(0, n_sorted - 1)
         li = s_list.index_select(0, cc)  # position in the existing list
-        cell2 = torch.cat([cell, cell], 0).reshape(-1)
-        ok = torch.cat([inb, inb], 0).reshape(-1) & (cand.reshape(-1) >= 0) & (cand.reshape(-1) < n_sorted)
-        ok = ok & (s_cell.index_select(0, cc) == cell2)
-        vz2 = v_z.repeat(18)
-        ok = ok & ((e_z.index_select(0, li) - vz2).abs() < cfg.match_epsilon)
-        dist = (e_mean.index_select(0, li) - vmean.repeat(18, 1)).norm(dim=-1)
-        dist = torch.where(ok, dist, torch.full_like(dist, float("inf"))).reshape(18, J)
-        best_d, arg = dist.min(0)
-        best = li.reshape(18, J).gather(0, arg[None])[0]
+        ok = (cand >= 0) & (cand < n_sorted) & (s_cell.index_select(0, cc) == cell_sel.repeat(2))
+        ok = ok & ((e_z.index_select(0, li) - v_z.index_select(0, j2)).abs() < cfg.match_epsilon)
+        k = ok.nonzero(as_tuple=True)[0]
+        row, li, j2 = row[k], li[k], j2[k]
+        dist = torch.full((18 * J,), float("inf"), dtype=f64, device=dev)
+        dist[row] = (e_mean.index_select(0, li) - vmean.index_select(0, j2)).norm(dim=-1)
+        li_table = torch.zeros(18 * J, dtype=torch.long, device=dev)
+        li_table[row] = li
+        best_d, arg = dist.reshape(18, J).min(0)
+        best = li_table.reshape(18, J).gather(0, arg[None])[0]
         best = torch.where(torch.isfinite(best_d), best, torch.full_like(best, -1))
         match_j = best
 
