@@ -118,14 +118,19 @@ def stage_profile(stepper: Stepper, steps: int) -> list[tuple[str, float]]:
         fn = getattr(cls, name)
         return cum(os.path.basename(inspect.getsourcefile(fn)), fn.__name__, inspect.getsourcelines(fn)[1])
 
+    def builtin(name: str) -> float:
+        return 1e3 * sum(v[3] for k, v in stats.items() if k[0] == "~" and name in k[2]) / n
+
     rows = [
-        ("physics (dm_control substeps, mj_step)", cum("engine.py", "step")),
+        ("physics (mj_step2 + mj_step1 per substep)",
+         builtin("mujoco._functions.mj_step1") + builtin("mujoco._functions.mj_step2")),
+        ("composer control steps (FastSubstepEnvironment.step)", cum("orchard/environment.py", "step")),
         ("IK (pytorch-kinematics, batched)", cum("kinematics.py", "ik_step")),
         ("camera (ray-cast depth + ids)", cum("entities.py", "cache_frame")),
         ("entrapment (mj_geomDistance)", cum("task.py", "_check_entrapment")),
         ("contact scan (after_substep)", cum("task.py", "after_substep")),
         ("composer observation updater", cum("updater.py", "update")),
-        ("torchrl wrapper (read_obs)", cum("torchrl_env.py", "read_obs")),
+        ("batched env step (N control steps, IK, stacking)", cum("torchrl_env.py", "_step")),
         ("SemanticProbabilities (segmenter)", method(P.SemanticProbabilities, "_call")),
         ("GaussianMap (map update)", method(P.GaussianMap, "_call")),
         ("GaussianRender (splat render)", method(P.GaussianRender, "_call")),
