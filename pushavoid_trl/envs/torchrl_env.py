@@ -212,7 +212,7 @@ class BatchedOrchardEnv(EnvBase):
                 self.envs[i].task.set_ik_solution(q[k])
         # Each env's composer step, its outputs stacked per key into one batched TensorDict. Done by hand rather
         # than through each OrchardEnv's own ``_step``: that builds a TensorDict per env (spec encodes, nested
-        # sets) only for them to be stacked again, ~0.8 ms per env-step, as long as the substeps themselves.
+        # sets) only for them to be stacked again, ~0.25 ms per env-step (base env, 8 envs: 2.64 -> 2.39 ms).
         # The values are the same (the composer observations already have the specs' dtypes and shapes;
         # tests/test_batched_env.py checks the trajectories against single envs).
         obs: dict[str, list] = {name: [] for name in self._obs_names}
@@ -231,7 +231,7 @@ class BatchedOrchardEnv(EnvBase):
         out["done"] = out["terminated"] | out["truncated"]
         td = TensorDict(out, batch_size=self.batch_size, device=self.device)
         self._last_step = td
-        self._last = [i for i in range(self.num_envs)]  # env i's latest observation is row i of this step
+        self._last = list(range(self.num_envs))  # env i's latest observation is row i of this step
         return td
 
     def close(self, *, raise_if_closed: bool = True) -> None:
