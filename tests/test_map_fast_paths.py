@@ -4,7 +4,8 @@ from __future__ import annotations
 import pytest
 import torch
 
-from pushavoid_trl.gaussians.map import _rotate_inv, _sorted_position
+from pushavoid_trl.gaussians.geometry import vecmat3
+from pushavoid_trl.gaussians.map import _sorted_position
 
 ZS = 12.0  # the key stride of update_map: cell * ZS + depth, 0 <= depth < ZS
 
@@ -32,8 +33,9 @@ def test_sorted_position_equals_searchsorted(most):
     assert torch.equal(_sorted_position(skey, count, q, q_cell), torch.searchsorted(skey, q))
 
 
-def test_rotate_inv_has_the_bits_of_the_strided_sum():
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])  # the render runs float32, the map float64
+def test_vecmat3_has_the_bits_of_the_strided_sum(dtype):
     g = torch.Generator().manual_seed(0)
-    R = torch.linalg.qr(torch.randn(5000, 3, 3, generator=g, dtype=torch.float64))[0]
-    x = torch.randn(5000, 3, generator=g, dtype=torch.float64) * 3
-    assert torch.equal(_rotate_inv(R, x), (x[:, :, None] * R).sum(1))
+    M = torch.randn(5000, 3, 3, generator=g, dtype=dtype)
+    x = torch.randn(5000, 3, generator=g, dtype=dtype) * 3
+    assert torch.equal(vecmat3(x, M), (x[:, :, None] * M).sum(1))

@@ -1,4 +1,5 @@
-"""Queries on the map used by the proprioceptive state: fruit centre, distance to a class."""
+"""Queries on the map used by the proprioceptive state (fruit centre, distance to a class), and the small-vector
+helpers that the map update and the render share."""
 from __future__ import annotations
 
 import torch
@@ -16,6 +17,13 @@ def argmax_class(sem: torch.Tensor) -> torch.Tensor:
         best = torch.where(better, sem[..., c], best)
         idx = torch.where(better, torch.full_like(idx, c), idx)
     return idx
+
+
+def vecmat3(x: torch.Tensor, M: torch.Tensor) -> torch.Tensor:
+    """Row vectors times matrices, ``x^T M`` for (P, 3) and (P, 3, 3) (so ``R^T x`` for a rotation R): the same
+    bits as ``(x[:, :, None] * M).sum(1)``, whose strided reduction over the 3 rows is ~10x slower on CPU, with
+    its three terms added in the order that sum adds them."""
+    return (x[:, 0, None] * M[:, 0] + x[:, 1, None] * M[:, 1]) + x[:, 2, None] * M[:, 2]
 
 
 def _norm3(x: torch.Tensor) -> torch.Tensor:

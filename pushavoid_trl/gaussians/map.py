@@ -34,6 +34,7 @@ from tensordict import TensorDict, TensorDictBase
 
 from pushavoid_trl.conventions.camera import BETA, ETA, pixel_rays, project_points
 from pushavoid_trl.conventions.classes import NUM_CLASSES
+from pushavoid_trl.gaussians.geometry import vecmat3
 
 MAP_KEYS = ("mean", "cov", "sem", "opacity", "hits", "last_seen", "valid", "dropped", "frame")
 
@@ -201,12 +202,6 @@ def _min_pool_valid_depth(depth: torch.Tensor, valid: torch.Tensor, window: int)
     return torch.where(valid, m, big)
 
 
-def _rotate_inv(R: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
-    """R^T x for (P, 3, 3) and (P, 3), elementwise (a batched matvec of 3x3 is slower as bmm), the three terms
-    added in the order ``sum(1)`` adds them (the same bits) without its strided reduction, ~10x slower here."""
-    return (x[:, 0, None] * R[:, 0] + x[:, 1, None] * R[:, 1]) + x[:, 2, None] * R[:, 2]
-
-
 def _sorted_position(skey: torch.Tensor, count: torch.Tensor, q: torch.Tensor, q_cell: torch.Tensor) -> torch.Tensor:
     """``torch.searchsorted(skey, q)`` for keys sorted by cell, then depth (``count`` keys per cell), each query
     inside its own cell's key range.
@@ -370,7 +365,7 @@ def update_map(
     eb, en = m["valid"].nonzero(as_tuple=True)
     eidx = eb * N + en
     e_mean = flat["mean"].index_select(0, eidx).to(f64)
-    e_cam = _rotate_inv(R.index_select(0, eb), e_mean - t.index_select(0, eb))  # R^T (mu - t)
+    e_cam = vecmat3(e_mean - t.index_select(0, eb), R.index_select(0, eb))  # R^T (mu - t)
     e_uv, e_z = project_points(e_cam, K.index_select(0, eb))
     e_col = torch.floor(e_uv[:, 0]).long()
     e_row = torch.floor(e_uv[:, 1]).long()
@@ -385,7 +380,7 @@ def update_map(
         skey, sorder = torch.sort(e_key)
         s_cell = e_cell[sorder]
         s_list = ins[sorder]  # position in the existing list
-        v_cam = _rotate_inv(R.index_select(0, vb), vmean - t.index_select(0, vb))
+        v_cam = vecmat3(vmean - t.index_select(0, vb), R.index_select(0, vb))
         v_uv, v_z = project_points(v_cam, K.index_select(0, vb))
         v_col = torch.floor(v_uv[:, 0]).long().clamp(0, W - 1)
         v_row = torch.floor(v_uv[:, 1]).long().clamp(0, H - 1)

@@ -25,6 +25,7 @@ import torch
 import torch.nn.functional as F
 
 from pushavoid_trl.conventions.camera import project_points, scale_intrinsics
+from pushavoid_trl.gaussians.geometry import vecmat3
 
 
 @dataclass(frozen=True)
@@ -88,7 +89,7 @@ def render_gaussians(
         # index_select on flat tensors throughout: much faster than advanced indexing on CPU
         gb = torch.div(gi, N, rounding_mode="floor")
         R = pose[:, :3, :3].index_select(0, gb)  # (G, 3, 3)
-        xc = ((mean.reshape(B * N, 3).index_select(0, gi) - pose[:, :3, 3].index_select(0, gb))[:, :, None] * R).sum(1)
+        xc = vecmat3(mean.reshape(B * N, 3).index_select(0, gi) - pose[:, :3, 3].index_select(0, gb), R)
         Kg = Kw.index_select(0, gb)
         uv, z = project_points(xc, Kg)
         front = z > cfg.near
@@ -98,8 +99,8 @@ def render_gaussians(
         t0 = (fx / zc)[:, None] * R[:, :, 0] - (fx * xc[:, 0] / (zc * zc))[:, None] * R[:, :, 2]
         t1 = (fy / zc)[:, None] * R[:, :, 1] - (fy * xc[:, 1] / (zc * zc))[:, None] * R[:, :, 2]
         cg = cov.reshape(B * N, 3, 3).index_select(0, gi).to(dt)
-        s0 = (t0[:, :, None] * cg).sum(1)
-        s1 = (t1[:, :, None] * cg).sum(1)
+        s0 = vecmat3(t0, cg)
+        s1 = vecmat3(t1, cg)
         a = (s0 * t0).sum(-1) + cfg.filter_var
         b = (s0 * t1).sum(-1)
         c = (s1 * t1).sum(-1) + cfg.filter_var
