@@ -134,4 +134,7 @@ def test_committed_checkpoints_load_weights_only_and_act_as_before_the_rewrite(a
     assert isinstance(saved["config"], dict)
     torch.load(path, weights_only=True)  # the plain torch call accepts it too
     golden = load(ROOT / "tests" / "data" / "committed_checkpoint_actions.pt")[algo]
-    torch.testing.assert_close(convert.reference_actions(saved), golden, rtol=0, atol=0)
+    # float32 tolerances, not bit equality: the golden actions were recorded on an Intel Xeon, and another CPU's
+    # matmul kernels round the last bits differently (an AMD EPYC: 52 of 512 entries differ, by <= 5.4e-6); the
+    # conversion itself is checked bit for bit on the machine that runs it (recipes/convert_checkpoints.py)
+    torch.testing.assert_close(convert.reference_actions(saved), golden)
