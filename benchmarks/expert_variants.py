@@ -1,5 +1,6 @@
 """Expert push variants on the bare env, camera off: harvests, mean entrapment steps, episodes with severe
-entrapment, mean rigid-contact steps per scenario, for ExpertConfig overrides given as JSON.
+entrapment, mean rigid-contact steps and mean steps of the harvested episodes per scenario, for ExpertConfig
+overrides given as JSON.
 
 Run: ``.venv/bin/python benchmarks/expert_variants.py '{"base": {}, "open_below": {"open_below": true}}'
 [--seeds 6] [--scenarios single_flexible multi_flexible hybrid random]``. docs/learning_signal.md records
@@ -29,8 +30,8 @@ def main() -> None:
     torch.set_num_threads(1)
     variants = json.loads(args.variants)
     envs = {s: make_orchard_env(s, seed=0, render_camera=False) for s in args.scenarios}
-    print("| variant | scenario | harvested | entrapment steps | episodes with severe | rigid-contact steps |")
-    print("|---|---|---|---|---|---|")
+    print("| variant | scenario | harvested | entrapment steps | episodes with severe | rigid-contact steps | steps |")
+    print("|---|---|---|---|---|---|---|")
     for name, kw in variants.items():
         t0 = time.perf_counter()
         for s, env in envs.items():
@@ -41,7 +42,7 @@ def main() -> None:
                 td = env.reset()
                 e = sv = r = 0
                 with torch.no_grad():
-                    for _ in range(600):
+                    for t in range(600):
                         td = env.step(ex(td))
                         n = td["next"]
                         e += int(n["info", "entrapment"])
@@ -50,9 +51,10 @@ def main() -> None:
                         if bool(n["done"]):
                             break
                         td = n
-                rows.append((bool(n["info", "harvested"]), e, sv > 0, r))
+                rows.append((bool(n["info", "harvested"]), e, sv > 0, r, t + 1))
             print(f"| {name} | {s} | {sum(x[0] for x in rows)}/{len(rows)} | {np.mean([x[1] for x in rows]):.1f} | "
-                  f"{sum(x[2] for x in rows)} | {np.mean([x[3] for x in rows]):.1f} |", flush=True)
+                  f"{sum(x[2] for x in rows)} | {np.mean([x[3] for x in rows]):.1f} | "
+                  f"{np.mean([x[4] for x in rows if x[0]] or [float('nan')]):.0f} |", flush=True)
         print(f"<!-- {name}: {time.perf_counter() - t0:.0f} s -->", flush=True)
 
 

@@ -14,7 +14,8 @@ import torch
 from pushavoid_trl.envs import make_orchard_env
 from pushavoid_trl.kinematics import CLOSE, OPEN
 from pushavoid_trl.modules.expert import (
-    MOTION_SCALE, ExpertConfig, PushAndGraspExpert, graded_preference, preference_vector,
+    MOTION_SCALE, ExpertConfig, PushAndGraspExpert, approach_frame, finger_push_direction, graded_preference,
+    preference_vector,
 )
 from pushavoid_trl.modules.pilot import ScriptedPilot
 
@@ -73,8 +74,8 @@ def test_expert_harvests_at_least_80_percent_of_single_flexible(single_flexible)
 def test_expert_traps_branches_less_than_the_straight_in_pilot(single_flexible):
     e = sum(r["entrapment"] for r in single_flexible["expert"])
     p = sum(r["entrapment"] for r in single_flexible["pilot"])
-    # measured: expert 152 entrapment steps over seeds 0-9, pilot 469
-    assert e < 0.6 * p, (e, p)
+    # measured (session 11, the push along the facing finger): expert 22 entrapment steps over seeds 0-9, pilot 421
+    assert e < 0.1 * p, (e, p)
 
 
 def test_preference_vector_argmax_is_the_index():
@@ -132,7 +133,7 @@ def test_guide_point_follows_the_paper_construction():
     try:
         env.set_seed(1)
         td = env.reset()
-        ex = PushAndGraspExpert(env)
+        ex = PushAndGraspExpert(env, config=ExpertConfig(finger_push=False))  # the paper's push from below
         ex(td)
         fruit = td["info", "fruit_pos"].double().numpy()
         g = ex.plan_info
@@ -149,6 +150,13 @@ def test_guide_point_follows_the_paper_construction():
         # pre-grasp waypoint: the paper's (z - 0.45, y + 0.4) scaled by 1/3: 0.15 m back, 0.133 m below
         pre = g["pregrasp"] - fruit
         assert abs(pre @ h + 0.15) < 1e-6 and abs(pre @ z + 0.4 / 3) < 1e-6
+        # the default push along a finger keeps the 0.15 m back and passes finger_push_pass on the branch's far side
+        default = PushAndGraspExpert(env)
+        default(td)
+        d = default.plan_info
+        assert d["push_angle_deg"] != pytest.approx(90.0)  # this scene's branches are inclined
+        pre = d["pregrasp"] - fruit
+        assert np.allclose(pre, -0.15 * h - ExpertConfig().finger_push_pass * d["push"], atol=1e-6)
     finally:
         env.close()
 
@@ -198,3 +206,34 @@ def test_stage_follows_the_plan_then_grasps_then_places():
     assert out["harvested"]
     planned = [label for _, _, label in expert.waypoints]
     assert seen == [s for i, s in enumerate(planned) if i == 0 or planned[i - 1] != s] + ["grasp", "place"], seen
+
+
+def _branch(angle_deg: float, lat: np.ndarray, z: np.ndarray) -> np.ndarray:
+    a = np.radians(angle_deg)
+    return np.cos(a) * lat + np.sin(a) * z
+
+
+def test_finger_push_leaves_each_branch_on_the_crest_of_the_finger_nearest_its_normal():
+    fruit = np.array([0.8, 0.1, 1.2])
+    h, lat, z = approach_frame(fruit)
+    # a level branch: its normal points up, at the top finger (90 deg): push up, as the paper's push from below
+    u, angle = finger_push_direction(_branch(0.0, lat, z)[None], fruit)
+    assert angle == pytest.approx(90.0) and np.allclose(u, z)
+    # a branch at 120 deg in the cross-section: normal 210 deg, the lower-left finger; a tilt along the approach
+    # changes nothing (the common normal of the axis and the branch lies in the cross-section)
+    u, angle = finger_push_direction((_branch(120.0, lat, z) + 0.7 * h)[None], fruit)
+    assert angle == pytest.approx(210.0)
+    assert np.allclose(u, np.cos(np.radians(210.0)) * lat + np.sin(np.radians(210.0)) * z)
+    # two branches, normals at 90 and 330 deg: one push between them reaches both crests
+    _, angle = finger_push_direction(np.stack([_branch(0.0, lat, z), _branch(-120.0, lat, z)]), fruit)
+    assert angle == pytest.approx(30.0)
+
+
+def test_finger_push_falls_back_to_the_push_from_below_between_fingers():
+    fruit = np.array([0.8, 0.1, 1.2])
+    h, lat, z = approach_frame(fruit)
+    # an upright branch: its normals (0 and 180 deg) lie 30 deg from a finger and 30 deg from a valley
+    assert finger_push_direction(_branch(90.0, lat, z)[None], fruit, max_misalignment_deg=20.0) is None
+    assert finger_push_direction(_branch(90.0, lat, z)[None], fruit, max_misalignment_deg=30.0) is not None
+    # along the approach: no cross-section direction
+    assert finger_push_direction(h[None], fruit) is None

@@ -58,7 +58,7 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
-from pushavoid_trl.conventions.gripper import CLOSED_CLOSURE, OPEN_CLOSURE, PALM_RADIUS
+from pushavoid_trl.conventions.gripper import CLOSED_CLOSURE, FINGER_ANGLES, OPEN_CLOSURE, PALM_RADIUS
 from pushavoid_trl.envs.orchard import scenarios as sc
 from pushavoid_trl.envs.orchard.task import BIN_POS, GRASPING, PLACING
 from pushavoid_trl.kinematics import CLOSE, OPEN, PRIMITIVE_DIRECTIONS, STEP, ArmKinematics
@@ -88,6 +88,15 @@ class ExpertConfig:
                               # grasps (fruit radius 0.035-0.045) and clears the rigid branch by 1-2.4 cm
     lift_back: float = 0.095  # TCP depth (m before the fruit) of the lift: the closed bundle's tip stays in
                               # front of the fruit (0.035 m finger reach + 0.009 m finger radius + 0.045 m fruit)
+    finger_push: bool = True  # push so that each branch near the approach rests on the crest of the finger nearest
+                              # its normal in the gripper's cross-section (finger_push_direction), not always up;
+                              # False = the paper's push from below
+    finger_push_reach: float = 0.02  # branches whose skeleton passes within this of the approach corridor (m) count
+                                     # (always the nearest); 0.07 took in far ones and trapped more (session 11)
+    finger_push_pass: float = 0.08  # pass offset (m) of a push that is not from below, on the branch's far side
+                                    # (0.04 / 0.06 / 0.10 / 0.133 trapped more, docs/learning_signal.md)
+    finger_push_max_deg: float = 30.0  # a branch's normal further than this from its finger: push from below (30 =
+                                       # never: every branch has a side within 30 deg; 20 measured no better)
 
     @classmethod
     def from_mapping(cls, fields: dict) -> "ExpertConfig":
@@ -106,6 +115,55 @@ def approach_frame(fruit: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarra
     h = _unit(np.array([fruit[0], fruit[1], 0.0]))
     z = np.array([0.0, 0.0, 1.0])
     return h, np.cross(z, h), z
+
+
+FINGER_ANGLES_DEG = tuple(math.degrees(a) % 360.0 for a in FINGER_ANGLES)  # in the gripper's (lat, z) cross-section
+
+
+def _angle_between(a: float, b: float) -> float:
+    return abs((a - b + 180.0) % 360.0 - 180.0)
+
+
+def finger_push_direction(directions: np.ndarray, fruit: np.ndarray,
+                          max_misalignment_deg: float = 20.0) -> tuple[np.ndarray, float] | None:
+    """The push direction (unit, in the gripper's cross-section) and its angle (deg) that leaves every branch of
+    ``directions`` (K, 3) on the crest of a finger, or None where a branch lies too far from every finger's.
+
+    Seen along the approach, a closed three-finger bundle is a trefoil whose valleys are the gaps the fingers open
+    into. A branch pressed onto it rests in a valley unless its normal (in that cross-section, pointing from the
+    gripper's axis to the branch) points at a finger's crest; opening then spreads the two fingers beside it and
+    the branch falls into the cage (session 11: after the push from below, the branch's normal pointed within 20
+    deg of a valley in 8 of 10 ``single_flexible`` episodes, and all 8 were entrapped). A straight branch that
+    rests on the crest of the finger nearest its normal stays outside the open cage: within 30 deg of the finger,
+    its distance to the axis is at least 60 cos 30 + 9 = 61 mm, the cage's radius 48 mm. Each branch has one side
+    whose normal lies within 30 deg of a finger (the fingers are 120 deg apart, the valleys between them); the
+    bundle pushes from the other side: along that finger for one branch, along the mean of the sides for
+    several. None (push from below) when a branch's side lies more than ``max_misalignment_deg`` off its finger,
+    or two sides are more than 150 deg apart (no single push reaches both)."""
+    h, lat, z = approach_frame(fruit)
+    sides = []
+    for d in np.atleast_2d(directions):
+        d_lat, d_z = float(d @ lat), float(d @ z)
+        if math.hypot(d_lat, d_z) < 1e-3:  # along the approach: no cross-section direction
+            continue
+        normal = math.degrees(math.atan2(d_z, d_lat)) + 90.0
+        miss, side, finger = min((min(_angle_between(normal + flip, f) for f in FINGER_ANGLES_DEG),
+                                  (normal + flip) % 360.0,
+                                  min(FINGER_ANGLES_DEG, key=lambda f: _angle_between(normal + flip, f)))
+                                 for flip in (0.0, 180.0))
+        if miss > max_misalignment_deg:
+            return None
+        sides.append((side, finger))
+    if not sides:
+        return None
+    if len(sides) == 1:
+        angle = sides[0][1]
+    else:
+        if max(_angle_between(a[0], b[0]) for a in sides for b in sides) > 150.0:
+            return None
+        v = np.sum([[math.cos(math.radians(a)), math.sin(math.radians(a))] for a, _ in sides], axis=0)
+        angle = math.degrees(math.atan2(v[1], v[0]))
+    return math.cos(math.radians(angle)) * lat + math.sin(math.radians(angle)) * z, angle
 
 
 def closest_segment_points(p0, p1, q0, q1):
@@ -277,18 +335,26 @@ class PushAndGraspExpert(TensorDictModuleBase):
         k_mean = keys.mean(0)
         radius = max(self._task.scene.flexible[c[1]].radius for c in chosen)
         guide = k_mean + normal * (PALM_RADIUS + radius + self.cfg.guide_margin)
+        near = [c[3] for c in scored if c[0] < self.cfg.finger_push_reach] or [scored[0][3]]
         return {"branches": [c[1] for c in chosen], "distances": [c[0] for c in chosen], "keys": keys,
-                "baseline": baseline, "normal": normal, "key": k_mean, "guide": guide}
+                "near_directions": np.array(near), "baseline": baseline, "normal": normal, "key": k_mean, "guide": guide}
 
-    def _candidate(self, tcp, fruit, e_pass, d_rise, e_final, overshoot):
-        """One approach polyline: (points (K, 3), gripper per leg, labels) and its retreat."""
+    def _candidate(self, tcp, fruit, e_pass, d_rise, e_final, overshoot, push=None):
+        """One approach polyline: (points (K, 3), gripper per leg, labels) and its retreat. ``push`` (unit, in the
+        cross-section) is the direction the pass offset ``e_pass`` and the sweep's overshoot are taken along;
+        None: up (the push from below)."""
         h, _, z = approach_frame(fruit)
+        up = z if push is None else push
         a = self.cfg.pregrasp_scale * PAPER_PREGRASP_OFFSET[0]
-        pts = [tcp + e_pass * z, fruit - a * h + e_pass * z, fruit - d_rise * h + e_pass * z]
+        pts = [tcp + e_pass * up, fruit - a * h + e_pass * up, fruit - d_rise * h + e_pass * up]
         grip = ["closed", "closed", "closed"]
         labels = ["descend", "pregrasp", "under" if e_pass < 0 else "pass"]
+        if push is None:
+            top = fruit - d_rise * h + (e_final + overshoot) * z
+        else:
+            top = fruit - d_rise * h + e_final * z + overshoot * push
         if overshoot > 0 and not (e_pass < 0 and self.cfg.open_below):
-            pts.append(fruit - d_rise * h + (e_final + overshoot) * z)
+            pts.append(top)
             grip.append("closed")
             labels.append("sweep")
         if e_pass < 0 and self.cfg.open_below:
@@ -297,7 +363,7 @@ class PushAndGraspExpert(TensorDictModuleBase):
             grip.append("open")
             labels.append("open")
             if overshoot > 0:
-                pts.append(fruit - d_rise * h + (e_final + overshoot) * z)
+                pts.append(top)
                 grip.append("open")
                 labels.append("sweep")
             pts.append(fruit - d_rise * h + e_final * z)
@@ -343,6 +409,14 @@ class PushAndGraspExpert(TensorDictModuleBase):
         if g and cfg.guide_sweep:  # rise to the guide point's height above the approach axis
             over = float(np.clip((g["guide"] - fruit) @ z, cfg.sweep_overshoot, 0.09))
         default = (-b, cfg.lift_back, 0.0, over)
+        push = None
+        if g and cfg.finger_push:
+            found = finger_push_direction(g["near_directions"], fruit, cfg.finger_push_max_deg)
+            if found is not None:
+                push = found[0]
+                self.plan_info.update(push=found[0], push_angle_deg=found[1])
+                if abs(found[1] - 90.0) > 1e-6:  # a push from the side passes the branch closer than below it
+                    default = (-cfg.finger_push_pass, cfg.lift_back, 0.0, over)
         cands = [default]
         for e_final in cfg.grasp_heights:
             for e_pass in (-b, -0.10, -0.07, -0.05, -0.03, 0.0, 0.03, 0.05, 0.07, 0.10, 0.13):
@@ -352,7 +426,8 @@ class PushAndGraspExpert(TensorDictModuleBase):
         built = []
         cands = [c for c in cands if (round(c[0], 3), round(c[2], 3)) not in self._excluded] or cands
         for c in cands:
-            pts, grip, labels, grasp, retreat = self._candidate(tcp, fruit, *c)
+            # the default push along its finger; the detours (rigid scenes) pass below or above as before
+            pts, grip, labels, grasp, retreat = self._candidate(tcp, fruit, *c, push=push if c is default else None)
             closures = [1.0 if gr == "closed" else 0.0 for gr in grip[1:]] + [0.0]
             path = [tcp] + pts + [grasp]
             p_app, c_app = self._densify(path, [1.0] + closures)
