@@ -125,7 +125,7 @@ def _angle_between(a: float, b: float) -> float:
 
 
 def finger_push_direction(directions: np.ndarray, fruit: np.ndarray,
-                          max_misalignment_deg: float = 20.0) -> tuple[np.ndarray, float] | None:
+                          max_misalignment_deg: float = 30.0) -> tuple[np.ndarray, float] | None:
     """The push direction (unit, in the gripper's cross-section) and its angle (deg) that leaves every branch of
     ``directions`` (K, 3) on the crest of a finger, or None where a branch lies too far from every finger's.
 
