@@ -52,7 +52,7 @@ from pushavoid_trl.envs import make_orchard_env
 from pushavoid_trl.envs.orchard.scenarios import SCENARIOS
 from pushavoid_trl.evaluation.methods import load_actor
 from pushavoid_trl.modules.dagger import ExpertLabelledPolicy
-from pushavoid_trl.modules.expert import PushAndGraspExpert
+from pushavoid_trl.modules.expert import ExpertConfig, PushAndGraspExpert
 from pushavoid_trl.modules.random_policy import RandomPolicy
 from pushavoid_trl.pipeline import REPLAY_EXCLUDED_KEYS
 
@@ -97,6 +97,17 @@ def check_config(cfg) -> None:
         raise ValueError("perturb_share: noise-injected demos need pipeline=full (the shield executes the perturbation)")
     if cfg.max_transitions < cfg.max_steps:
         raise ValueError(f"max_transitions ({cfg.max_transitions}) must hold at least one episode ({cfg.max_steps})")
+    expert_config(cfg)
+
+
+def expert_config(cfg) -> ExpertConfig:
+    """``cfg.expert``: ExpertConfig fields (``{finger_push: false}`` is the paper's push from below); a field that
+    ExpertConfig does not have is named."""
+    fields = dict(cfg.get("expert") or {})
+    unknown = sorted(set(fields) - set(ExpertConfig.__dataclass_fields__))
+    if unknown:
+        raise ValueError(f"expert: unknown ExpertConfig field(s) {unknown}; known: {sorted(ExpertConfig.__dataclass_fields__)}")
+    return ExpertConfig.from_mapping(fields)
 
 
 def make_buffer(path: Path, capacity: int) -> ReplayBuffer:
@@ -123,6 +134,7 @@ def select(rollout: TensorDict, keys, episode: int, seed: int) -> TensorDict:
 
 def collect(cfg) -> dict:
     check_config(cfg)
+    expert_cfg = expert_config(cfg)
     out = Path(cfg.out_dir)
     buf_dir, log_path = out / "buffer", out / "episodes.csv"
     rows = read_log(log_path)
@@ -174,16 +186,16 @@ def collect(cfg) -> dict:
                         else:
                             other, share = RandomPolicy("one_hot", n=6), 1.0 - float(cfg.perturb_share)
                         expert = PushAndGraspExpert(envs[scenario], action_key="expert_index",
-                                                    pref_key="expert_action")
+                                                    pref_key="expert_action", config=expert_cfg)
                         experts[scenario] = ExpertLabelledPolicy(expert, other, seed=int(cfg.seed),
                                                                  expert_share=share)
                     else:
                         experts[scenario] = PushAndGraspExpert(envs[scenario], action_key="expert_index",
-                                                               pref_key="action")
+                                                               pref_key="action", config=expert_cfg)
                 else:
                     envs[scenario] = make_orchard_env(scenario, seed=cfg.seed, max_steps=cfg.max_steps,
                                                       render_camera=cfg.render_camera)
-                    experts[scenario] = PushAndGraspExpert(envs[scenario])
+                    experts[scenario] = PushAndGraspExpert(envs[scenario], config=expert_cfg)
             env, expert = envs[scenario], experts[scenario]
             seed = int(cfg.seed) + i
             env.set_seed(seed)

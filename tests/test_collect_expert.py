@@ -83,7 +83,8 @@ def test_refuses_to_overwrite_without_resume(tmp_path):
 @pytest.mark.parametrize("over, match", [({"episodes": 0}, "episodes"), ({"scenarios": ["orchard"]}, "orchard"),
                                          ({"store_keys": ["action", "camera/depth"]}, "camera/depth"),
                                          ({"max_transitions": 10}, "max_transitions"),
-                                         ({"first_episode": 2}, "first_episode")])
+                                         ({"first_episode": 2}, "first_episode"),
+                                         ({"expert": {"finger_pusj": False}}, "finger_pusj")])
 def test_bad_config_values_fail_at_start_naming_them(tmp_path, over, match):
     with pytest.raises(ValueError, match=match):
         collect_expert.collect(_cfg(tmp_path, **over))
@@ -108,3 +109,9 @@ def test_two_shards_merge_into_the_buffer_one_process_would_write(tmp_path):
     assert [r["seed"] for r in rows] == ["0", "1"]
     with pytest.raises(ValueError, match="repeats episodes"):
         collect_expert.merge([str(tmp_path / "s0"), str(tmp_path / "whole")], str(tmp_path / "again"), 5000)
+
+
+def test_the_expert_section_configures_the_expert_the_paper_push_included(tmp_path):
+    assert collect_expert.expert_config(_cfg(tmp_path)).finger_push  # the default: the push onto a finger
+    paper = collect_expert.expert_config(_cfg(tmp_path, expert={"finger_push": False, "grasp_heights": [0.0]}))
+    assert paper.finger_push is False and paper.grasp_heights == (0.0,)
