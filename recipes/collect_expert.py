@@ -97,17 +97,17 @@ def check_config(cfg) -> None:
         raise ValueError("perturb_share: noise-injected demos need pipeline=full (the shield executes the perturbation)")
     if cfg.max_transitions < cfg.max_steps:
         raise ValueError(f"max_transitions ({cfg.max_transitions}) must hold at least one episode ({cfg.max_steps})")
-    expert_config(cfg)
 
 
 def expert_config(cfg) -> ExpertConfig:
     """``cfg.expert``: ExpertConfig fields (``{finger_push: false}`` is the paper's push from below); a field that
-    ExpertConfig does not have is named."""
-    fields = dict(cfg.get("expert") or {})
-    unknown = sorted(set(fields) - set(ExpertConfig.__dataclass_fields__))
-    if unknown:
-        raise ValueError(f"expert: unknown ExpertConfig field(s) {unknown}; known: {sorted(ExpertConfig.__dataclass_fields__)}")
-    return ExpertConfig.from_mapping(fields)
+    ExpertConfig does not have is named (by ``ExpertConfig.from_mapping``)."""
+    expert = cfg.get("expert")
+    fields = OmegaConf.to_container(expert) if OmegaConf.is_config(expert) else dict(expert or {})
+    try:
+        return ExpertConfig.from_mapping(fields)
+    except ValueError as e:
+        raise ValueError(f"expert: {e}") from None
 
 
 def make_buffer(path: Path, capacity: int) -> ReplayBuffer:
@@ -134,7 +134,7 @@ def select(rollout: TensorDict, keys, episode: int, seed: int) -> TensorDict:
 
 def collect(cfg) -> dict:
     check_config(cfg)
-    expert_cfg = expert_config(cfg)
+    expert_cfg = expert_config(cfg)  # validated here, at start, with the rest
     out = Path(cfg.out_dir)
     buf_dir, log_path = out / "buffer", out / "episodes.csv"
     rows = read_log(log_path)

@@ -114,4 +114,4 @@ def test_two_shards_merge_into_the_buffer_one_process_would_write(tmp_path):
 def test_the_expert_section_configures_the_expert_the_paper_push_included(tmp_path):
     assert collect_expert.expert_config(_cfg(tmp_path)).finger_push  # the default: the push onto a finger
     paper = collect_expert.expert_config(_cfg(tmp_path, expert={"finger_push": False, "grasp_heights": [0.0]}))
-    assert paper.finger_push is False and paper.grasp_heights == (0.0,)
+    assert paper.finger_push is False and paper.grasp_heights == (0.0,) and isinstance(paper.grasp_heights, tuple)

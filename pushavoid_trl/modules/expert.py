@@ -100,7 +100,10 @@ class ExpertConfig:
 
     @classmethod
     def from_mapping(cls, fields: dict) -> "ExpertConfig":
-        """From parsed JSON or YAML (lists become the tuples the fields hold); an unknown field raises its name."""
+        """From parsed JSON or YAML (lists become the tuples the fields hold); an unknown field is named."""
+        unknown = sorted(set(fields) - set(cls.__dataclass_fields__))
+        if unknown:
+            raise ValueError(f"unknown ExpertConfig field(s) {unknown}; known: {sorted(cls.__dataclass_fields__)}")
         return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in fields.items()})
 
 
