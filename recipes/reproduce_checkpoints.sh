@@ -24,6 +24,9 @@ PY=${PY:-.venv/bin/python}
 export PYTHONPATH=. OMP_NUM_THREADS=1
 FRAMES=${FRAMES:-40000}
 EXPERT=${EXPERT:-data/expert/random600_lab320}
+# the demonstrator: the default is session 11's push onto the facing finger; the committed bc.pt / ae_td3.pt were
+# trained on session 7's push from below, so reproduce those files with EXPERT_PUSH='expert={finger_push: false}'
+EXPERT_PUSH=${EXPERT_PUSH:-expert=null}
 RUNS=${RUNS:-runs/train}
 SCENARIO=${SCENARIO:-lab}
 mkdir -p "$RUNS" assets/checkpoints
@@ -39,8 +42,8 @@ if [ ! -f "$EXPERT/episodes.csv" ]; then
   # the paper's 600 on `random` (episodes 0-599), then 320 on the four lab families (episodes 600-919, seeds
   # 600-919; the evaluation trials' seeds are SeedSequence hashes, runner.paired_seed), two shards at a time
   lab="[single_flexible,multi_flexible,rigid,hybrid]"
-  (collect data/expert/random_0 0 300 "[random]"; collect data/expert/lab320_0 600 760 "$lab") &
-  (collect data/expert/random_1 300 600 "[random]"; collect data/expert/lab320_1 760 920 "$lab") &
+  (collect data/expert/random_0 0 300 "[random]" "$EXPERT_PUSH"; collect data/expert/lab320_0 600 760 "$lab" "$EXPERT_PUSH") &
+  (collect data/expert/random_1 300 600 "[random]" "$EXPERT_PUSH"; collect data/expert/lab320_1 760 920 "$lab" "$EXPERT_PUSH") &
   wait
   $PY recipes/collect_expert.py "+merge=[data/expert/random_0,data/expert/random_1,data/expert/lab320_0,data/expert/lab320_1]" \
     out_dir="$EXPERT" max_transitions=300000

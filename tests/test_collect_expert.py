@@ -111,6 +111,16 @@ def test_two_shards_merge_into_the_buffer_one_process_would_write(tmp_path):
         collect_expert.merge([str(tmp_path / "s0"), str(tmp_path / "whole")], str(tmp_path / "again"), 5000)
 
 
+def test_the_expert_section_is_overridable_from_the_command_line():
+    """``expert={finger_push: false}`` as typed after ``collect_expert.py`` (Hydra's struct mode refuses new keys
+    in a mapping, so the section defaults to null)."""
+    from hydra import compose, initialize_config_dir
+
+    with initialize_config_dir(config_dir=str(ROOT / "recipes" / "conf"), version_base="1.3"):
+        cfg = compose("collect_expert", overrides=["expert={finger_push: false}"])
+    assert collect_expert.expert_config(cfg).finger_push is False
+
+
 def test_the_expert_section_configures_the_expert_the_paper_push_included(tmp_path):
     assert collect_expert.expert_config(_cfg(tmp_path)).finger_push  # the default: the push onto a finger
     paper = collect_expert.expert_config(_cfg(tmp_path, expert={"finger_push": False, "grasp_heights": [0.0]}))

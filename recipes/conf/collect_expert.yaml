@@ -10,7 +10,7 @@ pipeline: full                    # full: pushavoid_trl.make_env (perception + s
                                   # raw: the bare env (observation-free keys; fast, for tests)
 out_dir: data/expert              # ReplayBuffer (LazyMemmapStorage) under out_dir/buffer, episodes.csv, logs
 max_transitions: 200000           # storage capacity
-expert: {}                        # ExpertConfig fields; {finger_push: false} is the paper's push from below
+expert: null                      # ExpertConfig fields, e.g. 'expert={finger_push: false}': the paper's push from below
                                   # (the default pushes each branch onto the finger that faces it, docs/expert.md)
 store_keys:                       # stored keys ("a/b" = nested); pipeline.REPLAY_EXCLUDED_KEYS are never stored
   - observation
