@@ -11,7 +11,9 @@ pipeline: full                    # full: pushavoid_trl.make_env (perception + s
 out_dir: data/expert              # ReplayBuffer (LazyMemmapStorage) under out_dir/buffer, episodes.csv, logs
 max_transitions: 200000           # storage capacity
 expert: null                      # ExpertConfig fields, e.g. 'expert={finger_push: false}': the paper's push from below
-                                  # (the default pushes each branch onto the finger that faces it, docs/expert.md)
+                                  # (the default pushes each branch onto the finger that faces it, docs/expert.md;
+                                  # the committed bc/ae_td3 imitate the push from below, which BC clones better:
+                                  # docs/agents.md, "Session 12")
 store_keys:                       # stored keys ("a/b" = nested); pipeline.REPLAY_EXCLUDED_KEYS are never stored
   - observation
   - action                        # the expert's +1/-1 preference vector (what BC regresses the actor on)
