@@ -1,9 +1,11 @@
 """Severe entrapment, staged in physics: what the paper's collision metric counts and what it does not.
 
 ``info/entrapment`` (the reward's per-step detector) fires whenever a branch lies inside the finger cage;
-``info/severe_entrapment`` only when the entanglement impedes operation: the fingers are commanded closed on a
-branch in the cage (closed into the fingers, or blocking closure), or a branch stays in the cage for
-``severe_entrapment_s`` in a row. A branch pushed aside by the palm or by the closed fingers is neither.
+``info/severe_entrapment`` only when the entanglement impedes operation: the fingers close on a branch in the
+cage (closed into the fingers, or blocking closure; severe for as long as it then stays in), or a branch stays in
+the cage for ``severe_entrapment_s`` in a row. A branch pushed aside by the palm or by the closed fingers is
+neither, and neither is one that brushes into the cage of fingers already closed for less than
+``severe_entrapment_s`` (``closed_severity="while_closed"``, the rule of sessions 7-12, counted it).
 """
 from __future__ import annotations
 
@@ -120,8 +122,45 @@ def test_branch_pushed_aside_by_the_palm_is_not_severe(env):
     assert not any(f[0] for f in flags), flags  # outside the cage: not even the reward's entrapment
 
 
+def _brush_into_closed_cage(env, steps: int) -> list[tuple[bool, bool, bool]]:
+    """Fingers closed and settled, then a branch reported in the cage for ``steps`` control steps and gone again
+    (the detector is scripted: the finger cage of an empty closed gripper encloses nothing in physics)."""
+    _reset(env)
+    for _ in range(15):
+        nxt = _step(env, CLOSE)
+    assert float(nxt["gripper", "state"]) > 0.95 and not env.task._closing  # the closing has ended
+    script = iter([True] * steps + [False] * 3)
+    real = env.task._check_entrapment
+    env.task._check_entrapment = lambda physics: next(script)
+    try:
+        a = _along(_palm_frame(env)[1], 2)
+        return [_flags(_step(env, a)) for _ in range(steps + 3)]
+    finally:
+        env.task._check_entrapment = real
+
+
+def test_a_branch_brushing_into_the_closed_cage_is_severe_only_after_severe_entrapment_s(env):
+    flags = _brush_into_closed_cage(env, 4)  # shorter than severe_entrapment_s (5 steps)
+    assert [f[0] for f in flags] == [True] * 4 + [False] * 3
+    assert not any(f[1] or f[2] for f in flags), flags
+    flags = _brush_into_closed_cage(env, 5)
+    assert [f[1] for f in flags] == [False] * 4 + [True] + [False] * 3
+
+
+def test_while_closed_severity_counts_every_step_in_the_closed_cage():
+    e = make_orchard_env("single_flexible", seed=0, render_camera=False, severe_entrapment_s=0.25,
+                         closed_severity="while_closed")
+    try:
+        flags = _brush_into_closed_cage(e, 2)
+        assert [f[1] for f in flags] == [True, True, False, False, False]
+    finally:
+        e.close()
+
+
 def test_bad_severe_entrapment_setting_names_it():
     with pytest.raises(ValueError, match="severe_entrapment_s"):
         make_orchard_env("single_flexible", severe_entrapment_s=0.0, render_camera=False)
     with pytest.raises(ValueError, match="severe_entrapment_s"):
         make_orchard_env("single_flexible", severe_entrapment_s=float("nan"), render_camera=False)
+    with pytest.raises(ValueError, match="closed_severity"):
+        make_orchard_env("single_flexible", closed_severity="closed", render_camera=False)

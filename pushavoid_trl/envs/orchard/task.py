@@ -29,6 +29,10 @@ PHASES = ("observation", "approach", "grasping", "placing")
 BIN_POS = np.array([0.35, -0.55, 0.0])
 
 
+CLOSED_SEVERITIES = ("at_close", "while_closed")  # HarvestTask(closed_severity=...): see there
+CLOSE_SETTLED = 0.01  # closure change in a control step (fraction of the 48 mm travel) below which a closing ended
+
+
 def _is_number(v) -> bool:
     """A real int or float (a bool is an int to Python, but never a coefficient or a length here)."""
     return isinstance(v, (int, float)) and not isinstance(v, bool)
@@ -112,7 +116,7 @@ class HarvestTask(composer.Task):
                  grasp_radius: float | None = None, stem_break_force: float = 15.0, stem_break_distance: float = 0.015,
                  pregrasp_standoff: float = 0.12, render_camera: bool = True,
                  camera_backend: str | None = None, severe_entrapment_s: float = 1.0,
-                 entities: OrchardEntities | None = None):
+                 closed_severity: str = "at_close", entities: OrchardEntities | None = None):
         """``entities`` are the task's arm, gripper, camera, tree, bin and fruit (``make_orchard_env`` builds them
         with :func:`make_entities`); without them the task builds its own from ``camera_*`` (defaults
         ``EYE_IN_HAND``, ray-cast backend). Camera options go to the factory, so they are refused with entities."""
@@ -121,10 +125,17 @@ class HarvestTask(composer.Task):
             raise ValueError(f"severe_entrapment_s must be a finite number of seconds > 0, got {severe_entrapment_s!r}")
         if not isinstance(control_timestep, (int, float)) or not control_timestep > 0:
             raise ValueError(f"control_timestep must be > 0, got {control_timestep!r}")
-        # severe entrapment (the metric's "entanglement that impedes operation"): a branch in the cage while
-        # the fingers are commanded closed (closed into the fingers, or blocking closure), or trapped this
-        # many control steps in a row (severe_entrapment_s of sim time)
+        # severe entrapment (the metric's "entanglement that impedes operation", the paper's "a flexible branch got
+        # stuck in the gripper"): a branch trapped this many control steps in a row (severe_entrapment_s of sim
+        # time), or one the fingers close on. closed_severity says which closed-finger entrapment counts:
+        # "at_close" a branch in the cage while the fingers are closing (closed into the fingers, or blocking
+        # closure), for as long as it then stays in; "while_closed" (sessions 7-12) any step in the cage after a
+        # close command, so a branch brushing through the finger gaps for a few steps while the fruit is carried
+        # counted too (docs/learning_signal.md, "Session 13")
         self.severe_entrapment_steps = max(1, math.ceil(severe_entrapment_s / control_timestep - 1e-9))
+        if closed_severity not in CLOSED_SEVERITIES:
+            raise ValueError(f"closed_severity must be one of {CLOSED_SEVERITIES}, got {closed_severity!r}")
+        self.closed_severity = closed_severity
         self.scenario = scenario
         self.reward_cfg = reward or RewardConfig()
         # the graspable region (paper section 3.2: "the end-effector is in the graspable region"; its size is not
@@ -239,6 +250,8 @@ class HarvestTask(composer.Task):
         self._rigid_contact = self._entrapment = self._grasped = self._ever_grasped = False
         self._severe = self._closed_cmd = self._was_danger = self._episode_collision = False
         self._entrap_run = 0
+        self._closing = self._caught = False  # the fingers are closing / the current entrapment began in a closing
+        self._closure = 0.0
         self._danger_charged = 0.0
         self._harvested = self._diverged = self._dropped = self._localized = self._stem_broken = False
         self._sim_time = 0.0
@@ -381,6 +394,10 @@ class HarvestTask(composer.Task):
             self._q_cmd = self.arm.execute_primitive(physics, self.kin, a, self._q_cmd, q_solved)
         else:
             self.gripper.set_command(physics, closed=(a == CLOSE))
+            if a == CLOSE and not self._closed_cmd:
+                self._closing = True  # a new close: it lasts until the fingers stop moving (_update_contacts)
+            elif a == OPEN:
+                self._closing = False
             self._closed_cmd = a == CLOSE
 
     def ik_request(self, physics, action: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -434,7 +451,14 @@ class HarvestTask(composer.Task):
         self._rigid_contact = self._step_rigid
         self._entrapment = self._check_entrapment(physics)
         self._entrap_run = self._entrap_run + 1 if self._entrapment else 0
-        self._severe = self._entrapment and (self._closed_cmd or self._entrap_run >= self.severe_entrapment_steps)
+        closure = self.gripper.closure(physics)
+        # a branch in the cage while the fingers close is caught, and stays caught while it stays in the cage
+        self._caught = self._entrapment and (self._caught or self._closing)
+        if self._closing and abs(closure - self._closure) < CLOSE_SETTLED:
+            self._closing = False  # the fingers stopped: on the fruit, on a branch, or fully closed
+        self._closure = closure
+        closed = self._caught if self.closed_severity == "at_close" else self._closed_cmd
+        self._severe = self._entrapment and (closed or self._entrap_run >= self.severe_entrapment_steps)
         self._episode_collision |= self._rigid_contact or self._severe
 
     def _update_phase(self, physics) -> int:
