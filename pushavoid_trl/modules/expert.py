@@ -73,7 +73,10 @@ class ExpertConfig:
     sweep_overshoot: float = 0.04  # rise above the approach axis at the end of the sweep (m)
     tol: float = 0.0055  # waypoint reached: every axis within this (the primitives move on a 0.01 m lattice)
     stall_steps: int = 25  # no progress for this many steps: give the waypoint up
-    grip_stall_steps: int = 4  # fingers that have not moved for this many steps are blocked: carry on
+    grip_stall_steps: int = 1  # fingers that have not moved for this many steps are blocked: carry on. A branch that
+                               # holds the opening fingers (near 0.1-0.4 closure) is in or at the cage: 4 (sessions
+                               # 7-12) waited 5 + 4 steps with it there, 1 waits 2 + 1 (session 13, bare env, 20 seeds
+                               # x 5: severe entrapment in 8 episodes instead of 11, 0.1-0.3 s shorter; docs/expert.md)
     max_replans: int = 2  # blocked on the way in: back off and plan another path, at most this often
     recover_back: float = 0.12  # how far to back off along the approach axis (m)
     guide_sweep: bool = False  # rise to the guide point's height instead of sweep_overshoot (measured worse)
