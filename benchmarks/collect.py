@@ -7,7 +7,10 @@ Measured in one run, each printed with its ratio against the first line (issue 1
 - 1 worker, 1 env (for reference), and optionally ``RayCollector`` with 2 local actors x N envs (``--ray``).
 
 The CPU name and core count are printed: 2 workers can only reach 2x on a machine with 2 free cores.
-Run: ``.venv/bin/python benchmarks/collect.py [--frames 800] [--num-envs 8]``
+``--ceiling`` also prints what this machine allows two processes at all: raw ``mj_step`` of the orchard model in
+two processes at once against one alone (no torch, no pipe, no collector), the bound the 2-worker ratio is read
+against.
+Run: ``.venv/bin/python benchmarks/collect.py [--frames 800] [--num-envs 8] [--ceiling]``
 """
 from __future__ import annotations
 
@@ -79,6 +82,42 @@ def profile_stages(scenario: str, steps: int) -> None:
     env.close()
 
 
+def _raw_physics_rate(scenario: str, seconds: float, start, out) -> None:
+    """One process: control steps (mj_step x 25) a second of the orchard model for ``seconds`` after ``start``."""
+    import mujoco
+
+    from pushavoid_trl.envs import make_orchard_env
+
+    env = make_orchard_env(scenario, seed=0, render_camera=False)
+    env.reset()
+    m, d = env.physics.model.ptr, env.physics.data.ptr
+    n_sub = int(round(env.task.control_timestep / env.task.physics_timestep))
+    start.wait()
+    n, t0 = 0, time.perf_counter()
+    while time.perf_counter() - t0 < seconds:
+        mujoco.mj_step(m, d, nstep=n_sub)
+        n += 1
+    out.put(n / (time.perf_counter() - t0))
+    env.close()
+
+
+def two_process_ceiling(scenario: str, seconds: float = 10.0) -> tuple[float, float]:
+    """(rate of one process alone, summed rate of two at once), control steps a second of raw physics."""
+    import multiprocessing as mp
+
+    ctx = mp.get_context("spawn")
+    rates = []
+    for n_proc in (1, 2):
+        start, out = ctx.Barrier(n_proc), ctx.Queue()
+        procs = [ctx.Process(target=_raw_physics_rate, args=(scenario, seconds, start, out)) for _ in range(n_proc)]
+        for p in procs:
+            p.start()
+        rates.append(sum(out.get() for _ in procs))
+        for p in procs:
+            p.join()
+    return rates[0], rates[1]
+
+
 def main() -> None:
     from env_step import cpu_name  # benchmarks/ is on sys.path when run as a script
 
@@ -88,6 +127,7 @@ def main() -> None:
     ap.add_argument("--scenario", default="random")
     ap.add_argument("--ray", action="store_true", help="also time RayCollector (2 local actors)")
     ap.add_argument("--no-profile", action="store_true")
+    ap.add_argument("--ceiling", action="store_true", help="also time raw physics in 2 processes against 1")
     args = ap.parse_args()
     torch.set_num_threads(1)
     n = args.num_envs
@@ -129,6 +169,10 @@ def main() -> None:
           f"torch threads 1:")
     for k, v in results.items():
         print(f"  {k:50s} {v:7.1f} fps   x{v / first:.2f} vs 1 worker x {n} envs")
+    if args.ceiling:
+        one, two = two_process_ceiling(args.scenario)
+        print(f"  machine ceiling: raw mj_step x 25, 1 process {one:7.1f} steps/s, 2 processes at once {two:7.1f} "
+              f"steps/s in all = x{two / one:.2f}")
     if not args.no_profile:
         profile_stages(args.scenario, 100)
 

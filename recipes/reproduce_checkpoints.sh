@@ -24,11 +24,12 @@ PY=${PY:-.venv/bin/python}
 export PYTHONPATH=. OMP_NUM_THREADS=1
 FRAMES=${FRAMES:-40000}
 EXPERT=${EXPERT:-data/expert/random600_lab320}
-# the demonstrator: the committed bc.pt / ae_td3.pt imitate session 7's push from below (the default here).
+# the demonstrator: the committed bc.pt / ae_td3.pt imitate session 7's push from below, with the gripper-stall
+# wait of its time (4 steps; session 13 made it 1, docs/expert.md), the default here.
 # EXPERT_PUSH=expert=null collects with ExpertConfig's default, session 11's push onto the facing finger: fewer
 # entrapment steps of its own, but BC on its 920 demos harvested 69/80 validation trials against 76/80, with the
 # same harmful-collision share and 17.1 s against 14.2 s (docs/agents.md, "Session 12")
-PAPER_PUSH='expert={finger_push: false}'
+PAPER_PUSH='expert={finger_push: false, grip_stall_steps: 4}'
 EXPERT_PUSH=${EXPERT_PUSH-$PAPER_PUSH}
 RUNS=${RUNS:-runs/train}
 SCENARIO=${SCENARIO:-lab}
