@@ -83,21 +83,21 @@ def profile_stages(scenario: str, steps: int) -> None:
 
 
 def _raw_physics_rate(scenario: str, seconds: float, start, out) -> None:
-    """One process: control steps (mj_step x 25) a second of the orchard model for ``seconds`` after ``start``."""
-    import mujoco
+    """One process: control steps a second of ``env_step.RawPhysics`` (mj_step x 25 of the orchard model) for
+    ``seconds`` after ``start``."""
+    from env_step import RawPhysics  # benchmarks/ is on sys.path (spawned workers inherit it)
 
     from pushavoid_trl.envs import make_orchard_env
 
     env = make_orchard_env(scenario, seed=0, render_camera=False)
     env.reset()
-    m, d = env.physics.model.ptr, env.physics.data.ptr
-    n_sub = int(round(env.task.control_timestep / env.task.physics_timestep))
+    raw = RawPhysics([env])
     start.wait()
-    n, t0 = 0, time.perf_counter()
+    n, busy, t0 = 0, 0.0, time.perf_counter()
     while time.perf_counter() - t0 < seconds:
-        mujoco.mj_step(m, d, nstep=n_sub)
-        n += 1
-    out.put(n / (time.perf_counter() - t0))
+        busy += raw(50) * 50
+        n += 50
+    out.put(n / busy)
     env.close()
 
 
