@@ -9,6 +9,12 @@ one process would have written)::
     python recipes/collect_expert.py first_episode=300 episodes=600 out_dir=data/expert/random_1
     python recipes/collect_expert.py +merge=[data/expert/random_0,data/expert/random_1] out_dir=data/expert/random
 
+The full pipeline's expert demos run ``num_envs`` (8) envs of one scenario batched in one process
+(``pushavoid_trl.make_env(..., num_envs=N)``, one :class:`~pushavoid_trl.modules.expert.BatchedExpert`, a slot
+that finishes takes the next episode): the per-step cost of perception, map, render and shield is paid once for
+all N. Episode ``i`` is seeded alike either way (scene ``seed + i``, the k-th seeded transform ``seed + i + k``),
+so it does not depend on the episodes collected before it or beside it.
+
 Each stored transition carries the configured keys plus ``episode`` and ``seed``. The buffer lives in
 ``out_dir/buffer`` (TorchRL's ``dumps`` layout, refreshed after every stored episode, so an interrupted run keeps
 what it finished); ``out_dir/episodes.csv`` has one row per attempted episode (seed, scenario, harvested, steps).
@@ -36,14 +42,16 @@ at p = 0.2 lowered BC's validation harvest (docs/agents.md, "Session 8")::
 from __future__ import annotations
 
 import csv
+from collections.abc import Iterator
 from pathlib import Path
 
 import hydra
 import torch
 from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDict
-from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.data import LazyMemmapStorage, ReplayBuffer
+from torchrl.envs import TransformedEnv
+from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
 from torchrl.record.loggers.csv import CSVLogger
 from tqdm.auto import tqdm
 
@@ -51,12 +59,14 @@ import pushavoid_trl
 from pushavoid_trl.envs import make_orchard_env
 from pushavoid_trl.envs.orchard.scenarios import SCENARIOS
 from pushavoid_trl.evaluation.methods import load_actor
+from pushavoid_trl.evaluation.seeding import seed_pipeline, seed_slot
 from pushavoid_trl.modules.dagger import ExpertLabelledPolicy
-from pushavoid_trl.modules.expert import ExpertConfig, PushAndGraspExpert
+from pushavoid_trl.modules.expert import BatchedExpert, ExpertConfig, PushAndGraspExpert
 from pushavoid_trl.modules.random_policy import RandomPolicy
 from pushavoid_trl.pipeline import REPLAY_EXCLUDED_KEYS
 
-CSV_FIELDS = ("episode", "seed", "scenario", "harvested", "steps", "entrapment_steps", "rigid_contact_steps")
+CSV_FIELDS = ("episode", "seed", "scenario", "harvested", "steps", "entrapment_steps", "severe_entrapment_steps",
+              "rigid_contact_steps")
 NEVER = REPLAY_EXCLUDED_KEYS  # camera/*, gaussians/*, info/*, ...: the one list replay buffers never store
 
 
@@ -95,6 +105,9 @@ def check_config(cfg) -> None:
         raise ValueError("perturb_share and learner both replace the expert's executed action; pass one of them")
     if perturb and cfg.pipeline != "full":
         raise ValueError("perturb_share: noise-injected demos need pipeline=full (the shield executes the perturbation)")
+    n = cfg.get("num_envs", 1)
+    if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+        raise ValueError(f"num_envs must be a positive int, got {n!r}")
     if cfg.max_transitions < cfg.max_steps:
         raise ValueError(f"max_transitions ({cfg.max_transitions}) must hold at least one episode ({cfg.max_steps})")
 
@@ -132,47 +145,29 @@ def select(rollout: TensorDict, keys, episode: int, seed: int) -> TensorDict:
     return out
 
 
-def collect(cfg) -> dict:
-    check_config(cfg)
-    expert_cfg = expert_config(cfg)  # validated here, at start, with the rest
-    out = Path(cfg.out_dir)
-    buf_dir, log_path = out / "buffer", out / "episodes.csv"
-    rows = read_log(log_path)
-    first = int(cfg.first_episode)
-    if rows and not cfg.resume:
-        raise ValueError(f"{out} already holds {len(rows)} episodes; pass resume=true or another out_dir")
-    out.mkdir(parents=True, exist_ok=True)
-    rb = make_buffer(buf_dir, cfg.max_transitions)
-    if (buf_dir / "storage" / "storage_metadata.json").exists():
-        rb.loads(buf_dir)
-    # an episode stored but not logged (killed between the buffer refresh and the log row): log it from the buffer
-    if len(rb):
-        ep, counts = rb["episode"].unique(return_counts=True)
-        missing = [(int(e), int(c)) for e, c in zip(ep, counts) if int(e) >= first + len(rows)]
-        for e, c in missing:
-            rows.append({"episode": e, "seed": int(cfg.seed) + e, "scenario": cfg.scenarios[e % len(cfg.scenarios)],
-                         "harvested": "True", "steps": c, "entrapment_steps": "", "rigid_contact_steps": ""})
-        if missing:
-            with log_path.open("a", newline="") as f:
-                w = csv.DictWriter(f, fieldnames=CSV_FIELDS)
-                if f.tell() == 0:
-                    w.writeheader()
-                w.writerows(rows[-len(missing):])
-    start = first + len(rows)
-    logger = CSVLogger(exp_name="collect_expert", log_dir=str(out / "logs"))
+def _episode_keys(cfg) -> list:
+    """What a step keeps for the buffer: the configured keys, DAgger's labels and the per-step flags logged."""
+    keys = [_key(k) for k in cfg.store_keys]
+    keys += [("next", "info", k) for k in ("harvested", "entrapment", "severe_entrapment", "rigid_contact")]
+    return keys + ["expert_action", "expert_executed"] if cfg.get("learner") or cfg.get("perturb_share", 0.0) else keys
+
+
+def _seed_episode(env, seed: int) -> None:
+    """Seed one unbatched env for an episode as :func:`~pushavoid_trl.evaluation.seeding.seed_slot` seeds a
+    batched slot: the next reset draws seed ``seed``'s scene, and the k-th seeded transform gets ``seed + k``
+    (detector noise, map subsampling), so a collection does not depend on the episodes before it."""
+    base = env.base_env if isinstance(env, TransformedEnv) else env
+    base.seed_scene(seed)
+    if isinstance(env, TransformedEnv):
+        seed_pipeline(env, seed, scene=False)
+
+
+def _single_env_episodes(cfg, expert_cfg, pending: list[tuple[int, str, int]]) -> Iterator[tuple]:
+    """``(episode, scenario, seed, rollout)`` for each pending episode, one unbatched env per scenario: the raw
+    pipeline, DAgger rounds and DART (their per-step draws are seeded per episode) and ``num_envs=1``."""
     envs, experts = {}, {}
-    successes = sum(r["harvested"] == "True" for r in rows)
-    new_log = not log_path.exists() or log_path.stat().st_size == 0
-    with log_path.open("w" if new_log else "a", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=CSV_FIELDS)
-        if new_log:
-            writer.writeheader()
-        bar = tqdm(range(start, cfg.episodes), initial=start - first, total=cfg.episodes - first,
-                   desc="DAgger round: learner drives, expert labels" if cfg.get("learner")
-                   else "noise-injected expert demonstrations" if cfg.get("perturb_share", 0.0)
-                   else "collecting expert demonstrations")
-        for i in bar:
-            scenario = cfg.scenarios[i % len(cfg.scenarios)]
+    try:
+        for i, scenario, seed in pending:
             if scenario not in envs:
                 if cfg.pipeline == "full":
                     # perception and shield on: the stored observation is the 425-d state the actor sees, and
@@ -197,12 +192,120 @@ def collect(cfg) -> dict:
                                                       render_camera=cfg.render_camera)
                     experts[scenario] = PushAndGraspExpert(envs[scenario], config=expert_cfg)
             env, expert = envs[scenario], experts[scenario]
-            seed = int(cfg.seed) + i
-            env.set_seed(seed)
+            _seed_episode(env, seed)
             if isinstance(expert, ExpertLabelledPolicy):
                 expert.manual_seed(seed)  # per episode: a resumed round draws the same steps and perturbations
             with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
                 r = env.rollout(cfg.max_steps, expert, break_when_any_done=True)
+            yield i, scenario, seed, r.select(*_episode_keys(cfg), strict=False)
+    finally:
+        for env in envs.values():
+            env.close()
+
+
+def _batched_episodes(cfg, expert_cfg, pending: list[tuple[int, str, int]]) -> Iterator[tuple]:
+    """``(episode, scenario, seed, rollout)`` for each pending episode, on one batched pipeline of
+    ``min(num_envs, episodes left)`` envs per scenario (``make_env(..., num_envs=n)``, one
+    :class:`BatchedExpert`): a queue, as ``runner.orchard_episodes`` runs evaluation trials. Each slot takes the
+    next episode, is seeded for it (``seed_slot``) and reset alone; a slot whose episode ends yields it and takes
+    the next. The episodes come out in the order they end, each the same as on its own env."""
+    keys = _episode_keys(cfg)
+    groups: dict[str, list] = {}
+    for ep in pending:
+        groups.setdefault(ep[1], []).append(ep)
+    for scenario, eps in groups.items():
+        if len(eps) == 1 or cfg.num_envs == 1:
+            yield from _single_env_episodes(cfg, expert_cfg, eps)
+            continue
+        n = min(int(cfg.num_envs), len(eps))
+        env = pushavoid_trl.make_env(scenario, seed=eps[0][2], max_steps=cfg.max_steps, shield=True,
+                                     action="preference", num_envs=n)
+        expert = BatchedExpert(env, action_key="expert_index", pref_key="action", config=expert_cfg)
+        queue = iter(eps)
+        slot: list[tuple | None] = [None] * n
+        steps: list[list] = [[] for _ in range(n)]
+
+        def assign(k: int) -> None:
+            slot[k], steps[k] = next(queue, None), []
+            if slot[k] is not None:
+                seed_slot(env, k, slot[k][2])
+
+        try:
+            with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+                for k in range(n):
+                    assign(k)
+                td = env.reset()
+                while any(s is not None for s in slot):
+                    td = env.step(expert(td))
+                    kept = td.select(*keys, strict=False)
+                    done = td["next", "done"].reshape(n, -1).any(-1)
+                    reset = torch.zeros(n, dtype=torch.bool)
+                    for k in range(n):
+                        if slot[k] is None:
+                            reset[k] = bool(done[k])  # an idle slot: only never step it while done
+                            continue
+                        steps[k].append(kept[k].clone())
+                        if bool(done[k]) or len(steps[k]) >= cfg.max_steps:
+                            yield (*slot[k], torch.stack(steps[k]))
+                            assign(k)
+                            reset[k] = True
+                    if not any(s is not None for s in slot):
+                        break
+                    td = step_mdp(td)
+                    if bool(reset.any()):
+                        td["_reset"] = reset[:, None]
+                        td = env.reset(td)
+        finally:
+            env.close()
+
+
+def collect(cfg) -> dict:
+    check_config(cfg)
+    expert_cfg = expert_config(cfg)  # validated here, at start, with the rest
+    out = Path(cfg.out_dir)
+    buf_dir, log_path = out / "buffer", out / "episodes.csv"
+    rows = read_log(log_path)
+    first = int(cfg.first_episode)
+    if rows and not cfg.resume:
+        raise ValueError(f"{out} already holds {len(rows)} episodes; pass resume=true or another out_dir")
+    out.mkdir(parents=True, exist_ok=True)
+    rb = make_buffer(buf_dir, cfg.max_transitions)
+    if (buf_dir / "storage" / "storage_metadata.json").exists():
+        rb.loads(buf_dir)
+    # an episode stored but not logged (killed between the buffer refresh and the log row): log it from the buffer
+    logged = {int(r["episode"]) for r in rows}
+    if len(rb):
+        ep, counts = rb["episode"].unique(return_counts=True)
+        missing = [(int(e), int(c)) for e, c in zip(ep, counts) if int(e) >= first and int(e) not in logged]
+        for e, c in missing:
+            rows.append({"episode": e, "seed": int(cfg.seed) + e, "scenario": cfg.scenarios[e % len(cfg.scenarios)],
+                         "harvested": "True", "steps": c, "entrapment_steps": "", "severe_entrapment_steps": "",
+                         "rigid_contact_steps": ""})
+            logged.add(e)
+        if missing:
+            with log_path.open("a", newline="") as f:
+                w = csv.DictWriter(f, fieldnames=CSV_FIELDS)
+                if f.tell() == 0:
+                    w.writeheader()
+                w.writerows(rows[-len(missing):])
+    # episodes end out of order on a batched env: a resumed run does the ones not logged yet
+    pending = [(i, cfg.scenarios[i % len(cfg.scenarios)], int(cfg.seed) + i)
+               for i in range(first, cfg.episodes) if i not in logged]
+    logger = CSVLogger(exp_name="collect_expert", log_dir=str(out / "logs"))
+    ours = [r for r in rows if first <= int(r["episode"]) < cfg.episodes]
+    successes, attempted = sum(r["harvested"] == "True" for r in ours), len(ours)
+    batched = cfg.pipeline == "full" and not cfg.get("learner") and not cfg.get("perturb_share", 0.0)
+    episodes = (_batched_episodes if batched else _single_env_episodes)(cfg, expert_cfg, pending)
+    new_log = not log_path.exists() or log_path.stat().st_size == 0
+    with log_path.open("w" if new_log else "a", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=CSV_FIELDS)
+        if new_log:
+            writer.writeheader()
+        bar = tqdm(total=cfg.episodes - first, initial=attempted,
+                   desc="DAgger round: learner drives, expert labels" if cfg.get("learner")
+                   else "noise-injected expert demonstrations" if cfg.get("perturb_share", 0.0)
+                   else "collecting expert demonstrations")
+        for i, scenario, seed, r in episodes:
             harvested = bool(r["next", "info", "harvested"][-1])
             if harvested or not cfg.only_successful:
                 if len(rb) + r.shape[0] > cfg.max_transitions:
@@ -210,16 +313,18 @@ def collect(cfg) -> dict:
                 rb.extend(select(r, cfg.store_keys, i, seed))
                 rb.dumps(buf_dir)
             successes += harvested
+            attempted += 1
             writer.writerow({"episode": i, "seed": seed, "scenario": scenario, "harvested": harvested,
                              "steps": r.shape[0], "entrapment_steps": int(r["next", "info", "entrapment"].sum()),
+                             "severe_entrapment_steps": int(r["next", "info", "severe_entrapment"].sum()),
                              "rigid_contact_steps": int(r["next", "info", "rigid_contact"].sum())})
             f.flush()
-            rate = successes / (i + 1 - first)
-            logger.log_scalar("success_rate", rate, step=i + 1)
-            logger.log_scalar("stored_transitions", len(rb), step=i + 1)
+            rate = successes / attempted
+            logger.log_scalar("success_rate", rate, step=attempted)
+            logger.log_scalar("stored_transitions", len(rb), step=attempted)
+            bar.update(1)
             bar.set_postfix(success=f"{rate:.2f}", transitions=len(rb))
-    for env in envs.values():
-        env.close()
+        bar.close()
     result = {"episodes": cfg.episodes - first, "successes": successes,
               "success_rate": successes / (cfg.episodes - first),
               "transitions": len(rb), "buffer": str(buf_dir)}

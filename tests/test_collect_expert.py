@@ -125,3 +125,41 @@ def test_the_expert_section_configures_the_expert_the_paper_push_included(tmp_pa
     assert collect_expert.expert_config(_cfg(tmp_path)).finger_push  # the default: the push onto a finger
     paper = collect_expert.expert_config(_cfg(tmp_path, expert={"finger_push": False, "grasp_heights": [0.0]}))
     assert paper.finger_push is False and paper.grasp_heights == (0.0,) and isinstance(paper.grasp_heights, tuple)
+
+
+def test_batched_collection_gives_each_episode_as_its_own_env_does(tmp_path):
+    """``num_envs=2`` runs the episodes two at a time on one batched pipeline (one expert per env, partial
+    resets); each episode keeps its index and seed, the expert takes the same primitive at every step and the
+    shield masks the same ones as on one unbatched env. The batched IK and splat render round differently
+    (~1e-7), so the stored floats agree to a tolerance, not bit for bit (measured: 2 of 25,500 observation floats
+    differ, by 1.03e-3, a rendered pixel)."""
+    over = {"episodes": 3, "scenarios": ["multi_flexible", "hybrid"], "max_steps": 20, "only_successful": False}
+    for name, n in (("one", 1), ("two", 2)):
+        cfg = OmegaConf.load(ROOT / "recipes" / "conf" / "collect_expert.yaml")
+        cfg.pop("hydra")
+        cfg.merge_with({**over, "num_envs": n, "out_dir": str(tmp_path / name), "max_transitions": 100})
+        collect_expert.collect(cfg)
+    one, two = (collect_expert.make_buffer(tmp_path / d / "buffer", 100) for d in ("one", "two"))
+    one.loads(tmp_path / "one" / "buffer")
+    two.loads(tmp_path / "two" / "buffer")
+    a, b = one[:], two[:]
+    # episodes 0 and 2 (multi_flexible) ran side by side, episode 1 (hybrid) alone on its own env
+    order = lambda d: torch.argsort(d["episode"] * 1000 + torch.arange(len(d)), stable=True)  # noqa: E731
+    a, b = a[order(a)], b[order(b)]
+    assert a["episode"].unique().tolist() == [0, 1, 2] and torch.equal(a["episode"], b["episode"])
+    assert torch.equal(a["seed"], b["seed"]) and torch.equal(a["expert_index"], b["expert_index"])
+    assert torch.equal(a["action_mask"], b["action_mask"])
+    assert torch.equal(a["previous_primitive"], b["previous_primitive"])
+    torch.testing.assert_close(a["action"], b["action"], rtol=0, atol=1e-5)
+    torch.testing.assert_close(a["observation"], b["observation"], rtol=0, atol=2e-3)
+    assert int(((a["observation"] - b["observation"]).abs() > 1e-5).sum()) <= 10
+    rows = lambda d: [{k: r[k] for k in ("episode", "seed", "scenario", "steps")}  # noqa: E731
+                      for r in sorted(collect_expert.read_log(tmp_path / d / "episodes.csv"),
+                                      key=lambda r: int(r["episode"]))]
+    assert rows("one") == rows("two")
+
+
+def test_num_envs_must_be_a_positive_int(tmp_path):
+    for bad in (0, -2, 1.5, True):
+        with pytest.raises(ValueError, match="num_envs"):
+            collect_expert.collect(_cfg(tmp_path, num_envs=bad))

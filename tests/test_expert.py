@@ -14,8 +14,8 @@ import torch
 from pushavoid_trl.envs import make_orchard_env
 from pushavoid_trl.kinematics import CLOSE, OPEN
 from pushavoid_trl.modules.expert import (
-    MOTION_SCALE, ExpertConfig, PushAndGraspExpert, approach_frame, finger_push_direction, graded_preference,
-    preference_vector,
+    MOTION_SCALE, BatchedExpert, ExpertConfig, PushAndGraspExpert, approach_frame, finger_push_direction,
+    graded_preference, preference_vector,
 )
 from pushavoid_trl.modules.pilot import ScriptedPilot
 
@@ -167,6 +167,9 @@ def test_expert_refuses_batched_input():
         td = env.reset().expand(2).clone()
         with pytest.raises(ValueError, match="one env"):
             PushAndGraspExpert(env, config=ExpertConfig())(td)
+        # the batched expert needs the batched pipeline, and names the factory that builds one
+        with pytest.raises(ValueError, match="num_envs"):
+            BatchedExpert(env)
     finally:
         env.close()
 

@@ -454,30 +454,11 @@ def orchard_episode(spec: EpisodeSpec) -> EpisodeOutcome:
     return EpisodeOutcome(record, planner=info, **video)
 
 
-def _seed_slot(env, i: int, seed: int) -> None:
-    """Seed env ``i`` of a batched pipeline (``make_env(num_envs=N)``) for one trial, as a fresh
-    ``make_method_env(..., seed)`` + ``seed_pipeline(env, seed, scene=False)`` is seeded: the scene's random
-    state ``seed``, and env i's generator of the k-th seeded transform component ``seed + k``.
-
-    The scene goes through ``BatchedOrchardEnv.seed_scene``, not ``set_seed``: that one resets the env right
-    away, so the partial reset that follows would draw a second scene, not the trial's."""
-    from pushavoid_trl.evaluation.seeding import seeded_components
-
-    if isinstance(seed, bool) or not isinstance(seed, int):
-        raise TypeError(f"seed must be an int, got {seed!r}")
-    env.base_env.seed_scene(i, seed)
-    for k, c in enumerate(seeded_components(env)):
-        gens = getattr(c, "generators", None)
-        if gens is None:
-            raise TypeError(f"{type(c).__name__} has no per-env generators: the env is not a batched pipeline")
-        gens[i].manual_seed(seed + k)
-
-
 def orchard_episodes(specs: Sequence[EpisodeSpec], num_envs: int) -> list[EpisodeOutcome]:
     """The episodes of ``specs`` (one learned method, one scenario, no video) on one batched env of
     ``min(num_envs, len(specs))`` envs: the same records as :func:`orchard_episode` run on each spec.
 
-    A queue: each env slot takes the next spec, is seeded for it (:func:`_seed_slot`) and reset alone (a
+    A queue: each env slot takes the next spec, is seeded for it (``seeding.seed_slot``) and reset alone (a
     ``_reset`` mask); all slots step together under the one policy (a stateless deterministic actor, so
     batching it changes nothing but float rounding); a slot whose episode ends (done, or ``spec.max_steps``)
     makes its record and takes the next spec. Slots with no spec left step on, ignored, and are reset when done,
@@ -486,6 +467,8 @@ def orchard_episodes(specs: Sequence[EpisodeSpec], num_envs: int) -> list[Episod
     import torch
     from tensordict import TensorDict
     from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
+
+    from pushavoid_trl.evaluation.seeding import seed_slot
 
     specs = list(specs)
     if not specs:
@@ -517,7 +500,7 @@ def orchard_episodes(specs: Sequence[EpisodeSpec], num_envs: int) -> list[Episod
         slot[i] = next(queue, None)
         steps[i] = []
         if slot[i] is not None:
-            _seed_slot(env, i, specs[slot[i]].seed)
+            seed_slot(env, i, specs[slot[i]].seed)
 
     try:
         with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):

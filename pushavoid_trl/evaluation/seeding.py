@@ -51,3 +51,20 @@ def seed_pipeline(env: EnvBase, seed: int, scene: bool = True) -> None:
         env.set_seed(seed)
     for k, c in enumerate(seeded_components(env)):
         c.set_seed(seed + k)
+
+
+def seed_slot(env, i: int, seed: int) -> None:
+    """Seed env ``i`` of a batched pipeline (``make_env(num_envs=N)``) for one trial, as a fresh
+    ``make_method_env(..., seed)`` + ``seed_pipeline(env, seed, scene=False)`` is seeded: the scene's random
+    state ``seed``, and env i's generator of the k-th seeded transform component ``seed + k``.
+
+    The scene goes through ``BatchedOrchardEnv.seed_scene``, not ``set_seed``: that one resets the env right
+    away, so the partial reset that follows would draw a second scene, not the trial's."""
+    if isinstance(seed, bool) or not isinstance(seed, int):
+        raise TypeError(f"seed must be an int, got {seed!r}")
+    env.base_env.seed_scene(i, seed)
+    for k, c in enumerate(seeded_components(env)):
+        gens = getattr(c, "generators", None)
+        if gens is None:
+            raise TypeError(f"{type(c).__name__} has no per-env generators: the env is not a batched pipeline")
+        gens[i].manual_seed(seed + k)

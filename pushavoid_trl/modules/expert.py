@@ -619,3 +619,46 @@ class PushAndGraspExpert(TensorDictModuleBase):
         td.set(self.action_key, index)
         td.set(self.pref_key, graded_preference(a, err).reshape(*td.batch_size, 8))
         return td
+
+
+def _sub_envs(env) -> list | None:
+    """The per-env orchard envs under a batched pipeline (``make_env(..., num_envs=N)``), or None."""
+    from pushavoid_trl.envs.torchrl_env import BatchedOrchardEnv
+
+    e = env
+    while not isinstance(e, BatchedOrchardEnv) and hasattr(e, "base_env"):
+        e = e.base_env
+    return list(e.envs) if isinstance(e, BatchedOrchardEnv) else None
+
+
+class BatchedExpert(TensorDictModuleBase):
+    """One :class:`PushAndGraspExpert` per env of a batched pipeline (``pushavoid_trl.make_env(..., num_envs=N)``).
+
+    The expert is stateful (its plan, waypoint and wait counters) and reads each env's privileged physics, so
+    env ``i`` gets its own expert, bound to the ``i``-th orchard env, and row ``i`` of the batch goes to it.
+    Each expert notices its env's partial reset itself (a new scene object), so episodes may end and start
+    independently. Only the expert's four in-keys are sliced per env, not the map.
+    """
+
+    def __init__(self, env, action_key="action", pref_key="expert_action", config: ExpertConfig | None = None):
+        super().__init__()
+        subs = _sub_envs(env)
+        if subs is None:
+            raise ValueError("BatchedExpert needs a batched orchard pipeline (make_env(..., num_envs=N)); "
+                             "use PushAndGraspExpert for one env")
+        if tuple(env.batch_size) != (len(subs),):
+            raise ValueError(f"env batch size {tuple(env.batch_size)} does not match its {len(subs)} orchard envs")
+        self.experts = [PushAndGraspExpert(e, action_key=action_key, pref_key=pref_key, config=config)
+                        for e in subs]
+        self.in_keys = list(self.experts[0].in_keys)
+        self.action_key, self.pref_key = action_key, pref_key
+        self.out_keys = [action_key, pref_key]
+
+    def forward(self, td: TensorDictBase) -> TensorDictBase:
+        n = len(self.experts)
+        if tuple(td.batch_size) != (n,):
+            raise ValueError(f"BatchedExpert drives {n} envs; got batch size {tuple(td.batch_size)}")
+        rows = [expert(td[i].select(*self.in_keys)) for i, expert in enumerate(self.experts)]
+        td.set(self.action_key, torch.stack([r[self.action_key] for r in rows]))
+        td.set(self.pref_key, torch.stack([r[self.pref_key] for r in rows]))
+        return td

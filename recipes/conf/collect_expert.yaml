@@ -10,6 +10,9 @@ pipeline: full                    # full: pushavoid_trl.make_env (perception + s
                                   # raw: the bare env (observation-free keys; fast, for tests)
 out_dir: data/expert              # ReplayBuffer (LazyMemmapStorage) under out_dir/buffer, episodes.csv, logs
 max_transitions: 200000           # storage capacity
+num_envs: 8                       # pipeline=full expert demos: envs batched in one process per scenario
+                                  # (make_env(num_envs=N), one expert per env; 1: one unbatched env). DAgger
+                                  # rounds, DART and the raw pipeline run one env
 expert: null                      # ExpertConfig fields, e.g. 'expert={finger_push: false}': the paper's push from below
                                   # (the default pushes each branch onto the finger that faces it, docs/expert.md;
                                   # the committed bc/ae_td3 imitate the push from below, which BC clones better:
