@@ -48,3 +48,42 @@ def test_a_demo_buffer_without_td_keys_is_named():
     bare.extend(demos.sample(10).exclude("next"))
     with pytest.raises(KeyError, match="demo batch lacks"):
         mixed_batch(_buffer(10, 0.0, "a"), bare, 8, 0.5)
+
+
+def _demo_folder(path, severe_column: bool = True):
+    """A collect_expert.py out_dir of four 10-step episodes: 1 has a severe entrapment, 2 a rigid contact."""
+    import csv
+
+    from torchrl.data import LazyMemmapStorage
+
+    n = 40
+    td = TensorDict({"observation": torch.randn(n, 425), "action": torch.rand(n, 8) * 2 - 1,
+                     "action_mask": torch.ones(n, 8, dtype=torch.bool),
+                     "episode": torch.arange(n) // 10, "seed": torch.arange(n) // 10}, [n])
+    rb = TensorDictReplayBuffer(storage=LazyMemmapStorage(n, scratch_dir=path / "buffer" / "storage"))
+    rb.extend(td)
+    rb.dumps(path / "buffer")
+    fields = ["episode", "seed", "scenario", "harvested", "steps", "entrapment_steps"]
+    fields += ["severe_entrapment_steps"] * severe_column + ["rigid_contact_steps"]
+    with (path / "episodes.csv").open("w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=fields, extrasaction="ignore")
+        w.writeheader()
+        for e, (severe, rigid) in enumerate([(0, 0), (3, 0), (0, 1), (0, 0)]):
+            w.writerow({"episode": e, "seed": e, "scenario": "single_flexible", "harvested": True, "steps": 10,
+                        "entrapment_steps": severe, "severe_entrapment_steps": severe, "rigid_contact_steps": rigid})
+    return path
+
+
+def test_clean_demos_only_drops_the_episodes_with_a_harmful_collision(tmp_path):
+    from pushavoid_trl.algorithms.ae_td3 import load_expert_buffer
+    from tests.toy_env import compose, toy_overrides
+
+    demos = _demo_folder(tmp_path / "demos")
+    every = load_expert_buffer(compose(toy_overrides("bc", tmp_path / "run", demos)))
+    clean = load_expert_buffer(compose(toy_overrides("bc", tmp_path / "run", demos)
+                                       + ["algo.bc.clean_demos_only=true"]))
+    assert every[: len(every)]["episode"].unique().tolist() == [0, 1, 2, 3]
+    assert clean[: len(clean)]["episode"].unique().tolist() == [0, 3] and len(clean) == 20
+    old = _demo_folder(tmp_path / "old", severe_column=False)
+    with pytest.raises(ConfigError, match="severe_entrapment_steps"):
+        load_expert_buffer(compose(toy_overrides("bc", tmp_path / "run", old) + ["algo.bc.clean_demos_only=true"]))

@@ -5,6 +5,7 @@ Everything but the loss is TD3's; ``AETD3Loss`` is a thin subclass of ``TD3Loss`
 """
 from __future__ import annotations
 
+import csv
 import json
 from pathlib import Path
 
@@ -79,10 +80,39 @@ def _in_ram_buffer(data: TensorDict, batch_size: int, seed: int) -> TensorDictRe
     return rb
 
 
+def harmful_episodes(path: Path) -> set[int]:
+    """The episodes of a ``recipes/collect_expert.py`` out_dir whose ``episodes.csv`` row logs a severe
+    entrapment or a rigid contact: the paper's harmful collision (docs/learning_signal.md)."""
+    log = path / "episodes.csv"
+    if not log.is_file():
+        raise ConfigError(f"algo.bc.clean_demos_only: algo.bc.expert_path={str(path)!r} has no episodes.csv "
+                          "(a recipes/collect_expert.py out_dir has one)")
+    with log.open() as f:
+        rows = list(csv.DictReader(f))
+    if rows and "severe_entrapment_steps" not in rows[0]:
+        raise ConfigError(f"algo.bc.clean_demos_only: {str(log)!r} has no severe_entrapment_steps column "
+                          "(collected before session 14: collect the demos again)")
+    # a row recovered from the buffer after a kill logs no counts: it cannot be called clean
+    return {int(r["episode"]) for r in rows
+            if not r["severe_entrapment_steps"] or int(r["severe_entrapment_steps"]) > 0
+            or not r["rigid_contact_steps"] or int(r["rigid_contact_steps"]) > 0}
+
+
 def load_expert_buffer(cfg: DictConfig) -> TensorDictReplayBuffer:
     """The expert demos at ``algo.bc.expert_path``, in RAM, sampled with a generator seeded from ``seed + 1``.
-    Real expert transitions: BC, the critic warm-up and the demo share of online batches read them."""
-    data = read_buffer_folder(Path(str(cfg.algo.bc.expert_path)), "algo.bc.expert_path")
+    Real expert transitions: BC, the critic warm-up and the demo share of online batches read them.
+    ``algo.bc.clean_demos_only`` drops the episodes with a harmful collision, so BC clones only harvests
+    that never trap a branch severely or touch a rigid limb (filtered BC; not in the paper)."""
+    path = Path(str(cfg.algo.bc.expert_path))
+    data = read_buffer_folder(path, "algo.bc.expert_path")
+    if cfg.algo.bc.get("clean_demos_only", False):
+        if "episode" not in data.keys():
+            raise ConfigError(f"algo.bc.clean_demos_only: algo.bc.expert_path={str(path)!r} stores no 'episode' "
+                              "index to match episodes.csv against")
+        harmful = torch.tensor(sorted(harmful_episodes(path)), dtype=data["episode"].dtype)
+        data = data[~torch.isin(data["episode"].reshape(-1), harmful)]
+        if data.numel() == 0:
+            raise ConfigError(f"algo.bc.clean_demos_only: every episode in {str(path)!r} has a harmful collision")
     if td3.reads_previous_primitive(cfg) and PREVIOUS_PRIMITIVE_KEY not in data.keys():
         if "action_mask" not in data.keys():
             raise ConfigError(f"algo.bc.expert_path={str(cfg.algo.bc.expert_path)!r} has neither "

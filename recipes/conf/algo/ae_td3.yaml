@@ -26,6 +26,8 @@ bc:
   collect_episodes: 600  # expert_path missing: recipes/train.py collects this many demos there (paper: 600; 0: refuse)
   dagger_paths: []      # DAgger rounds (recipes/collect_expert.py learner=...): expert-labelled learner states, BC only
   collect_only_successful: true  # keep harvested demos only (tests with short episodes: false)
+  clean_demos_only: false  # drop demo episodes with a severe entrapment or rigid contact (their episodes.csv row):
+                           # BC, critic warm-up and demo share see clean harvests only (not in the paper)
   lambda_0: 1.0
   decay: 1.0e-4         # k in lambda_t = lambda_0 exp(-k t), t = actor updates
   pretrain_steps: 15000  # bc_error still falling at 5k (0.33 at 1k, 0.16 at 5k on 49k demo transitions)
