@@ -149,7 +149,9 @@ def _episode_keys(cfg) -> list:
     """What a step keeps for the buffer: the configured keys, DAgger's labels and the per-step flags logged."""
     keys = [_key(k) for k in cfg.store_keys]
     keys += [("next", "info", k) for k in ("harvested", "entrapment", "severe_entrapment", "rigid_contact")]
-    return keys + ["expert_action", "expert_executed"] if cfg.get("learner") or cfg.get("perturb_share", 0.0) else keys
+    if cfg.get("learner") or cfg.get("perturb_share", 0.0):
+        keys += ["expert_action", "expert_executed"]
+    return keys
 
 
 def _seed_episode(env, seed: int) -> None:
@@ -214,10 +216,10 @@ def _batched_episodes(cfg, expert_cfg, pending: list[tuple[int, str, int]]) -> I
     for ep in pending:
         groups.setdefault(ep[1], []).append(ep)
     for scenario, eps in groups.items():
-        if len(eps) == 1 or cfg.num_envs == 1:
+        n = min(int(cfg.get("num_envs", 1)), len(eps))
+        if n == 1:
             yield from _single_env_episodes(cfg, expert_cfg, eps)
             continue
-        n = min(int(cfg.num_envs), len(eps))
         env = pushavoid_trl.make_env(scenario, seed=eps[0][2], max_steps=cfg.max_steps, shield=True,
                                      action="preference", num_envs=n)
         expert = BatchedExpert(env, action_key="expert_index", pref_key="action", config=expert_cfg)
