@@ -5,7 +5,8 @@ so the segmenter's detector noise and the map's voxel subsampling would carry on
 paired trials would see different noise per method. :func:`seed_pipeline` seeds them too, with the same
 convention as :func:`pushavoid_trl.transforms.make_perception_transforms` (the k-th seeded component in chain
 order gets ``seed + k``: segmenter ``seed``, map ``seed + 1``), so a reseeded env and a freshly built
-``make_env(..., seed=seed)`` draw the same noise.
+``make_env(..., seed=seed)`` draw the same noise. :func:`seed_slot` does the same for one env of a batched
+pipeline (evaluation's and the demo collection's queues).
 """
 from __future__ import annotations
 
