@@ -51,7 +51,7 @@ from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDict
 from torchrl.data import LazyMemmapStorage, ReplayBuffer
 from torchrl.envs import TransformedEnv
-from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
+from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.record.loggers.csv import CSVLogger
 from tqdm.auto import tqdm
 
@@ -59,7 +59,8 @@ import pushavoid_trl
 from pushavoid_trl.envs import make_orchard_env
 from pushavoid_trl.envs.orchard.scenarios import SCENARIOS
 from pushavoid_trl.evaluation.methods import load_actor
-from pushavoid_trl.evaluation.seeding import seed_pipeline, seed_slot
+from pushavoid_trl.evaluation.runner import episode_queue
+from pushavoid_trl.evaluation.seeding import seed_pipeline
 from pushavoid_trl.modules.dagger import ExpertLabelledPolicy
 from pushavoid_trl.modules.expert import BatchedExpert, ExpertConfig, PushAndGraspExpert
 from pushavoid_trl.modules.random_policy import RandomPolicy
@@ -208,9 +209,8 @@ def _single_env_episodes(cfg, expert_cfg, pending: list[tuple[int, str, int]]) -
 def _batched_episodes(cfg, expert_cfg, pending: list[tuple[int, str, int]]) -> Iterator[tuple]:
     """``(episode, scenario, seed, rollout)`` for each pending episode, on one batched pipeline of
     ``min(num_envs, episodes left)`` envs per scenario (``make_env(..., num_envs=n)``, one
-    :class:`BatchedExpert`): a queue, as ``runner.orchard_episodes`` runs evaluation trials. Each slot takes the
-    next episode, is seeded for it (``seed_slot``) and reset alone; a slot whose episode ends yields it and takes
-    the next. The episodes come out in the order they end, each the same as on its own env."""
+    :class:`BatchedExpert`), through ``runner.episode_queue``, the evaluator's queue of batched trials. The
+    episodes come out in the order they end, each the same as on its own env."""
     keys = _episode_keys(cfg)
     groups: dict[str, list] = {}
     for ep in pending:
@@ -223,40 +223,10 @@ def _batched_episodes(cfg, expert_cfg, pending: list[tuple[int, str, int]]) -> I
         env = pushavoid_trl.make_env(scenario, seed=eps[0][2], max_steps=cfg.max_steps, shield=True,
                                      action="preference", num_envs=n)
         expert = BatchedExpert(env, action_key="expert_index", pref_key="action", config=expert_cfg)
-        queue = iter(eps)
-        slot: list[tuple | None] = [None] * n
-        steps: list[list] = [[] for _ in range(n)]
-
-        def assign(k: int) -> None:
-            slot[k], steps[k] = next(queue, None), []
-            if slot[k] is not None:
-                seed_slot(env, k, slot[k][2])
-
         try:
-            with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
-                for k in range(n):
-                    assign(k)
-                td = env.reset()
-                while any(s is not None for s in slot):
-                    td = env.step(expert(td))
-                    kept = td.select(*keys, strict=False)
-                    done = td["next", "done"].reshape(n, -1).any(-1)
-                    reset = torch.zeros(n, dtype=torch.bool)
-                    for k in range(n):
-                        if slot[k] is None:
-                            reset[k] = bool(done[k])  # an idle slot: only never step it while done
-                            continue
-                        steps[k].append(kept[k].clone())
-                        if bool(done[k]) or len(steps[k]) >= cfg.max_steps:
-                            yield (*slot[k], torch.stack(steps[k]))
-                            assign(k)
-                            reset[k] = True
-                    if not any(s is not None for s in slot):
-                        break
-                    td = step_mdp(td)
-                    if bool(reset.any()):
-                        td["_reset"] = reset[:, None]
-                        td = env.reset(td)
+            for k, rollout in episode_queue(env, expert, [ep[2] for ep in eps], [cfg.max_steps] * len(eps),
+                                            lambda td: td.select(*keys, strict=False)):
+                yield (*eps[k], rollout)
         finally:
             env.close()
 

@@ -12,10 +12,11 @@ from __future__ import annotations
 import csv
 import importlib
 import zlib
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import multiprocessing as mp
 import numpy as np
@@ -23,6 +24,9 @@ import numpy as np
 from pushavoid_trl.algorithms import LEARNED as _ALGORITHMS
 from pushavoid_trl.evaluation.methods import RRT_METHODS  # these take the config's ``planner.<method>`` block
 from pushavoid_trl.evaluation.metrics import TIME_BASES, EpisodeRecord, fruit_seen, record_from_rollout
+
+if TYPE_CHECKING:
+    from tensordict import TensorDictBase
 
 LEARNED = _ALGORITHMS  # these load a checkpoint; the registry (pushavoid_trl.algorithms) lists them
 # rrt_connect_push: the earlier RRT baseline (planned pre-grasp, straight final approach), an extra; not default
@@ -454,21 +458,68 @@ def orchard_episode(spec: EpisodeSpec) -> EpisodeOutcome:
     return EpisodeOutcome(record, planner=info, **video)
 
 
+def episode_queue(env, policy, seeds: Sequence[int], max_steps: Sequence[int],
+                  keep: Callable) -> Iterator[tuple[int, TensorDictBase]]:
+    """Run episode ``k`` (seed ``seeds[k]``, at most ``max_steps[k]`` steps) for every ``k`` on one batched env,
+    ``env.batch_size[0]`` at a time, and yield ``(k, its steps stacked)`` as each ends.
+
+    A queue: each env slot takes the next episode, is seeded for it (``seeding.seed_slot``) and reset alone (a
+    ``_reset`` mask); all slots step together under ``policy``; a slot whose episode ends (done, or its
+    ``max_steps``) yields it and takes the next. Slots with no episode left step on, ignored, and are reset when
+    done, so no done env is ever stepped. ``keep(td)`` picks, once per step for all envs, what a step keeps of the
+    stepped TensorDict (batch ``(n,)``); row ``i`` of it goes to env ``i``'s episode. The evaluator's batched
+    trials and the expert's batched demos (``recipes/collect_expert.py``) both run through it.
+    """
+    import torch
+    from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
+
+    from pushavoid_trl.evaluation.seeding import seed_slot
+
+    n = int(env.batch_size[0])
+    slot: list[int | None] = [None] * n  # the episode each env runs, None once the queue is empty
+    steps: list[list] = [[] for _ in range(n)]
+    queue = iter(range(len(seeds)))
+
+    def assign(i: int) -> None:
+        slot[i] = next(queue, None)
+        steps[i] = []
+        if slot[i] is not None:
+            seed_slot(env, i, seeds[slot[i]])
+
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        for i in range(n):
+            assign(i)
+        td = env.reset()
+        while any(k is not None for k in slot):
+            td = env.step(policy(td))
+            done = td["next", "done"].reshape(n, -1).any(-1)
+            kept = keep(td)
+            reset = torch.zeros(n, dtype=torch.bool)
+            for i in range(n):
+                if slot[i] is None:
+                    reset[i] = bool(done[i])  # an idle env: only never step it while done
+                    continue
+                steps[i].append(kept[i].clone())
+                if bool(done[i]) or len(steps[i]) >= max_steps[slot[i]]:
+                    yield slot[i], torch.stack(steps[i])
+                    assign(i)
+                    reset[i] = True
+            if not any(k is not None for k in slot):
+                break
+            td = step_mdp(td)
+            if bool(reset.any()):
+                td["_reset"] = reset[:, None]
+                td = env.reset(td)
+
+
 def orchard_episodes(specs: Sequence[EpisodeSpec], num_envs: int) -> list[EpisodeOutcome]:
     """The episodes of ``specs`` (one learned method, one scenario, no video) on one batched env of
     ``min(num_envs, len(specs))`` envs: the same records as :func:`orchard_episode` run on each spec.
 
-    A queue: each env slot takes the next spec, is seeded for it (``seeding.seed_slot``) and reset alone (a
-    ``_reset`` mask); all slots step together under the one policy (a stateless deterministic actor, so
-    batching it changes nothing but float rounding); a slot whose episode ends (done, or ``spec.max_steps``)
-    makes its record and takes the next spec. Slots with no spec left step on, ignored, and are reset when done,
-    so no done env is ever stepped. Outcomes come back in the order of ``specs``.
+    The specs run through :func:`episode_queue` under the one policy (a stateless deterministic actor, so
+    batching it changes nothing but float rounding). Outcomes come back in the order of ``specs``.
     """
-    import torch
     from tensordict import TensorDict
-    from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
-
-    from pushavoid_trl.evaluation.seeding import seed_slot
 
     specs = list(specs)
     if not specs:
@@ -492,49 +543,18 @@ def orchard_episodes(specs: Sequence[EpisodeSpec], num_envs: int) -> list[Episod
     env = make_env(s0.method, s0.scenario, s0.seed, num_envs=n, **dict(s0.options))
     policy = load_policy(s0.method, env=env, checkpoint=s0.checkpoint, seed=s0.seed)
     outcomes: list[EpisodeOutcome | None] = [None] * len(specs)
-    slot: list[int | None] = [None] * n  # the spec index each env runs, None once the queue is empty
-    steps: list[list] = [[] for _ in range(n)]
-    queue = iter(range(len(specs)))
 
-    def assign(i: int) -> None:
-        slot[i] = next(queue, None)
-        steps[i] = []
-        if slot[i] is not None:
-            seed_slot(env, i, specs[slot[i]].seed)
+    def keep(td):  # what orchard_episode keeps of a step
+        nxt = td["next"]
+        return TensorDict(next=TensorDict(info=nxt["info"], done=nxt["done"],
+                                          eval=TensorDict(localized=fruit_seen(nxt["gaussians"]).reshape(n, 1),
+                                                          batch_size=[n]), batch_size=[n]), batch_size=[n])
 
     try:
-        with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
-            for i in range(n):
-                assign(i)
-            td = env.reset()
-            while any(k is not None for k in slot):
-                td = env.step(policy(td))
-                nxt = td["next"]
-                done = nxt["done"].reshape(n, -1).any(-1)
-                seen = fruit_seen(nxt["gaussians"])  # (n,)
-                reset = torch.zeros(n, dtype=torch.bool)
-                for i in range(n):
-                    if slot[i] is None:
-                        reset[i] = bool(done[i])  # an idle env: only never step it while done
-                        continue
-                    # what orchard_episode keeps of a step, for env i
-                    steps[i].append(TensorDict(next=TensorDict(
-                        info=nxt["info"][i].clone(), done=nxt["done"][i].clone(),
-                        eval=TensorDict(localized=seen[i].reshape(1)))))
-                    if bool(done[i]) or len(steps[i]) >= specs[slot[i]].max_steps:
-                        spec = specs[slot[i]]
-                        record = record_from_rollout(torch.stack(steps[i]), method=spec.method,
-                                                     scenario=spec.scenario, seed=spec.seed,
-                                                     localized_key=("eval", "localized"))
-                        outcomes[slot[i]] = EpisodeOutcome(record)
-                        assign(i)
-                        reset[i] = True
-                if not any(k is not None for k in slot):
-                    break
-                td = step_mdp(td)
-                if bool(reset.any()):
-                    td["_reset"] = reset[:, None]
-                    td = env.reset(td)
+        for k, rollout in episode_queue(env, policy, [s.seed for s in specs], [s.max_steps for s in specs], keep):
+            spec = specs[k]
+            outcomes[k] = EpisodeOutcome(record_from_rollout(rollout, method=spec.method, scenario=spec.scenario,
+                                                             seed=spec.seed, localized_key=("eval", "localized")))
     finally:
         env.close()
     return outcomes  # type: ignore[return-value]
