@@ -28,7 +28,11 @@ EXPERT=${EXPERT:-data/expert/random600_lab320}
 # wait of its time (4 steps; session 13 made it 1, docs/expert.md), the default here.
 # EXPERT_PUSH=expert=null collects with ExpertConfig's default, session 11's push onto the facing finger: fewer
 # entrapment steps of its own, but BC on its 920 demos harvested 69/80 validation trials against 76/80, with the
-# same harmful-collision share and 17.1 s against 14.2 s (docs/agents.md, "Session 12")
+# same harmful-collision share and 17.1 s against 14.2 s (docs/agents.md, "Session 12").
+# Since session 14 each demo episode is seeded on its own (scene seed + i as the first draw, detector noise and map
+# subsampling reseeded per episode; docs/expert.md), so a rerun collects the same expert on other scenes and noise
+# than the committed files' session-10 demos: a BC of the same recipe, not the same bytes (session 14's rerun of
+# this step: 72/80 validation trials, 23.6% harmful, against the committed file's 75/80, 28.0%; docs/agents.md).
 PAPER_PUSH='expert={finger_push: false, grip_stall_steps: 4}'
 EXPERT_PUSH=${EXPERT_PUSH-$PAPER_PUSH}
 RUNS=${RUNS:-runs/train}
