@@ -36,6 +36,7 @@ from pushavoid_trl.algorithms.ae_td3 import check_expert_paths
 from pushavoid_trl.distributed import ray_init_config
 from pushavoid_trl.evaluation.metrics import episode_any
 from pushavoid_trl.evaluation.seeding import seed_pipeline
+from pushavoid_trl.objectives.bc import CRITERIA as BC_CRITERIA
 from pushavoid_trl.pipeline import REPLAY_EXCLUDED_KEYS, ROLLOUT_EXCLUDED_KEYS
 from pushavoid_trl.transforms import ExcludeSubtrees
 
@@ -92,6 +93,10 @@ def validate_config(cfg: DictConfig) -> None:
         _positive(cfg, "algo.bc.batch_size")
         if cfg.algo.bc.lambda_0 < 0 or cfg.algo.bc.decay < 0:
             raise ConfigError("algo.bc.lambda_0 and algo.bc.decay must be >= 0")
+        if cfg.algo.bc.get("criterion", "l2") not in BC_CRITERIA:
+            raise ConfigError(f"algo.bc.criterion={cfg.algo.bc.criterion!r} is not one of {BC_CRITERIA}")
+        _positive(cfg, "algo.bc.temperature", integer=False)
+        _positive(cfg, "algo.bc.gripper_weight", integer=False)
         check_expert_paths(cfg)  # algo.bc.expert_path (or collect_episodes) and algo.bc.dagger_paths
     resolve_factory(cfg.env.factory)
 

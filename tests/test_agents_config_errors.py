@@ -64,6 +64,14 @@ def test_bad_values_are_named(tmp_path: Path, override: str, key: str):
         validate_config(_cfg(tmp_path, override))
 
 
+@pytest.mark.parametrize(("override", "key"), [("algo.bc.criterion=huber", "algo.bc.criterion"),
+                                             ("algo.bc.temperature=0.0", "algo.bc.temperature"),
+                                             ("algo.bc.gripper_weight=-1.0", "algo.bc.gripper_weight")])
+def test_bad_bc_criterion_values_are_named(tmp_path: Path, override: str, key: str):
+    with pytest.raises(ConfigError, match=key.replace(".", r"\.")):
+        validate_config(_cfg(tmp_path, override, algo="ae_td3"))
+
+
 def test_cli_reports_the_bad_key_and_exits_nonzero(tmp_path: Path):
     cmd = [sys.executable, "-m", "recipes.train", *toy_overrides("td3", tmp_path / "run"), "optim.batch_size=-1"]
     env = {**os.environ, "PYTHONPATH": str(ROOT), "HYDRA_FULL_ERROR": "1"}

@@ -113,6 +113,69 @@ def test_bc_error_is_squared_l2_summed_over_actions():
     assert bc.bc_error(expert).item() == pytest.approx(manual.item(), rel=1e-5)
 
 
+def test_cross_entropy_bc_is_the_masked_choice_of_the_expert_at_temperature():
+    """The target is the expert's best *feasible* primitive (here its +1 is masked in half the rows, so the
+    target is the runner-up), and only the feasible primitives' logits enter the softmax."""
+    actor, _ = _nets()
+    bc = DecayingBCLoss(actor, criterion="cross_entropy", temperature=0.2)
+    g = torch.Generator().manual_seed(5)
+    expert = _expert()
+    graded = torch.rand(B, ACT, generator=g) * 1.6 - 0.8  # a graded ranking below the chosen +1
+    expert["action"] = torch.where(expert["action"] > 0, expert["action"], graded)
+    mask = torch.rand(B, ACT, generator=g) > 0.3
+    first = expert["action"].argmax(-1)
+    mask[: B // 2] = mask[: B // 2].scatter(-1, first[: B // 2, None], False)
+    mask[: B // 2].scatter_(-1, torch.where(first[: B // 2] == 0, 1, 0)[:, None], True)  # something feasible
+    expert["action_mask"] = mask
+    with torch.no_grad():
+        pred = actor(expert.select("observation").clone())["action"]
+    target = expert["action"].masked_fill(~mask, -float("inf")).argmax(-1)
+    assert (target[: B // 2] != first[: B // 2]).all()
+    logp = (pred / 0.2).masked_fill(~mask, -float("inf")).log_softmax(-1)
+    manual = -logp.gather(-1, target[:, None]).mean()
+    assert bc.bc_error(expert).item() == pytest.approx(manual.item(), rel=1e-5)
+    # without the mask it cannot rank the feasible primitives: the error names the key
+    with pytest.raises(KeyError, match="action_mask"):
+        bc.bc_error(expert.exclude("action_mask"))
+
+
+def test_cross_entropy_bc_training_makes_the_actor_pick_the_experts_primitive():
+    actor, _ = _nets()
+    bc = DecayingBCLoss(actor, criterion="cross_entropy")
+    expert = _expert(n=64)
+    expert["action_mask"] = torch.ones(64, ACT, dtype=torch.bool)
+    opt = torch.optim.Adam(actor.parameters(), lr=1e-3)
+    for _ in range(200):
+        opt.zero_grad()
+        bc.bc_error(expert).backward()
+        opt.step()
+    with torch.no_grad():
+        picked = actor(expert.select("observation").clone())["action"].argmax(-1)
+    assert torch.equal(picked, expert["action"].argmax(-1))
+
+
+def test_gripper_weight_scales_only_the_steps_where_the_expert_opens_or_closes():
+    actor, _ = _nets()
+    expert = _expert()
+    plain = DecayingBCLoss(actor, reduction="none").bc_error(expert)
+    weighted = DecayingBCLoss(actor, reduction="none", gripper_weight=4.0).bc_error(expert)
+    gripper = expert["action"].argmax(-1) >= 6  # 'open' (6) and 'close' (7)
+    assert gripper.any() and (~gripper).any()
+    torch.testing.assert_close(weighted[gripper], 4.0 * plain[gripper])
+    torch.testing.assert_close(weighted[~gripper], plain[~gripper])
+
+
+def test_bc_rejects_an_unknown_criterion_and_a_bad_temperature_or_weight():
+    actor, _ = _nets()
+    with pytest.raises(ValueError, match="criterion"):
+        DecayingBCLoss(actor, criterion="huber")
+    for bad in (0.0, -1.0, float("nan"), True):
+        with pytest.raises(ValueError, match="temperature"):
+            DecayingBCLoss(actor, criterion="cross_entropy", temperature=bad)
+        with pytest.raises(ValueError, match="gripper_weight"):
+            DecayingBCLoss(actor, gripper_weight=bad)
+
+
 def test_bc_rejects_negative_schedule():
     actor, _ = _nets()
     with pytest.raises(ValueError, match="lambda_0"):

@@ -24,7 +24,10 @@ from pushavoid_trl.transforms.previous_primitive import PREVIOUS_PRIMITIVE_KEY, 
 
 def make_loss(cfg: DictConfig, agent: Agent, env: EnvBase) -> tuple[LossModule, SoftUpdate]:
     loss = AETD3Loss(agent.actor, agent.qvalue, lambda_0=cfg.algo.bc.lambda_0, decay=cfg.algo.bc.decay,
-                     q_normalize=bool(cfg.algo.get("q_normalize", False)), **td3.loss_kwargs(cfg, env))
+                     q_normalize=bool(cfg.algo.get("q_normalize", False)),
+                     bc_criterion=str(cfg.algo.bc.get("criterion", "l2")),
+                     bc_temperature=float(cfg.algo.bc.get("temperature", 0.1)),
+                     bc_gripper_weight=float(cfg.algo.bc.get("gripper_weight", 1.0)), **td3.loss_kwargs(cfg, env))
     return td3.with_target_updater(cfg, loss)
 
 
@@ -131,9 +134,14 @@ def load_bc_buffer(cfg: DictConfig, expert_buffer: TensorDictReplayBuffer) -> Te
     if not paths:
         return expert_buffer
     keys = ("observation", "action") + ((PREVIOUS_PRIMITIVE_KEY,) if td3.reads_previous_primitive(cfg) else ())
+    if cfg.algo.bc.get("criterion", "l2") == "cross_entropy":
+        keys = keys + ("action_mask",)  # what the cloned choice ranks among
     parts = [expert_buffer[: len(expert_buffer)].select(*keys)]
     for i, p in enumerate(paths):
         data = read_buffer_folder(Path(str(p)), f"algo.bc.dagger_paths[{i}]")
+        if "action_mask" in keys and "action_mask" not in data.keys():
+            raise ConfigError(f"algo.bc.dagger_paths[{i}]={str(p)!r} has no 'action_mask', which "
+                              "algo.bc.criterion=cross_entropy needs")
         if PREVIOUS_PRIMITIVE_KEY in keys and PREVIOUS_PRIMITIVE_KEY not in data.keys():
             # a round's stored action is the expert's label, not what ran, so it cannot be rebuilt from the rows
             raise ConfigError(f"algo.bc.dagger_paths[{i}]={str(p)!r} has no {PREVIOUS_PRIMITIVE_KEY!r} entry, "

@@ -74,11 +74,16 @@ class AETD3Loss(TD3Loss):
         lambda_0: float = 1.0,
         decay: float = 0.0,
         q_normalize: bool = False,
+        bc_criterion: str = "l2",
+        bc_temperature: float = 0.1,
+        bc_gripper_weight: float = 1.0,
         **td3_kwargs,
     ) -> None:
         super().__init__(actor_network, qvalue_network, **td3_kwargs)
         self.q_normalize = bool(q_normalize)
-        self.bc = DecayingBCLoss(actor_network, lambda_0=lambda_0, decay=decay, reduction=self.reduction)
+        self.bc = DecayingBCLoss(actor_network, lambda_0=lambda_0, decay=decay, reduction=self.reduction,
+                                 criterion=bc_criterion, temperature=bc_temperature,
+                                 gripper_weight=bc_gripper_weight)
         self.bc.set_keys(
             action=self.tensor_keys.action,
             prediction=self.tensor_keys.action,

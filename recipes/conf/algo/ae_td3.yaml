@@ -28,6 +28,10 @@ bc:
   collect_only_successful: true  # keep harvested demos only (tests with short episodes: false)
   clean_demos_only: false  # drop demo episodes with a severe entrapment or rigid contact (their episodes.csv row):
                            # BC, critic warm-up and demo share see clean harvests only (not in the paper)
+  criterion: l2         # l2: the paper's || pi(o) - a* ||^2 | cross_entropy: the masked argmax of a* as the class of
+                        # pi(o) / temperature over the feasible primitives (not in the paper; docs/agents.md)
+  temperature: 0.1
+  gripper_weight: 1.0   # weight of the steps where the expert opens or closes the fingers (not in the paper: 1)
   lambda_0: 1.0
   decay: 1.0e-4         # k in lambda_t = lambda_0 exp(-k t), t = actor updates
   pretrain_steps: 15000  # bc_error still falling at 5k (0.33 at 1k, 0.16 at 5k on 49k demo transitions)
