@@ -26,16 +26,21 @@ from torchrl.data import Bounded
 
 from pushavoid_trl.algorithms.ae_td3 import read_buffer_folder
 from pushavoid_trl.checkpoint import load_actor_file
-from pushavoid_trl.evaluation.methods import build_actor
+from pushavoid_trl.evaluation.methods import build_actor, saved_primitive_history
 from pushavoid_trl.kinematics import PRIMITIVE_NAMES
 from pushavoid_trl.objectives.bc import masked_choice
+from pushavoid_trl.transforms.previous_primitive import primitive_history_from_transitions
 
 
 def actor_choices(checkpoint: Path, data: TensorDict, batch: int = 4096) -> torch.Tensor:
     saved = load_actor_file(checkpoint)
     cfg = saved["config"]
+    history = saved_primitive_history(saved)
     actor = build_actor(saved["algo"], data["observation"].shape[-1], Bounded(-1.0, 1.0, (8,)), cfg["model"],
-                        previous_primitive=bool(cfg["algo"].get("previous_primitive", False)))
+                        previous_primitive=bool(cfg["algo"].get("previous_primitive", False)),
+                        primitive_history=history)
+    if history > 1:  # the last K executed primitives, as the env would have written them
+        data = primitive_history_from_transitions(data.clone(False), history)
     actor.load_state_dict(saved["actor"])
     actor.eval()
     keys = [k for k in actor.in_keys]

@@ -34,7 +34,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
 from pushavoid_trl.algorithms.ae_td3 import read_buffer_folder
 from pushavoid_trl.envs import make_orchard_env
 from pushavoid_trl.envs.orchard.task import PHASES
-from pushavoid_trl.evaluation.methods import load_policy, make_method_env
+from pushavoid_trl.evaluation.methods import checkpoint_env_options, load_policy, make_method_env
 from pushavoid_trl.evaluation.seeding import seed_pipeline
 from pushavoid_trl.kinematics import PRIMITIVE_NAMES
 from pushavoid_trl.modules.expert import PushAndGraspExpert, approach_frame
@@ -53,7 +53,7 @@ def cycle_kind(names: list[str]) -> str:
 
 def trace(method: str, scenario: str, seed: int, checkpoint: str, max_steps: int) -> dict:
     """One episode, one env: the final TCP in the approach frame (cm), the phase, the tail's primitives."""
-    env = make_method_env(method, scenario, seed)
+    env = make_method_env(method, scenario, seed, **checkpoint_env_options(checkpoint))
     policy = load_policy(method, env=env, checkpoint=checkpoint, seed=seed)
     executed = []
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):

@@ -29,7 +29,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
 from pushavoid_trl.conventions.classes import FLEXIBLE
 from pushavoid_trl.conventions.gripper import OPEN_CLOSURE
 from pushavoid_trl.envs.torchrl_env import MAX_STEPS
-from pushavoid_trl.evaluation.methods import load_policy, make_method_env
+from pushavoid_trl.evaluation.methods import checkpoint_env_options, load_policy, make_method_env
 from pushavoid_trl.evaluation.runner import paired_seed
 from pushavoid_trl.evaluation.seeding import seed_pipeline
 from pushavoid_trl.kinematics import CLOSE
@@ -41,7 +41,7 @@ def close_events(method: str, checkpoint: str | None, scenario: str, trial: int,
                  near: float) -> list[dict]:
     """The closes-with-open-fingers of one trial, with their features and labels."""
     s = paired_seed(seed, scenario, trial)
-    env = make_method_env(method, scenario, s)
+    env = make_method_env(method, scenario, s, **checkpoint_env_options(checkpoint))
     policy = load_policy(method, env=env, checkpoint=checkpoint, seed=s)
     classes = env.base_env.geom_classes
     seed_pipeline(env, s, scene=False)

@@ -17,7 +17,7 @@ import torch
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 import pushavoid_trl
-from pushavoid_trl.evaluation.methods import load_actor
+from pushavoid_trl.evaluation.methods import checkpoint_env_options, load_actor
 from pushavoid_trl.evaluation.seeding import seed_pipeline
 from pushavoid_trl.kinematics import OPEN
 
@@ -48,7 +48,8 @@ def main() -> None:
     print("| no-op mask | harvested | harmful collision | mean length | longest gripper run (median, max) |")
     print("|---|---|---|---|---|")
     for on in (True, False):
-        env = pushavoid_trl.make_env(a.scenario, seed=a.seed, max_steps=a.max_steps, mask_gripper_noops=on)
+        env = pushavoid_trl.make_env(a.scenario, seed=a.seed, max_steps=a.max_steps, mask_gripper_noops=on,
+                                     **checkpoint_env_options(a.checkpoint))
         actor, _ = load_actor(a.checkpoint, env)
         harvested, collided, lengths, runs = 0, 0, [], []
         for i in range(a.episodes):

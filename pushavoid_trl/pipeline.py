@@ -35,6 +35,7 @@ def make_env(
     mask_gripper_noops: bool = True,
     max_steps: int = 600,
     num_envs: int | None = None,
+    primitive_history: int = 1,
     **overrides: Any,
 ) -> TransformedEnv:
     """Raw orchard env (``make_orchard_env(scenario, seed, **overrides)``) + SemanticProbabilities,
@@ -57,14 +58,21 @@ def make_env(
     batch size ``(N,)``: env i is seeded ``seed + i`` (physics, segmenter and map alike, so it follows the
     trajectory of ``make_env(scenario, seed + i)``), and perception, map, render, proprio and shield run once
     over the batch. ``None`` (default) is one env of batch size ``()``.
+
+    ``primitive_history=K`` (> 1) also writes ``primitive_history``, the last K ``previous_primitive`` one-hots
+    (:func:`~pushavoid_trl.transforms.previous_primitive.make_primitive_history`), for an actor that reads them
+    (``algo.primitive_history``).
     """
     from pushavoid_trl.envs.torchrl_env import make_batched_orchard_env, make_orchard_env  # heavy; import late
     from pushavoid_trl.transforms.gripper_mask import GripperNoOpMask
     from pushavoid_trl.transforms.orchard_shield import make_orchard_shield
-    from pushavoid_trl.transforms.previous_primitive import PreviousPrimitive
+    from pushavoid_trl.transforms.previous_primitive import PreviousPrimitive, make_primitive_history
 
     if action not in ("preference", "index"):
         raise ValueError(f"action must be 'preference' or 'index', got {action!r}")
+    if isinstance(primitive_history, bool) or not isinstance(primitive_history, int) or primitive_history < 1:
+        raise ValueError(f"primitive_history must be a positive int (1: previous_primitive only), "
+                         f"got {primitive_history!r}")
     if num_envs is None:
         base = make_orchard_env(scenario=scenario, seed=seed, max_steps=max_steps, **overrides)
     else:
@@ -81,6 +89,8 @@ def make_env(
     if action == "index" and shield:
         env.append_transform(ActionMask())
     env.append_transform(PreviousPrimitive())  # the step's executed primitive, one-hot (read by actors that want it)
+    if primitive_history > 1:
+        env.append_transform(make_primitive_history(primitive_history))
     env.append_transform(StepCounter(max_steps))
     env.append_transform(RewardSum())
     env.append_transform(InitTracker())

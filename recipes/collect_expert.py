@@ -58,7 +58,7 @@ from tqdm.auto import tqdm
 import pushavoid_trl
 from pushavoid_trl.envs import make_orchard_env
 from pushavoid_trl.envs.orchard.scenarios import SCENARIOS
-from pushavoid_trl.evaluation.methods import load_actor
+from pushavoid_trl.evaluation.methods import checkpoint_env_options, load_actor
 from pushavoid_trl.evaluation.runner import episode_queue
 from pushavoid_trl.evaluation.seeding import seed_pipeline
 from pushavoid_trl.modules.dagger import ExpertLabelledPolicy
@@ -175,8 +175,9 @@ def _single_env_episodes(cfg, expert_cfg, pending: list[tuple[int, str, int]]) -
                 if cfg.pipeline == "full":
                     # perception and shield on: the stored observation is the 425-d state the actor sees, and
                     # the expert's graded preference vector is the action that the shield executes
+                    learner_inputs = checkpoint_env_options(cfg.get("learner") or None)  # a learner's history
                     envs[scenario] = pushavoid_trl.make_env(scenario, seed=cfg.seed, max_steps=cfg.max_steps,
-                                                            shield=True, action="preference")
+                                                            shield=True, action="preference", **learner_inputs)
                     if cfg.get("learner") or cfg.get("perturb_share", 0.0):
                         # DAgger (the learner drives) or DART (random Cartesian steps): the expert labels
                         if cfg.get("learner"):

@@ -33,6 +33,7 @@ from torchrl.weight_update import SharedMemWeightSyncScheme
 
 from pushavoid_trl.algorithms import LEARNED, ConfigError, get_algorithm
 from pushavoid_trl.algorithms.ae_td3 import check_expert_paths
+from pushavoid_trl.algorithms.td3 import primitive_history_length
 from pushavoid_trl.distributed import ray_init_config
 from pushavoid_trl.evaluation.metrics import episode_any
 from pushavoid_trl.evaluation.seeding import seed_pipeline
@@ -98,6 +99,11 @@ def validate_config(cfg: DictConfig) -> None:
         _positive(cfg, "algo.bc.temperature", integer=False)
         _positive(cfg, "algo.bc.gripper_weight", integer=False)
         check_expert_paths(cfg)  # algo.bc.expert_path (or collect_episodes) and algo.bc.dagger_paths
+    if OmegaConf.select(cfg, "algo.primitive_history", default=None) is not None:
+        _positive(cfg, "algo.primitive_history")
+        if cfg.algo.primitive_history > 1 and not cfg.algo.get("previous_primitive", False):
+            raise ConfigError(f"algo.primitive_history={cfg.algo.primitive_history} needs "
+                              "algo.previous_primitive=true (the history is of the executed primitives it reads)")
     resolve_factory(cfg.env.factory)
 
 
@@ -133,6 +139,9 @@ def env_config(cfg: DictConfig, seed: int) -> dict[str, Any]:
         shield=bool(cfg.algo.shield),
         action_space=str(cfg.algo.action_space),
     )
+    history = primitive_history_length(cfg)
+    if history > 1:  # the actor reads the last K executed primitives: the pipeline writes them
+        env_cfg["kwargs"] = {**(env_cfg.get("kwargs") or {}), "primitive_history": history}
     return env_cfg
 
 

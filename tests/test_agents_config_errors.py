@@ -72,6 +72,18 @@ def test_bad_bc_criterion_values_are_named(tmp_path: Path, override: str, key: s
         validate_config(_cfg(tmp_path, override, algo="ae_td3"))
 
 
+@pytest.mark.parametrize("override", ["algo.primitive_history=0", "algo.primitive_history=2.5",
+                                      "algo.primitive_history=-3"])
+def test_a_bad_primitive_history_is_named(tmp_path: Path, override: str):
+    with pytest.raises(ConfigError, match=r"algo\.primitive_history must be"):
+        validate_config(_cfg(tmp_path, override, algo="ae_td3"))
+
+
+def test_a_primitive_history_without_the_previous_primitive_is_named(tmp_path: Path):
+    with pytest.raises(ConfigError, match=r"algo\.primitive_history=4 needs algo\.previous_primitive=true"):
+        validate_config(_cfg(tmp_path, "algo.primitive_history=4", "algo.previous_primitive=false", algo="ae_td3"))
+
+
 def test_cli_reports_the_bad_key_and_exits_nonzero(tmp_path: Path):
     cmd = [sys.executable, "-m", "recipes.train", *toy_overrides("td3", tmp_path / "run"), "optim.batch_size=-1"]
     env = {**os.environ, "PYTHONPATH": str(ROOT), "HYDRA_FULL_ERROR": "1"}

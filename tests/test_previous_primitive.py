@@ -137,3 +137,101 @@ def test_demos_without_the_key_get_it_rebuilt_and_a_round_that_cannot_be_rebuilt
     TensorDict({"observation": torch.randn(5, 425), "action": torch.rand(5, 8)}, [5]).memmap(tmp_path / "bare")
     with pytest.raises(ConfigError, match=r"expert_path=.*bare.*action_mask"):
         load_expert_buffer(compose(toy_overrides("ae_td3", tmp_path / "run", tmp_path / "bare")))
+
+
+def test_the_history_holds_the_last_k_executed_primitives_and_demos_get_it_rebuilt_as_the_env_wrote_it():
+    """``make_env(primitive_history=3)``: torchrl's ``CatFrames`` over ``previous_primitive``, oldest first, zeros
+    after a (partial) reset; ``primitive_history_from_transitions`` on the same rows, stored per episode without
+    the key, gives the same tensors, ``next`` included."""
+    import pushavoid_trl
+    from pushavoid_trl.transforms.previous_primitive import PRIMITIVE_HISTORY_KEY, primitive_history_from_transitions
+
+    env = pushavoid_trl.make_env("random", seed=3, num_envs=2, max_steps=20, primitive_history=3)
+    assert env.observation_spec[PRIMITIVE_HISTORY_KEY].shape == (2, 24)
+    td = env.reset()
+    assert td[PRIMITIVE_HISTORY_KEY].abs().sum() == 0
+    g = torch.Generator().manual_seed(0)
+    keys = (PREVIOUS_PRIMITIVE_KEY, PRIMITIVE_HISTORY_KEY, ("next", PREVIOUS_PRIMITIVE_KEY),
+            ("next", PRIMITIVE_HISTORY_KEY))
+    episodes: dict[tuple[int, int], list] = {}
+    episode = [0, 0]
+    for step in range(6):
+        td = env.step(td.set("action", torch.rand(2, 8, generator=g) * 2 - 1))
+        for i in range(2):
+            episodes.setdefault((i, episode[i]), []).append(td[i].select(*keys).clone())
+        hist = td["next", PRIMITIVE_HISTORY_KEY]
+        assert torch.equal(hist[:, -8:], td["next", PREVIOUS_PRIMITIVE_KEY])  # the newest block is the last step's
+        assert torch.equal(hist[:, :16], td[PRIMITIVE_HISTORY_KEY][:, 8:])  # the window moves on by one
+        td = step_mdp(td)
+        if step == 2:
+            kept = td[PRIMITIVE_HISTORY_KEY][1].clone()
+            td = env.reset(td.set("_reset", torch.tensor([[True], [False]])))
+            assert td[PRIMITIVE_HISTORY_KEY][0].abs().sum() == 0 and torch.equal(td[PRIMITIVE_HISTORY_KEY][1], kept)
+            episode[0] += 1
+    rows = torch.cat([torch.stack(r).set("episode", torch.full((len(r),), j)) for j, r in enumerate(episodes.values())])
+    stored = rows.exclude(PRIMITIVE_HISTORY_KEY, ("next", PRIMITIVE_HISTORY_KEY))
+    primitive_history_from_transitions(stored, 3)
+    assert torch.equal(stored[PRIMITIVE_HISTORY_KEY], rows[PRIMITIVE_HISTORY_KEY])
+    assert torch.equal(stored["next", PRIMITIVE_HISTORY_KEY], rows["next", PRIMITIVE_HISTORY_KEY])
+
+
+@pytest.mark.parametrize("bad", [0, 1, 2.5, True])
+def test_a_history_length_below_two_or_not_an_int_is_named(bad):
+    from pushavoid_trl.transforms.previous_primitive import make_primitive_history, primitive_history_from_transitions
+
+    with pytest.raises(ValueError, match="history length"):
+        make_primitive_history(bad)
+    with pytest.raises(ValueError, match="history length"):
+        primitive_history_from_transitions(TensorDict({PREVIOUS_PRIMITIVE_KEY: torch.zeros(2, 8)}, [2]), bad)
+
+
+def test_an_actor_file_that_reads_the_history_names_the_env_option_it_needs(tmp_path):
+    from pushavoid_trl.checkpoint import save_actor
+    from pushavoid_trl.evaluation.methods import checkpoint_env_options, load_actor
+    from pushavoid_trl.transforms.previous_primitive import PRIMITIVE_HISTORY_KEY
+    from tests.toy_env import ToyHarvestEnv
+
+    env = ToyHarvestEnv()
+    actor = make_td3_actor(425, env.action_spec, (32, 32), previous_primitive_key=PRIMITIVE_HISTORY_KEY,
+                           history_length=4)
+    assert actor.module[0].module[0].in_features == 425 + 32  # torchrl's MLP: its first Linear
+    algo = {"name": "bc", "previous_primitive": True, "primitive_history": 4}
+    path = save_actor(tmp_path / "actor.pt", actor.state_dict(), algo="bc",
+                      config={"algo": algo, "model": {"num_cells": [32, 32], "activation": "relu"}})
+    assert checkpoint_env_options(path) == {"primitive_history": 4}
+    assert checkpoint_env_options(None) == {}
+    with pytest.raises(ValueError, match=r"primitive_history.*make_env\(\.\.\., primitive_history=4\)"):
+        load_actor(path, env)
+
+
+def test_the_evaluator_builds_the_history_an_actor_file_reads_one_env_and_batched(tmp_path):
+    from pushavoid_trl.checkpoint import save_actor
+    from pushavoid_trl.evaluation import runner
+    from pushavoid_trl.transforms.previous_primitive import PRIMITIVE_HISTORY_KEY
+
+    torch.manual_seed(0)
+    actor = make_td3_actor(425, Bounded(-1.0, 1.0, (8,)), (32, 32), previous_primitive_key=PRIMITIVE_HISTORY_KEY,
+                           history_length=3)
+    path = save_actor(tmp_path / "bc.pt", actor.state_dict(), algo="bc",
+                      config={"algo": {"name": "bc", "previous_primitive": True, "primitive_history": 3},
+                              "model": {"num_cells": [32, 32], "activation": "relu"}})
+    specs = [runner.EpisodeSpec("bc", "single_flexible", t, runner.paired_seed(3, "single_flexible", t), 6, str(path),
+                                False) for t in range(2)]
+    one = runner.orchard_episode(specs[0])
+    batched = runner.orchard_episodes(specs, num_envs=2)
+    assert one.record.steps == 6 and [o.record.steps for o in batched] == [6, 6]
+    assert batched[0].record == one.record
+
+
+def test_demos_get_the_history_an_actor_with_the_option_reads_and_bc_samples_it(tmp_path):
+    from pushavoid_trl.algorithms.ae_td3 import load_bc_buffer, load_expert_buffer
+    from pushavoid_trl.transforms.previous_primitive import PRIMITIVE_HISTORY_KEY
+    from tests.toy_env import compose, toy_overrides, write_expert_buffer
+
+    demos = write_expert_buffer(tmp_path / "demos", n_frames=40)
+    cfg = compose(toy_overrides("ae_td3", tmp_path / "run", demos) + ["algo.primitive_history=3"])
+    stored = load_expert_buffer(cfg)
+    rows = stored[: len(stored)]
+    assert rows[PRIMITIVE_HISTORY_KEY].shape == (40, 24) and rows["next", PRIMITIVE_HISTORY_KEY].shape == (40, 24)
+    assert torch.equal(rows[PRIMITIVE_HISTORY_KEY][:, -8:], rows[PREVIOUS_PRIMITIVE_KEY])
+    assert PRIMITIVE_HISTORY_KEY in load_bc_buffer(cfg, stored).sample(4).keys()

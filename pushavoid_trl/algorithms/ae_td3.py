@@ -19,7 +19,11 @@ from torchrl.objectives import LossModule, SoftUpdate
 from pushavoid_trl.algorithms import td3
 from pushavoid_trl.algorithms.base import Agent, Algorithm, ConfigError
 from pushavoid_trl.objectives import AETD3Loss
-from pushavoid_trl.transforms.previous_primitive import PREVIOUS_PRIMITIVE_KEY, previous_primitive_from_transitions
+from pushavoid_trl.transforms.previous_primitive import (
+    PREVIOUS_PRIMITIVE_KEY,
+    previous_primitive_from_transitions,
+    primitive_history_from_transitions,
+)
 
 
 def make_loss(cfg: DictConfig, agent: Agent, env: EnvBase) -> tuple[LossModule, SoftUpdate]:
@@ -122,6 +126,8 @@ def load_expert_buffer(cfg: DictConfig) -> TensorDictReplayBuffer:
                               f"{PREVIOUS_PRIMITIVE_KEY!r} nor the 'action_mask' to rebuild it from, which "
                               "algo.previous_primitive=true needs (collect the demos again, or set it false)")
         previous_primitive_from_transitions(data)  # demos collected before the key existed
+    if td3.primitive_history_length(cfg) > 1:  # what make_env(primitive_history=K) writes, rebuilt per episode
+        primitive_history_from_transitions(data, td3.primitive_history_length(cfg))
     return _in_ram_buffer(data, int(cfg.algo.bc.batch_size), int(cfg.seed) + 1)
 
 
@@ -133,7 +139,8 @@ def load_bc_buffer(cfg: DictConfig, expert_buffer: TensorDictReplayBuffer) -> Te
     paths = list(cfg.algo.bc.get("dagger_paths", None) or [])
     if not paths:
         return expert_buffer
-    keys = ("observation", "action") + ((PREVIOUS_PRIMITIVE_KEY,) if td3.reads_previous_primitive(cfg) else ())
+    memory = td3.memory_key(cfg)
+    keys = ("observation", "action") + ((memory,) if memory is not None else ())
     if cfg.algo.bc.get("criterion", "l2") == "cross_entropy":
         keys = keys + ("action_mask",)  # what the cloned choice ranks among
     parts = [expert_buffer[: len(expert_buffer)].select(*keys)]
@@ -142,10 +149,12 @@ def load_bc_buffer(cfg: DictConfig, expert_buffer: TensorDictReplayBuffer) -> Te
         if "action_mask" in keys and "action_mask" not in data.keys():
             raise ConfigError(f"algo.bc.dagger_paths[{i}]={str(p)!r} has no 'action_mask', which "
                               "algo.bc.criterion=cross_entropy needs")
-        if PREVIOUS_PRIMITIVE_KEY in keys and PREVIOUS_PRIMITIVE_KEY not in data.keys():
+        if memory is not None and PREVIOUS_PRIMITIVE_KEY not in data.keys():
             # a round's stored action is the expert's label, not what ran, so it cannot be rebuilt from the rows
             raise ConfigError(f"algo.bc.dagger_paths[{i}]={str(p)!r} has no {PREVIOUS_PRIMITIVE_KEY!r} entry, "
                               "which algo.previous_primitive=true needs (collect the round again)")
+        if memory is not None and memory != PREVIOUS_PRIMITIVE_KEY and memory not in data.keys():
+            primitive_history_from_transitions(data, td3.primitive_history_length(cfg))
         if data["observation"].shape[-1] != parts[0]["observation"].shape[-1]:
             raise ConfigError(f"algo.bc.dagger_paths[{i}]={str(p)!r}: observation width "
                               f"{data['observation'].shape[-1]} != the demos' {parts[0]['observation'].shape[-1]}")

@@ -12,21 +12,34 @@ from torchrl.objectives import LossModule, SoftUpdate, TD3Loss
 from pushavoid_trl.algorithms.base import Agent, Algorithm, UpdateFn, adam, mlp_sizes, optimizer_step
 from pushavoid_trl.modules.exploration import PrimitiveSwitch
 from pushavoid_trl.modules.models import make_exploration, make_qvalue, make_td3_actor
-from pushavoid_trl.transforms.previous_primitive import PREVIOUS_PRIMITIVE_KEY
+from pushavoid_trl.transforms.previous_primitive import PREVIOUS_PRIMITIVE_KEY, PRIMITIVE_HISTORY_KEY
 
 
 def make_actor(cfg: DictConfig, obs_dim: int, action_spec: TensorSpec) -> nn.Module:
     """MLP -> tanh into the action bounds (also DDPG's and AE-TD3's actor); ``algo.previous_primitive`` adds the
-    last executed primitive as an input (docs/agents.md)."""
+    last executed primitive as an input, ``algo.primitive_history`` the last K of them (docs/agents.md)."""
     cells, act = mlp_sizes(cfg)
-    prev = PREVIOUS_PRIMITIVE_KEY if reads_previous_primitive(cfg) else None
-    return make_td3_actor(obs_dim, action_spec, cells, act, previous_primitive_key=prev)
+    return make_td3_actor(obs_dim, action_spec, cells, act, previous_primitive_key=memory_key(cfg),
+                          history_length=primitive_history_length(cfg))
 
 
 def reads_previous_primitive(cfg: DictConfig) -> bool:
     """Whether the actor reads ``previous_primitive`` beside ``observation`` (``algo.previous_primitive``;
     absent, as in the algos that do not declare it: no)."""
     return bool(cfg.algo.get("previous_primitive", False))
+
+
+def primitive_history_length(cfg: DictConfig) -> int:
+    """K of ``algo.primitive_history``: how many executed primitives the actor reads (1 without the key, or when
+    it reads none)."""
+    return int(cfg.algo.get("primitive_history", 1)) if reads_previous_primitive(cfg) else 1
+
+
+def memory_key(cfg: DictConfig) -> str | None:
+    """The actor's second input: ``primitive_history`` for K > 1, ``previous_primitive`` for K = 1, or none."""
+    if not reads_previous_primitive(cfg):
+        return None
+    return PRIMITIVE_HISTORY_KEY if primitive_history_length(cfg) > 1 else PREVIOUS_PRIMITIVE_KEY
 
 
 def make_agent(cfg: DictConfig, env: EnvBase) -> Agent:

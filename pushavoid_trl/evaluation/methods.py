@@ -14,6 +14,7 @@ from torchrl.envs import EnvBase
 
 from pushavoid_trl.algorithms import ALGORITHMS, LEARNED, get_algorithm
 from pushavoid_trl.checkpoint import load_actor_file
+from pushavoid_trl.transforms.previous_primitive import PRIMITIVE_HISTORY_KEY
 
 # How each method meets the env (paper section 3.3): the learned ones as the algorithm registry says (AE-TD3
 # shielded; the TD3/DDPG/SAC/DQN baselines unshielded, the shield still turning a preference vector into its
@@ -25,7 +26,7 @@ METHOD_ENV = {
     "expert": dict(shield=True, action="preference"),
 }
 
-__all__ = ["LEARNED", "METHOD_ENV", "PRIVILEGED_METHODS", "RRT_METHODS", "build_actor", "load_actor", "load_policy", "make_method_env"]
+__all__ = ["LEARNED", "METHOD_ENV", "PRIVILEGED_METHODS", "RRT_METHODS", "build_actor", "checkpoint_env_options", "load_actor", "load_policy", "make_method_env"]
 
 
 def make_method_env(method: str, scenario: str, seed: int, **options: Any) -> EnvBase:
@@ -92,13 +93,30 @@ def _rrt_connect_policy(env: EnvBase, seed: int, method: str = "rrt_connect",
 
 
 def build_actor(algo: str, obs_dim: int, action_spec, model_cfg: dict[str, Any], *, action_mask: bool = False,
-                previous_primitive: bool = False):
+                previous_primitive: bool = False, primitive_history: int = 1):
     """The same network the registry's ``make_agent`` builds for ``algo`` (no exploration module)."""
     model = {"num_cells": list(model_cfg.get("num_cells", (512, 512))),
              "activation": str(model_cfg.get("activation", "relu"))}
     cfg = OmegaConf.create({"model": model, "algo": {"use_action_mask": bool(action_mask),
-                                                     "previous_primitive": bool(previous_primitive)}})
+                                                     "previous_primitive": bool(previous_primitive),
+                                                     "primitive_history": int(primitive_history)}})
     return get_algorithm(algo).make_actor(cfg, obs_dim, action_spec)
+
+
+def saved_primitive_history(saved: dict[str, Any]) -> int:
+    """K of the saved actor's ``algo.primitive_history`` (1: it reads at most ``previous_primitive``; files saved
+    before the option existed have no key)."""
+    algo = saved["config"]["algo"]
+    return int(algo.get("primitive_history", 1)) if algo.get("previous_primitive", False) else 1
+
+
+def checkpoint_env_options(checkpoint: str | Path | None) -> dict[str, Any]:
+    """What ``make_env`` must add for the actor in ``checkpoint`` to find its inputs: ``primitive_history=K`` for
+    an actor that reads the last K executed primitives; nothing otherwise (or without a checkpoint)."""
+    if checkpoint is None:
+        return {}
+    k = saved_primitive_history(load_actor_file(Path(checkpoint)))
+    return {"primitive_history": k} if k > 1 else {}
 
 
 def load_actor(checkpoint: str | Path, env: EnvBase) -> tuple[TensorDictModuleBase, dict[str, Any]]:
@@ -111,9 +129,14 @@ def load_actor(checkpoint: str | Path, env: EnvBase) -> tuple[TensorDictModuleBa
     obs_dim = env.observation_spec["observation"].shape[-1]
     mask = bool(cfg["algo"].get("use_action_mask", False))  # only DQN's actor reads it
     prev = bool(cfg["algo"].get("previous_primitive", False))  # absent in files saved before the option existed
+    history = saved_primitive_history(saved)
+    if history > 1 and PRIMITIVE_HISTORY_KEY not in env.observation_spec.keys():
+        raise ValueError(f"checkpoint {checkpoint} holds an actor that reads {PRIMITIVE_HISTORY_KEY!r} (the last "
+                         f"{history} primitives), which the env does not write: build it with "
+                         f"make_env(..., primitive_history={history}) (checkpoint_env_options)")
     # the unbatched spec: an actor for a batched env (make_env(num_envs=N)) holds (8,) bounds, as trained
     actor = build_actor(algo, obs_dim, env.action_spec_unbatched, cfg["model"], action_mask=mask,
-                        previous_primitive=prev)
+                        previous_primitive=prev, primitive_history=history)
     actor.load_state_dict(saved["actor"])
     actor.eval()
     return actor, saved

@@ -404,7 +404,8 @@ def orchard_episode(spec: EpisodeSpec) -> EpisodeOutcome:
     load_policy = _import("pushavoid_trl.evaluation.methods", "load_policy", "the agents' policy loader")
     if spec.checkpoint is not None and not Path(spec.checkpoint).is_file():
         raise FileNotFoundError(f"{spec.method}: checkpoint {spec.checkpoint} does not exist")
-    env = make_env(spec.method, spec.scenario, spec.seed, **dict(spec.options))
+    actor_options = _import("pushavoid_trl.evaluation.methods", "checkpoint_env_options", "the actor's env inputs")
+    env = make_env(spec.method, spec.scenario, spec.seed, **{**actor_options(spec.checkpoint), **dict(spec.options)})
     extra = {"planner": dict(spec.planner)} if spec.method in RRT_METHODS else {}
     policy = load_policy(spec.method, env=env, checkpoint=spec.checkpoint, seed=spec.seed, **extra)
     steps, video, nxt = [], {}, None
@@ -540,7 +541,9 @@ def orchard_episodes(specs: Sequence[EpisodeSpec], num_envs: int) -> list[Episod
     make_env = _import("pushavoid_trl.evaluation.methods", "make_method_env", "the pipeline for each method")
     load_policy = _import("pushavoid_trl.evaluation.methods", "load_policy", "the agents' policy loader")
     n = min(num_envs, len(specs))
-    env = make_env(s0.method, s0.scenario, s0.seed, num_envs=n, **dict(s0.options))
+    actor_options = _import("pushavoid_trl.evaluation.methods", "checkpoint_env_options", "the actor's env inputs")
+    env = make_env(s0.method, s0.scenario, s0.seed, num_envs=n,
+                   **{**actor_options(s0.checkpoint), **dict(s0.options)})
     policy = load_policy(s0.method, env=env, checkpoint=s0.checkpoint, seed=s0.seed)
     outcomes: list[EpisodeOutcome | None] = [None] * len(specs)
 

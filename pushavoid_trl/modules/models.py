@@ -64,19 +64,21 @@ def make_td3_actor(
     obs_key: NestedKey = "observation",
     action_key: NestedKey = "action",
     previous_primitive_key: NestedKey | None = None,
+    history_length: int = 1,
 ) -> TensorDictSequential:
     """Deterministic actor: MLP -> tanh squashed into the action bounds (TD3, AE-TD3, DDPG).
 
     The MLP writes an unbounded ``param``; ``TanhModule`` maps it into ``action_spec`` so the
     output is always a valid preference vector, which is what the BC target (+-1) lives in.
     ``previous_primitive_key`` (e.g. ``"previous_primitive"``) adds the last executed primitive, one-hot over
-    the action's dims, as a second input (torchrl's ``MLP`` concatenates its inputs).
+    the action's dims, as a second input (torchrl's ``MLP`` concatenates its inputs); ``history_length`` K says
+    the key holds the last K of them (``primitive_history``, ``K * act_dim`` wide).
     """
     spec = _bounded(action_spec)
     act_dim = spec.shape[-1]
     in_keys = [obs_key] if previous_primitive_key is None else [obs_key, previous_primitive_key]
     mlp = MLP(
-        in_features=obs_dim + (0 if previous_primitive_key is None else act_dim),
+        in_features=obs_dim + (0 if previous_primitive_key is None else act_dim * int(history_length)),
         out_features=act_dim,
         num_cells=list(num_cells),
         activation_class=_activation(activation),

@@ -11,6 +11,12 @@ torchrl has no such transform: its ``CatFrames`` stacks past observations, not p
 primitive exists only after the shield's masked argmax, which writes it to ``shield/action_index`` (-1 before the
 first step). This transform turns that index into the one-hot; a stored transition that lacks the key gets it from
 its neighbours with :func:`previous_primitive_from_transitions`.
+
+``primitive_history`` (``algo.primitive_history`` = K > 1) is the last K of those one-hots, oldest first: torchrl's
+``CatFrames`` over ``previous_primitive`` (:func:`make_primitive_history`), rebuilt for stored demos by
+:func:`primitive_history_from_transitions`. One move does not tell the expert's stage apart (the rise and the settle
+of its sweep are the same +z/-z moves wherever they come), and when to open the fingers is what a cloned actor got
+wrong most (docs/agents.md, "Session 16").
 """
 from __future__ import annotations
 
@@ -19,13 +25,15 @@ import torch.nn.functional as F
 from tensordict import TensorDict, TensorDictBase
 from tensordict.utils import NestedKey
 from torchrl.data import Bounded, Composite
-from torchrl.envs.transforms import Transform
+from torchrl.envs.transforms import CatFrames, Transform
 
 from pushavoid_trl.transforms.shield import INDEX_KEY
 
-__all__ = ["PREVIOUS_PRIMITIVE_KEY", "PreviousPrimitive", "previous_primitive_from_transitions"]
+__all__ = ["PREVIOUS_PRIMITIVE_KEY", "PRIMITIVE_HISTORY_KEY", "PreviousPrimitive", "make_primitive_history",
+           "previous_primitive_from_transitions", "primitive_history_from_transitions"]
 
 PREVIOUS_PRIMITIVE_KEY = "previous_primitive"
+PRIMITIVE_HISTORY_KEY = "primitive_history"
 
 
 def _one_hot(index: torch.Tensor, n: int) -> torch.Tensor:
@@ -92,15 +100,72 @@ def previous_primitive_from_transitions(data: TensorDict, num_actions: int = 8) 
         raise ValueError(f"previous_primitive_from_transitions: 'action' {tuple(action.shape)} and 'action_mask' "
                          f"{tuple(mask.shape)} must both end in {num_actions}")
     executed = action.float().masked_fill(~mask.bool(), float("-inf")).argmax(-1, keepdim=True)
+    first = _episode_starts(data)  # rows that start an episode
+    previous = torch.cat([torch.full((1, 1), -1, dtype=torch.int64), executed[:-1]])
+    previous[first] = -1
+    data.set(PREVIOUS_PRIMITIVE_KEY, _one_hot(previous, num_actions))
+    data.set(("next", PREVIOUS_PRIMITIVE_KEY), _one_hot(executed, num_actions))
+    return data
+
+
+def _history_length(length: int, who: str) -> int:
+    if isinstance(length, bool) or not isinstance(length, int) or length < 2:
+        raise ValueError(f"{who}: the history length must be an int >= 2 (1 is previous_primitive itself), "
+                         f"got {length!r}")
+    return length
+
+
+def make_primitive_history(length: int, num_actions: int = 8) -> CatFrames:
+    """-> ``primitive_history`` (..., length * num_actions): the last ``length`` ``previous_primitive`` one-hots,
+    oldest first, zeros before the episode's first step (torchrl's ``CatFrames``, which resets per env on
+    ``_reset``). Put it after :class:`PreviousPrimitive`."""
+    _history_length(length, "make_primitive_history")
+    return CatFrames(N=length, dim=-1, in_keys=[PREVIOUS_PRIMITIVE_KEY], out_keys=[PRIMITIVE_HISTORY_KEY],
+                     padding="constant", padding_value=0.0)
+
+
+def _episode_starts(data: TensorDict) -> torch.Tensor:
     n = data.shape[0]
-    first = torch.ones(n, dtype=torch.bool)  # rows that start an episode
+    first = torch.ones(n, dtype=torch.bool)
     if "episode" in data.keys():
         ep = data["episode"].reshape(n)
         first[1:] = ep[1:] != ep[:-1]
     else:
         first[1:] = data["next", "done"].reshape(n)[:-1].bool()
-    previous = torch.cat([torch.full((1, 1), -1, dtype=torch.int64), executed[:-1]])
-    previous[first] = -1
-    data.set(PREVIOUS_PRIMITIVE_KEY, _one_hot(previous, num_actions))
-    data.set(("next", PREVIOUS_PRIMITIVE_KEY), _one_hot(executed, num_actions))
+    return first
+
+
+def primitive_history_from_transitions(data: TensorDict, length: int, num_actions: int = 8) -> TensorDict:
+    """``primitive_history`` and ``("next", "primitive_history")`` for stored transitions, in place, from their
+    ``previous_primitive`` and ``next/previous_primitive``: what
+    :func:`make_primitive_history` would have written. Rows in time order within each episode, as for
+    :func:`previous_primitive_from_transitions`."""
+    _history_length(length, "primitive_history_from_transitions")
+    if PREVIOUS_PRIMITIVE_KEY not in data.keys():
+        raise KeyError(f"primitive_history_from_transitions: the transitions have no {PREVIOUS_PRIMITIVE_KEY!r} "
+                       "entry (previous_primitive_from_transitions rebuilds it)")
+    if data.batch_dims != 1:
+        raise ValueError(f"primitive_history_from_transitions: flat transitions expected, got batch "
+                         f"{tuple(data.batch_size)}")
+    prev = data[PREVIOUS_PRIMITIVE_KEY].float()
+    if prev.shape[-1] != num_actions:
+        raise ValueError(f"primitive_history_from_transitions: {PREVIOUS_PRIMITIVE_KEY!r} has shape "
+                         f"{tuple(prev.shape)}, expected (..., {num_actions})")
+    n = prev.shape[0]
+    rows = torch.arange(n)
+    start = torch.cummax(torch.where(_episode_starts(data), rows, torch.zeros_like(rows)), 0).values
+    age = rows - start  # steps since the episode's first row
+    nxt = data.get(("next", PREVIOUS_PRIMITIVE_KEY), None)
+    if nxt is None:
+        raise KeyError(f"primitive_history_from_transitions: the transitions have no "
+                       f"('next', {PREVIOUS_PRIMITIVE_KEY!r}) entry")
+    cur, after = [], []  # this row's window and the next row's (the same, one step on), oldest first
+    for lag in range(length - 1, -1, -1):
+        cur.append(prev[(rows - lag).clamp(min=0)] * (age >= lag).float()[:, None])
+        if lag == 0:
+            after.append(nxt.float())
+        else:
+            after.append(prev[(rows - lag + 1).clamp(min=0)] * (age >= lag - 1).float()[:, None])
+    data.set(PRIMITIVE_HISTORY_KEY, torch.cat(cur, -1))
+    data.set(("next", PRIMITIVE_HISTORY_KEY), torch.cat(after, -1))
     return data
