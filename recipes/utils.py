@@ -32,12 +32,12 @@ from torchrl.record.loggers import Logger, get_logger
 from torchrl.weight_update import SharedMemWeightSyncScheme
 
 from pushavoid_trl.algorithms import LEARNED, ConfigError, get_algorithm
-from pushavoid_trl.algorithms.ae_td3 import check_expert_paths
+from pushavoid_trl.algorithms.ae_td3 import check_bc_config
+from pushavoid_trl.algorithms.base import check_positive
 from pushavoid_trl.algorithms.td3 import primitive_history_length
 from pushavoid_trl.distributed import ray_init_config
 from pushavoid_trl.evaluation.metrics import episode_any
 from pushavoid_trl.evaluation.seeding import seed_pipeline
-from pushavoid_trl.objectives.bc import CRITERIA as BC_CRITERIA
 from pushavoid_trl.pipeline import REPLAY_EXCLUDED_KEYS, ROLLOUT_EXCLUDED_KEYS
 from pushavoid_trl.transforms import ExcludeSubtrees
 
@@ -50,27 +50,18 @@ STORAGES = ("memmap", "tensor")
 # --------------------------------------------------------------------------------------------
 # config checks: everything that can be wrong is caught before the first env is built
 # --------------------------------------------------------------------------------------------
-def _positive(cfg: DictConfig, key: str, *, allow_zero: bool = False, integer: bool = True) -> None:
-    value = OmegaConf.select(cfg, key)
-    ok_type = isinstance(value, int) if integer else isinstance(value, (int, float))
-    if isinstance(value, bool) or not ok_type or value < 0 or (value == 0 and not allow_zero):
-        kind = "integer" if integer else "number"
-        bound = ">= 0" if allow_zero else "> 0"
-        raise ConfigError(f"{key} must be a {kind} {bound}, got {value!r}")
-
-
 def validate_config(cfg: DictConfig) -> None:
     """Fail at start, naming the offending key. Unknown keys are rejected by Hydra's struct mode."""
     if cfg.algo.name not in ALGOS:
         raise ConfigError(f"algo.name={cfg.algo.name!r} is not one of {ALGOS}")
     for key in ("optim.batch_size", "buffer.size", "train.frames_per_batch", "env.max_steps"):
-        _positive(cfg, key)
+        check_positive(cfg, key)
     for key in ("train.init_random_frames", "eval.episodes", "eval.interval_frames",
                 "checkpoint.interval_frames", "algo.actor_delay"):
         if OmegaConf.select(cfg, key, default=None) is not None:
-            _positive(cfg, key, allow_zero=key != "algo.actor_delay")
-    _positive(cfg, "optim.lr", integer=False)
-    _positive(cfg, "train.utd_ratio", integer=False)
+            check_positive(cfg, key, allow_zero=key != "algo.actor_delay")
+    check_positive(cfg, "optim.lr", integer=False)
+    check_positive(cfg, "train.utd_ratio", integer=False)
     if not 0.0 < cfg.optim.gamma <= 1.0:
         raise ConfigError(f"optim.gamma must be in (0, 1], got {cfg.optim.gamma!r}")
     if not 0.0 < cfg.optim.tau <= 1.0:
@@ -83,27 +74,15 @@ def validate_config(cfg: DictConfig) -> None:
         raise ConfigError(f"buffer.storage={cfg.buffer.storage!r} is not one of {STORAGES}")
     if cfg.collector.type not in COLLECTORS:
         raise ConfigError(f"collector.type={cfg.collector.type!r} is not one of {COLLECTORS}")
-    _positive(cfg, "collector.num_workers")
-    _positive(cfg, "collector.envs_per_worker")
+    check_positive(cfg, "collector.num_workers")
+    check_positive(cfg, "collector.envs_per_worker")
     if cfg.logger.backend not in LOGGERS:
         raise ConfigError(f"logger.backend={cfg.logger.backend!r} is not one of {LOGGERS}")
     if cfg.logger.backend == "tensorboard" and importlib.util.find_spec("tensorboard") is None:
         raise ConfigError("logger.backend='tensorboard' needs the tensorboard package (not installed); use csv")
     if get_algorithm(cfg.algo.name).uses_expert:
-        _positive(cfg, "algo.bc.pretrain_steps", allow_zero=True)
-        _positive(cfg, "algo.bc.batch_size")
-        if cfg.algo.bc.lambda_0 < 0 or cfg.algo.bc.decay < 0:
-            raise ConfigError("algo.bc.lambda_0 and algo.bc.decay must be >= 0")
-        if cfg.algo.bc.get("criterion", "l2") not in BC_CRITERIA:
-            raise ConfigError(f"algo.bc.criterion={cfg.algo.bc.criterion!r} is not one of {BC_CRITERIA}")
-        _positive(cfg, "algo.bc.temperature", integer=False)
-        _positive(cfg, "algo.bc.gripper_weight", integer=False)
-        check_expert_paths(cfg)  # algo.bc.expert_path (or collect_episodes) and algo.bc.dagger_paths
-    if OmegaConf.select(cfg, "algo.primitive_history", default=None) is not None:
-        _positive(cfg, "algo.primitive_history")
-        if cfg.algo.primitive_history > 1 and not cfg.algo.get("previous_primitive", False):
-            raise ConfigError(f"algo.primitive_history={cfg.algo.primitive_history} needs "
-                              "algo.previous_primitive=true (the history is of the executed primitives it reads)")
+        check_bc_config(cfg)  # algo.bc.* and the demo paths
+    primitive_history_length(cfg)  # algo.primitive_history, and that it has the previous primitive to stack
     resolve_factory(cfg.env.factory)
 
 

@@ -129,6 +129,7 @@ def test_real_episode_loop_on_a_toy_env(tmp_path, monkeypatch):
     envs.make_method_env = lambda method, scenario, seed, **o: _toy_orchard.make_orchard_env(
         scenario=scenario, seed=seed, **o)
     envs.load_policy = _toy_orchard.load_policy
+    envs.checkpoint_env_options = lambda checkpoint: {}  # the toy's policies read no primitive history
     monkeypatch.setitem(sys.modules, "pushavoid_trl.evaluation.methods", envs)
     cfg = config("trials=1", "methods=[rrt_connect]", "reference=rrt_connect", "scenarios=[rigid]", "max_steps=400")
     monkeypatch.setattr(ThirdPersonCamera, "_warned", set())

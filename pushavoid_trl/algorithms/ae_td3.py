@@ -17,8 +17,9 @@ from torchrl.envs import EnvBase
 from torchrl.objectives import LossModule, SoftUpdate
 
 from pushavoid_trl.algorithms import td3
-from pushavoid_trl.algorithms.base import Agent, Algorithm, ConfigError
+from pushavoid_trl.algorithms.base import Agent, Algorithm, ConfigError, check_positive
 from pushavoid_trl.objectives import AETD3Loss
+from pushavoid_trl.objectives.bc import CRITERIA as BC_CRITERIA
 from pushavoid_trl.transforms.previous_primitive import (
     PREVIOUS_PRIMITIVE_KEY,
     previous_primitive_from_transitions,
@@ -40,6 +41,19 @@ def hard_sync_target_actor(loss: LossModule) -> None:
     target = getattr(loss, "_modules", {}).get("target_actor_network_params")
     if target is not None:
         target.data.update_(loss.actor_network_params.data)
+
+
+def check_bc_config(cfg: DictConfig) -> None:
+    """Up front, naming the key: the BC settings (``algo.bc.*``) and the demo paths (:func:`check_expert_paths`)."""
+    check_positive(cfg, "algo.bc.pretrain_steps", allow_zero=True)
+    check_positive(cfg, "algo.bc.batch_size")
+    if cfg.algo.bc.lambda_0 < 0 or cfg.algo.bc.decay < 0:
+        raise ConfigError("algo.bc.lambda_0 and algo.bc.decay must be >= 0")
+    if cfg.algo.bc.get("criterion", "l2") not in BC_CRITERIA:
+        raise ConfigError(f"algo.bc.criterion={cfg.algo.bc.criterion!r} is not one of {BC_CRITERIA}")
+    check_positive(cfg, "algo.bc.temperature", integer=False)
+    check_positive(cfg, "algo.bc.gripper_weight", integer=False)
+    check_expert_paths(cfg)
 
 
 def check_expert_paths(cfg: DictConfig) -> None:

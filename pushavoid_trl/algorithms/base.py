@@ -10,14 +10,14 @@ from dataclasses import dataclass
 from typing import Any, Literal
 
 import torch
-from omegaconf import DictConfig
+from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDictBase
 from torch import nn
 from torchrl.data import TensorSpec
 from torchrl.envs import EnvBase
 from torchrl.objectives import LossModule, SoftUpdate
 
-__all__ = ["Agent", "Algorithm", "ConfigError", "UpdateFn", "optimizer_step", "params"]
+__all__ = ["Agent", "Algorithm", "ConfigError", "UpdateFn", "check_positive", "optimizer_step", "params"]
 
 # update(batch, expert_batch_or_None, update_index) -> scalar metrics for the logs
 UpdateFn = Callable[[TensorDictBase, "TensorDictBase | None", int], dict[str, float]]
@@ -25,6 +25,16 @@ UpdateFn = Callable[[TensorDictBase, "TensorDictBase | None", int], dict[str, fl
 
 class ConfigError(ValueError):
     """A bad config value; the message names the key (the recipes raise it too)."""
+
+
+def check_positive(cfg: DictConfig, key: str, *, allow_zero: bool = False, integer: bool = True) -> None:
+    """``key`` (dotted) holds a positive integer (or number, or >= 0); else a ``ConfigError`` naming it."""
+    value = OmegaConf.select(cfg, key)
+    ok_type = isinstance(value, int) if integer else isinstance(value, (int, float))
+    if isinstance(value, bool) or not ok_type or value < 0 or (value == 0 and not allow_zero):
+        kind = "integer" if integer else "number"
+        bound = ">= 0" if allow_zero else "> 0"
+        raise ConfigError(f"{key} must be a {kind} {bound}, got {value!r}")
 
 
 @dataclass

@@ -9,7 +9,8 @@ from torchrl.data import TensorSpec
 from torchrl.envs import EnvBase
 from torchrl.objectives import LossModule, SoftUpdate, TD3Loss
 
-from pushavoid_trl.algorithms.base import Agent, Algorithm, UpdateFn, adam, mlp_sizes, optimizer_step
+from pushavoid_trl.algorithms.base import (Agent, Algorithm, ConfigError, UpdateFn, adam, check_positive, mlp_sizes,
+                                           optimizer_step)
 from pushavoid_trl.modules.exploration import PrimitiveSwitch
 from pushavoid_trl.modules.models import make_exploration, make_qvalue, make_td3_actor
 from pushavoid_trl.transforms.previous_primitive import PREVIOUS_PRIMITIVE_KEY, PRIMITIVE_HISTORY_KEY
@@ -31,8 +32,15 @@ def reads_previous_primitive(cfg: DictConfig) -> bool:
 
 def primitive_history_length(cfg: DictConfig) -> int:
     """K of ``algo.primitive_history``: how many executed primitives the actor reads (1 without the key, or when
-    it reads none)."""
-    return int(cfg.algo.get("primitive_history", 1)) if reads_previous_primitive(cfg) else 1
+    it reads none); a bad K, or K > 1 without ``algo.previous_primitive``, is a ``ConfigError`` naming the key."""
+    if "primitive_history" not in cfg.algo:
+        return 1
+    check_positive(cfg, "algo.primitive_history")
+    k = int(cfg.algo.primitive_history)
+    if k > 1 and not reads_previous_primitive(cfg):
+        raise ConfigError(f"algo.primitive_history={k} needs algo.previous_primitive=true (the history is of the "
+                          "executed primitives it reads)")
+    return k if reads_previous_primitive(cfg) else 1
 
 
 def memory_key(cfg: DictConfig) -> str | None:

@@ -385,7 +385,8 @@ def orchard_episode(spec: EpisodeSpec) -> EpisodeOutcome:
     """One episode of ``spec.method`` in the orchard scenario, seeded by ``spec.seed``.
 
     The env is ``pushavoid_trl.evaluation.methods.make_method_env(method, scenario, seed, **episode options)``: the
-    whole pipeline, shielded or not as the method runs in the paper; the policy is
+    whole pipeline, shielded or not as the method runs in the paper, plus what the checkpoint's actor reads
+    (``methods.checkpoint_env_options(checkpoint)``, e.g. ``primitive_history``); the policy is
     ``pushavoid_trl.evaluation.methods.load_policy(method, env=, checkpoint=, seed=)`` (learned actors from their
     checkpoints; RRT-Connect and the expert built for the episode). The episode ends at the env's done, at
     ``max_steps``, or when the policy writes ``planner/done``.
