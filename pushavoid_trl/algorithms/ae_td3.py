@@ -140,8 +140,9 @@ def load_expert_buffer(cfg: DictConfig) -> TensorDictReplayBuffer:
                               f"{PREVIOUS_PRIMITIVE_KEY!r} nor the 'action_mask' to rebuild it from, which "
                               "algo.previous_primitive=true needs (collect the demos again, or set it false)")
         previous_primitive_from_transitions(data)  # demos collected before the key existed
-    if td3.primitive_history_length(cfg) > 1:  # what make_env(primitive_history=K) writes, rebuilt per episode
-        primitive_history_from_transitions(data, td3.primitive_history_length(cfg))
+    history = td3.primitive_history_length(cfg)
+    if history > 1:  # what make_env(primitive_history=K) writes, rebuilt per episode
+        primitive_history_from_transitions(data, history)
     return _in_ram_buffer(data, int(cfg.algo.bc.batch_size), int(cfg.seed) + 1)
 
 

@@ -13,6 +13,7 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl.envs import EnvBase
 
 from pushavoid_trl.algorithms import ALGORITHMS, LEARNED, get_algorithm
+from pushavoid_trl.algorithms.td3 import primitive_history_length
 from pushavoid_trl.checkpoint import load_actor_file
 from pushavoid_trl.transforms.previous_primitive import PRIMITIVE_HISTORY_KEY
 
@@ -104,10 +105,10 @@ def build_actor(algo: str, obs_dim: int, action_spec, model_cfg: dict[str, Any],
 
 
 def saved_primitive_history(saved: dict[str, Any]) -> int:
-    """K of the saved actor's ``algo.primitive_history`` (1: it reads at most ``previous_primitive``; files saved
-    before the option existed have no key)."""
-    algo = saved["config"]["algo"]
-    return int(algo.get("primitive_history", 1)) if algo.get("previous_primitive", False) else 1
+    """K of the saved actor's ``algo.primitive_history``, read as training read it
+    (``algorithms.td3.primitive_history_length``: 1 for an actor that reads at most ``previous_primitive``, and for
+    files saved before the option existed)."""
+    return primitive_history_length(OmegaConf.create({"algo": dict(saved["config"]["algo"])}))
 
 
 def checkpoint_env_options(checkpoint: str | Path | None) -> dict[str, Any]:

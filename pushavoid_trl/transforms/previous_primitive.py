@@ -159,13 +159,8 @@ def primitive_history_from_transitions(data: TensorDict, length: int, num_action
     if nxt is None:
         raise KeyError(f"primitive_history_from_transitions: the transitions have no "
                        f"('next', {PREVIOUS_PRIMITIVE_KEY!r}) entry")
-    cur, after = [], []  # this row's window and the next row's (the same, one step on), oldest first
-    for lag in range(length - 1, -1, -1):
-        cur.append(prev[(rows - lag).clamp(min=0)] * (age >= lag).float()[:, None])
-        if lag == 0:
-            after.append(nxt.float())
-        else:
-            after.append(prev[(rows - lag + 1).clamp(min=0)] * (age >= lag - 1).float()[:, None])
-    data.set(PRIMITIVE_HISTORY_KEY, torch.cat(cur, -1))
-    data.set(("next", PRIMITIVE_HISTORY_KEY), torch.cat(after, -1))
+    # this row's window, oldest first; the next row's is the same window one step on, ending in next's one-hot
+    window = [prev[(rows - lag).clamp(min=0)] * (age >= lag).float()[:, None] for lag in range(length - 1, -1, -1)]
+    data.set(PRIMITIVE_HISTORY_KEY, torch.cat(window, -1))
+    data.set(("next", PRIMITIVE_HISTORY_KEY), torch.cat(window[1:] + [nxt.float()], -1))
     return data
