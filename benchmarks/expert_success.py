@@ -56,6 +56,9 @@ def run_episode(env, policy, seed: int, max_steps: int = 600) -> dict:
         out["clearance"] = float(policy.plan_info.get("clearance", float("nan")))
         out["grasp_height"] = float(policy.plan_info.get("candidate", {}).get("e_final", float("nan")))
         out.update({f"{k}_by_stage": {st: n for st, n in c.items() if n} for k, c in by_stage.items()})
+        if "variant" in policy.plan_info:  # lookahead: the plan it rehearsed and kept, and how many it rehearsed
+            out["variant"] = policy.plan_info["variant"]
+            out["rehearsals"] = len(policy.rehearsals)
     return out
 
 

@@ -50,6 +50,7 @@ data trains the preference actor directly and a shield that masks its first choi
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -89,6 +90,8 @@ class ExpertConfig:
     grasp_heights: tuple[float, ...] = (0.0, -0.01, 0.01, -0.02, 0.02, -0.03, 0.03)  # grasp offsets above the
                               # fruit centre (m) a detour may take, on the 0.01 m primitive lattice; +-0.03 still
                               # grasps (fruit radius 0.035-0.045) and clears the rigid branch by 1-2.4 cm
+    grasp_laterals: tuple[float, ...] = (0.0,)  # sideways offsets (m) of a detour's whole approach and grasp, on the
+                                                # primitive lattice (the rule: none)
     lift_back: float = 0.095  # TCP depth (m before the fruit) of the lift: the closed bundle's tip stays in
                               # front of the fruit (0.035 m finger reach + 0.009 m finger radius + 0.045 m fruit)
     finger_push: bool = True  # push so that each branch near the approach rests on the crest of the finger nearest
@@ -101,6 +104,27 @@ class ExpertConfig:
     finger_push_max_deg: float = 30.0  # a branch's normal further than this from its finger: push from below (30 =
                                        # never: every branch has a side within 30 deg; 20 measured no better)
 
+    push_angle_deg: float | None = None  # force the finger push's direction in the gripper's cross-section (deg, 90 =
+                                         # up, i.e. the push from below); None: finger_push_direction's choice
+    push_detours: bool = False  # the rigid scenes' detours push too: along the push direction, and every pass from
+                                # the branches' far side sweeps (False: only passes 5 cm or more below sweep, upwards)
+    lookahead: bool = False  # rehearse LOOKAHEAD_VARIANTS on a camera-less copy of the env at the episode's start and
+                             # keep the one that traps least (rehearse); False: the rule alone
+    lookahead_steps: int = 60  # a rehearsal runs until this many steps after the grasp (the fruit carried off)
+    lookahead_enough: int = 3  # a rehearsal with a grasp, no harmful collision and at most this many trapped steps
+                               # ends the search (issue 10's target per episode)
+
+    def __post_init__(self):
+        if self.push_angle_deg is not None and not (isinstance(self.push_angle_deg, (int, float))
+                                                    and math.isfinite(self.push_angle_deg)):
+            raise ValueError(f"push_angle_deg must be a finite angle in degrees or None, got {self.push_angle_deg!r}")
+        if not isinstance(self.lookahead_steps, int) or isinstance(self.lookahead_steps, bool) \
+                or self.lookahead_steps < 1:
+            raise ValueError(f"lookahead_steps must be a positive int, got {self.lookahead_steps!r}")
+        if not isinstance(self.lookahead_enough, int) or isinstance(self.lookahead_enough, bool) \
+                or self.lookahead_enough < 0:
+            raise ValueError(f"lookahead_enough must be an int >= 0, got {self.lookahead_enough!r}")
+
     @classmethod
     def from_mapping(cls, fields: dict) -> "ExpertConfig":
         """From parsed JSON or YAML (lists become the tuples the fields hold); an unknown field is named."""
@@ -108,6 +132,22 @@ class ExpertConfig:
         if unknown:
             raise ValueError(f"unknown ExpertConfig field(s) {unknown}; known: {sorted(cls.__dataclass_fields__)}")
         return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in fields.items()})
+
+
+# The plans the expert rehearses with ``lookahead=True``, best first on a tie: its rule; every branch within 5 cm of
+# the corridor pushed onto a finger (the rule takes those within 2 cm, and a second branch just beyond that falls
+# into a valley of the bundle: multi_flexible seed 3); the paper's push from below; the pushes onto the two lower
+# fingers. Each entry overrides ExpertConfig fields.
+LOOKAHEAD_VARIANTS: tuple[dict, ...] = (
+    {},
+    {"finger_push_reach": 0.05},
+    {"finger_push": False},
+    {"push_angle_deg": 210.0},
+    {"push_angle_deg": 330.0},
+    {"push_detours": True},
+    {"push_detours": True, "finger_push": False},
+    {"grasp_laterals": (0.0, -0.01, 0.01, -0.02, 0.02)},
+)
 
 
 def _unit(v: np.ndarray) -> np.ndarray:
@@ -237,7 +277,9 @@ class PushAndGraspExpert(TensorDictModuleBase):
         self.action_key = action_key
         self.pref_key = pref_key
         self.out_keys = [action_key, pref_key]
-        self.cfg = config or ExpertConfig()
+        self.cfg = self._base_cfg = config or ExpertConfig()
+        self._rehearsal_env = None  # the camera-less copy of the env that lookahead rehearses on (built on first use)
+        self.rehearsals: list[dict] = []  # this episode's rehearsal outcomes, one per variant tried (lookahead)
         self.kin = ArmKinematics()
         p0 = self.kin.ee_pose(torch.zeros(4))[:3, 3].double().numpy()
         self._tcp_radial0, self._tcp_z0 = float(p0[0]), float(p0[2])  # TCP at q = 0 (yaw 0, lift 0, reach 0)
@@ -345,14 +387,15 @@ class PushAndGraspExpert(TensorDictModuleBase):
         return {"branches": [c[1] for c in chosen], "distances": [c[0] for c in chosen], "keys": keys,
                 "near_directions": np.array(near), "baseline": baseline, "normal": normal, "key": k_mean, "guide": guide}
 
-    def _candidate(self, tcp, fruit, e_pass, d_rise, e_final, overshoot, push=None):
+    def _candidate(self, tcp, fruit, e_pass, d_rise, e_final, overshoot, e_lat=0.0, push=None):
         """One approach polyline: (points (K, 3), gripper per leg, labels) and its retreat. ``push`` (unit, in the
         cross-section) is the direction the pass offset ``e_pass`` and the sweep's overshoot are taken along;
-        None: up (the push from below)."""
-        h, _, z = approach_frame(fruit)
+        None: up (the push from below). ``e_lat`` shifts the whole approach sideways (the grasp included)."""
+        h, lat, z = approach_frame(fruit)
         up = z if push is None else push
         a = self.cfg.pregrasp_scale * PAPER_PREGRASP_OFFSET[0]
-        pts = [tcp + e_pass * up, fruit - a * h + e_pass * up, fruit - d_rise * h + e_pass * up]
+        fruit = fruit + e_lat * lat
+        pts = [tcp + e_pass * up + e_lat * lat, fruit - a * h + e_pass * up, fruit - d_rise * h + e_pass * up]
         grip = ["closed", "closed", "closed"]
         labels = ["descend", "pregrasp", "under" if e_pass < 0 else "pass"]
         if push is None:
@@ -414,26 +457,33 @@ class PushAndGraspExpert(TensorDictModuleBase):
         over = cfg.sweep_overshoot
         if g and cfg.guide_sweep:  # rise to the guide point's height above the approach axis
             over = float(np.clip((g["guide"] - fruit) @ z, cfg.sweep_overshoot, 0.09))
-        default = (-b, cfg.lift_back, 0.0, over)
+        default = (-b, cfg.lift_back, 0.0, over, 0.0)
         push = None
         if g and cfg.finger_push:
-            found = finger_push_direction(g["near_directions"], fruit, cfg.finger_push_max_deg)
+            if cfg.push_angle_deg is not None:
+                angle = float(cfg.push_angle_deg) % 360.0
+                found = (math.cos(math.radians(angle)) * lat + math.sin(math.radians(angle)) * z, angle)
+            else:
+                found = finger_push_direction(g["near_directions"], fruit, cfg.finger_push_max_deg)
             if found is not None:
                 push = found[0]
                 self.plan_info.update(push=found[0], push_angle_deg=found[1])
                 if abs(found[1] - 90.0) > 1e-6:  # a push from the side passes the branch closer than below it
-                    default = (-cfg.finger_push_pass, cfg.lift_back, 0.0, over)
+                    default = (-cfg.finger_push_pass, cfg.lift_back, 0.0, over, 0.0)
         cands = [default]
-        for e_final in cfg.grasp_heights:
-            for e_pass in (-b, -0.10, -0.07, -0.05, -0.03, 0.0, 0.03, 0.05, 0.07, 0.10, 0.13):
-                for d_rise in (cfg.lift_back, cfg.lift_back + 0.03):
-                    cands.append((e_pass, d_rise, e_final, over if e_pass <= -0.05 else 0.0))
+        for e_lat in cfg.grasp_laterals:
+            for e_final in cfg.grasp_heights:
+                for e_pass in (-b, -0.10, -0.07, -0.05, -0.03, 0.0, 0.03, 0.05, 0.07, 0.10, 0.13):
+                    for d_rise in (cfg.lift_back, cfg.lift_back + 0.03):
+                        sweeps = e_pass <= -0.05 or (cfg.push_detours and e_pass < 0)
+                        cands.append((e_pass, d_rise, e_final, over if sweeps else 0.0, e_lat))
         all_pts, all_cl, spans = [], [], []
         built = []
-        cands = [c for c in cands if (round(c[0], 3), round(c[2], 3)) not in self._excluded] or cands
+        cands = [c for c in cands if (round(c[0], 3), round(c[2], 3), round(c[4], 3)) not in self._excluded] or cands
         for c in cands:
             # the default push along its finger; the detours (rigid scenes) pass below or above as before
-            pts, grip, labels, grasp, retreat = self._candidate(tcp, fruit, *c, push=push if c is default else None)
+            pts, grip, labels, grasp, retreat = self._candidate(
+                tcp, fruit, *c, push=push if (c is default or cfg.push_detours) else None)
             closures = [1.0 if gr == "closed" else 0.0 for gr in grip[1:]] + [0.0]
             path = [tcp] + pts + [grasp]
             p_app, c_app = self._densify(path, [1.0] + closures)
@@ -445,19 +495,88 @@ class PushAndGraspExpert(TensorDictModuleBase):
             built.append((pts, grip, labels, grasp, retreat))
         clear = self.path_clearance(np.concatenate(all_pts), np.concatenate(all_cl))
         mins = np.array([clear[o:o + n].min() for o, n in spans])
-        cost = np.array([2 * abs(c[2]) + abs(c[0] - default[0]) + 0.1 * abs(default[1] - c[1]) for c in cands])
+        cost = np.array([2 * abs(c[2]) + 2 * abs(c[4]) + abs(c[0] - default[0]) + 0.1 * abs(default[1] - c[1])
+                         for c in cands])
         ok = mins >= cfg.rigid_margin
         best = int(np.argmin(np.where(ok, cost, np.inf))) if ok.any() else int(np.argmax(mins))
         pts, grip, labels, grasp, retreat = built[best]
         self.waypoints = list(zip(pts, grip, labels))
         self._grasp_offset = grasp - fruit
         self._retreat = retreat
-        self.plan_info.update(candidate=dict(zip(("e_pass", "d_rise", "e_final", "overshoot"), cands[best])),
+        self.plan_info.update(candidate=dict(zip(("e_pass", "d_rise", "e_final", "overshoot", "e_lat"), cands[best])),
                               clearance=float(mins[best]), feasible=bool(ok[best]), pregrasp=pts[1])
+
+    # ------------------------------------------------------------------------------------- lookahead
+    def _rehearsal(self):
+        """The camera-less composer env, with this env's task settings, that the lookahead rehearses on."""
+        if self._rehearsal_env is None:
+            from pushavoid_trl.envs.torchrl_env import make_orchard_env  # the env module imports the task, not this
+
+            task = self._task
+            self._rehearsal_env = make_orchard_env(
+                task.scenario, render_camera=False, control_timestep=task.control_timestep,
+                physics_timestep=task.physics_timestep, grasp_radius=task.grasp_radius,
+                stem_break_force=task.stem_break_force, stem_break_distance=task.stem_break_distance,
+                pregrasp_standoff=task.pregrasp_standoff, closed_severity=task.closed_severity,
+                severe_entrapment_s=task.severe_entrapment_steps * task.control_timestep)._env
+        return self._rehearsal_env
+
+    def rehearse(self, overrides: dict, worst: tuple | None = None) -> dict:
+        """This episode's plan under ``overrides`` (ExpertConfig fields), run on the camera-less copy of the env from
+        the episode's first state until ``lookahead_steps`` after the grasp: whether it grasped, and its entrapment,
+        severe-entrapment and rigid-contact steps. The copy replays the episode's scene; a rehearsal is a forecast,
+        exact for the bare env, approximate where a shield or perception stands between the expert and the env.
+        ``worst``: a :meth:`_rehearsal_cost` to beat; the rehearsal stops (``"pruned": True``) once it cannot."""
+        env = self._rehearsal()
+        env.task.replay_scene(self._task.scene)
+        obs = env.reset().observation
+        expert = PushAndGraspExpert(env, config=dataclasses.replace(self._base_cfg, lookahead=False, **overrides))
+        out = {"variant": dict(overrides), "grasped": False, "entrapment": 0, "severe": 0, "rigid": 0, "steps": 0,
+               "pruned": False}
+        after_grasp = 0
+        while True:
+            a = expert.act(obs["arm/ee_pos"].astype(np.float64), obs["info/fruit_pos"].astype(np.float64),
+                           int(obs["task/phase"].reshape(())), float(obs["arm/gripper/state"].reshape(())))
+            ts = env.step(np.array(a, dtype=np.int64))
+            obs = ts.observation
+            out["steps"] += 1
+            for name, key in (("entrapment", "entrapment"), ("severe", "severe_entrapment"), ("rigid", "rigid_contact")):
+                out[name] += int(obs[f"info/{key}"].any())
+            if obs["info/grasped"].any():
+                out["grasped"] = True
+                after_grasp += 1
+            if ts.last() or after_grasp >= self._base_cfg.lookahead_steps:
+                return out
+            if worst is not None and not worst[0] and (out["rigid"] > 0, out["severe"], out["entrapment"]) > worst[1:4]:
+                out["pruned"] = True  # already worse than the best so far, which grasped
+                return out
+
+    @staticmethod
+    def _rehearsal_cost(r: dict) -> tuple:
+        """Lexicographic: a grasp first, then no rigid contact, then the fewest severe and the fewest trapped steps."""
+        return (not r["grasped"], r["rigid"] > 0, r["severe"], r["entrapment"], r["rigid"], r["steps"])
+
+    def choose_variant(self) -> dict:
+        """Rehearse LOOKAHEAD_VARIANTS in order, stopping at the first good enough one (a grasp, no rigid contact, no
+        severe entrapment, at most ``lookahead_enough`` trapped steps), and adopt the best for this episode; returns
+        its overrides."""
+        self.rehearsals = []
+        best = None
+        for overrides in LOOKAHEAD_VARIANTS:
+            r = self.rehearse(overrides, worst=None if best is None else self._rehearsal_cost(best))
+            self.rehearsals.append(r)
+            if not r["pruned"] and (best is None or self._rehearsal_cost(r) < self._rehearsal_cost(best)):
+                best = r  # strictly better only: the earlier variant (the rule first) wins a tie
+            if r["grasped"] and r["rigid"] == 0 and r["severe"] == 0 and r["entrapment"] <= self._base_cfg.lookahead_enough:
+                break
+        self.cfg = dataclasses.replace(self._base_cfg, lookahead=False, **best["variant"])
+        return best["variant"]
 
     # --------------------------------------------------------------------------------------- control
     def _reset_episode(self):
         self._scene = self._task.scene
+        self.cfg = self._base_cfg
+        self.rehearsals = []
         self._wp = 0
         self._replans = 0
         self._excluded: set = set()
@@ -516,7 +635,10 @@ class PushAndGraspExpert(TensorDictModuleBase):
         if self._task.scene is not self._scene:
             self._reset_episode()
         if not self._planned:
+            variant = self.choose_variant() if self._base_cfg.lookahead else None
             self.plan(tcp, fruit)
+            if variant is not None:
+                self.plan_info["variant"] = variant
             self._planned = True
         h = self._h
         if phase == PLACING:
@@ -579,7 +701,7 @@ class PushAndGraspExpert(TensorDictModuleBase):
                 # blocked on the way in (rigid geometry, a wedged branch): back off, plan another path
                 self._replans += 1
                 c = self.plan_info["candidate"]
-                self._excluded.add((round(c["e_pass"], 3), round(c["e_final"], 3)))
+                self._excluded.add((round(c["e_pass"], 3), round(c["e_final"], 3), round(c["e_lat"], 3)))
                 self._recover = [tcp - h * cfg.recover_back]
                 return self.act(tcp, fruit_live, phase, closure)
         if np.abs(err).max() <= cfg.tol or (phase == GRASPING and np.linalg.norm(err) < 0.02):

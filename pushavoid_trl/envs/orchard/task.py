@@ -230,6 +230,7 @@ class HarvestTask(composer.Task):
         for o in self._task_observables.values():
             o.enabled = True
         self.set_timesteps(control_timestep=control_timestep, physics_timestep=physics_timestep)
+        self._replay: sc.Scene | None = None  # the next episode's scene, when given (replay_scene)
         self._reset_state()
 
     # ------------------------------------------------------------------------------- composer API
@@ -282,9 +283,17 @@ class HarvestTask(composer.Task):
         gc[self._fruit_id] = classes.FRUIT
         self.geom_classes = gc
 
+    def replay_scene(self, scene: sc.Scene) -> None:
+        """The next episode uses ``scene`` instead of drawing one (once): a privileged planner's camera-less copy of
+        an env rehearses its plans on the very scene of the episode it plans for (``PushAndGraspExpert``)."""
+        if not isinstance(scene, sc.Scene):
+            raise TypeError(f"replay_scene needs a Scene, got {type(scene).__name__}")
+        self._replay = scene
+
     def initialize_episode(self, physics, random_state):
         self._reset_state()
-        self.scene = scene = sc.sample_scene(self.scenario, random_state)
+        replay, self._replay = self._replay, None
+        self.scene = scene = replay if replay is not None else sc.sample_scene(self.scenario, random_state)
         self._apply_scene(physics, scene)
         q0 = self.kin.observation_configuration(scene.fruit, standoff=sc.OBSERVATION_STANDOFF)
         physics.bind(self.arm.joints).qpos = q0

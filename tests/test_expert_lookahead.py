@@ -1,0 +1,95 @@
+"""The expert's lookahead: a camera-less copy of the env replays the episode's scene, a rehearsal forecasts the bare
+episode exactly, and the expert keeps the rehearsed plan that traps least.
+
+``multi_flexible`` seed 3 is the traced case (docs/expert.md, "Session 17"): the rule pushes only the branch within
+2 cm of the corridor onto its finger, and the second branch, 2.5 cm off, falls into a valley of the bundle and sits
+in the open cage for 14 steps; the push onto the 330 deg finger traps nothing.
+"""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from pushavoid_trl.envs import make_orchard_env
+from pushavoid_trl.modules.expert import ExpertConfig, PushAndGraspExpert
+
+SCENARIO, SEED = "multi_flexible", 3
+
+
+def _bare_counts(config: ExpertConfig, steps: int | None = None) -> tuple[dict, PushAndGraspExpert]:
+    """The bare env's episode for ``steps`` steps (None: as many as the expert's kept rehearsal ran, known after its
+    first step): entrapment, severe and rigid-contact steps."""
+    env = make_orchard_env(SCENARIO, seed=0, render_camera=False)
+    expert = PushAndGraspExpert(env, config=config)
+    env.set_seed(SEED)
+    td = env.reset()
+    out = {"entrapment": 0, "severe": 0, "rigid": 0}
+    n = 0
+    with torch.no_grad():
+        while True:
+            nxt = env.step(expert(td))["next"]
+            n += 1
+            if steps is None:
+                steps = next(r["steps"] for r in expert.rehearsals if r["variant"] == expert.plan_info["variant"])
+            out["entrapment"] += int(nxt["info", "entrapment"])
+            out["severe"] += int(nxt["info", "severe_entrapment"])
+            out["rigid"] += int(nxt["info", "rigid_contact"])
+            if bool(nxt["done"]) or n >= steps:
+                return out, expert
+            td = nxt
+
+
+@pytest.fixture(scope="module")
+def looked_ahead():
+    """The lookahead expert's episode, as far as its kept rehearsal ran, and that rehearsal."""
+    counts, expert = _bare_counts(ExpertConfig(lookahead=True))
+    chosen = next(r for r in expert.rehearsals if r["variant"] == expert.plan_info["variant"])
+    return counts, expert, chosen
+
+
+def test_a_replayed_scene_starts_in_the_same_state():
+    env = make_orchard_env(SCENARIO, seed=0, render_camera=False)
+    env.set_seed(SEED)
+    env.reset()
+    copy = make_orchard_env(SCENARIO, seed=0, render_camera=False)._env
+    copy.task.replay_scene(env._env.task.scene)
+    copy.reset()
+    assert copy.task.scene is env._env.task.scene
+    np.testing.assert_array_equal(copy.physics.get_state(), env._env.physics.get_state())
+    copy.reset()  # the replay is used once: the next episode draws its own scene
+    assert copy.task.scene is not env._env.task.scene
+    with pytest.raises(TypeError, match="replay_scene needs a Scene, got dict"):
+        copy.task.replay_scene({})
+
+
+def test_a_rehearsal_forecasts_the_bare_episode_step_for_step():
+    expert = PushAndGraspExpert(make_orchard_env(SCENARIO, seed=0, render_camera=False))
+    env = expert.env
+    env.set_seed(SEED)
+    env.reset()
+    forecast = expert.rehearse({})
+    actual, _ = _bare_counts(ExpertConfig(), steps=forecast["steps"])
+    assert forecast["grasped"] and not forecast["pruned"]
+    assert {k: forecast[k] for k in actual} == actual
+    assert actual["entrapment"] == 14  # the traced case: the second branch in the open cage
+
+
+def test_lookahead_keeps_the_rehearsed_plan_that_traps_least(looked_ahead):
+    counts, expert, chosen = looked_ahead
+    rule = expert.rehearsals[0]
+    assert rule["variant"] == {} and rule["entrapment"] == 14
+    assert expert.plan_info["variant"] == {"push_angle_deg": 330.0}
+    assert chosen["grasped"] and chosen["entrapment"] == 0 and chosen["severe"] == 0 and chosen["rigid"] == 0
+    assert counts == {"entrapment": 0, "severe": 0, "rigid": 0}  # the episode does what its rehearsal did
+    assert expert.plan_info["push_angle_deg"] == pytest.approx(330.0)
+
+
+@pytest.mark.parametrize("field, value, message", [
+    ("push_angle_deg", float("nan"), "push_angle_deg must be a finite angle"),
+    ("lookahead_steps", 0, "lookahead_steps must be a positive int"),
+    ("lookahead_enough", -1, "lookahead_enough must be an int >= 0"),
+])
+def test_bad_lookahead_settings_are_named(field, value, message):
+    with pytest.raises(ValueError, match=message):
+        ExpertConfig(**{field: value})
