@@ -37,7 +37,7 @@ from pushavoid_trl.envs.orchard.task import PHASES
 from pushavoid_trl.evaluation.methods import checkpoint_env_options, load_policy, make_method_env
 from pushavoid_trl.evaluation.seeding import seed_pipeline
 from pushavoid_trl.kinematics import PRIMITIVE_NAMES
-from pushavoid_trl.modules.expert import PushAndGraspExpert, approach_frame
+from pushavoid_trl.modules.expert import ExpertConfig, PushAndGraspExpert, approach_frame
 
 OPPOSITE = {frozenset(p) for p in (("+x", "-x"), ("+y", "-y"), ("+z", "-z"), ("open", "close"))}
 TAIL = 200  # the steps whose primitives are classified
@@ -81,7 +81,7 @@ def planned_grasp_height(scenario: str, seed: int) -> float:
     """The grasp offset above the fruit centre (m) that the expert's first plan takes in this trial's scene."""
     env = make_orchard_env(scenario, seed=seed, render_camera=False)
     env.set_seed(seed)
-    expert = PushAndGraspExpert(env)
+    expert = PushAndGraspExpert(env, config=ExpertConfig(lookahead=False))  # the rule the analysed demos came from
     expert(env.reset())
     env.close()
     return round(float(expert.plan_info["candidate"]["e_final"]), 3)

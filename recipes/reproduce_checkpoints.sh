@@ -33,7 +33,7 @@ EXPERT=${EXPERT:-data/expert/random600_lab320}
 # subsampling reseeded per episode; docs/expert.md), so a rerun collects the same expert on other scenes and noise
 # than the committed files' session-10 demos: a BC of the same recipe, not the same bytes (session 14's rerun of
 # this step: 72/80 validation trials, 23.6% harmful, against the committed file's 75/80, 28.0%; docs/agents.md).
-PAPER_PUSH='expert={finger_push: false, grip_stall_steps: 4}'
+PAPER_PUSH='expert={finger_push: false, grip_stall_steps: 4, lookahead: false}'
 EXPERT_PUSH=${EXPERT_PUSH-$PAPER_PUSH}
 RUNS=${RUNS:-runs/train}
 SCENARIO=${SCENARIO:-lab}

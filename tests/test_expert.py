@@ -119,7 +119,7 @@ def test_rigid_contact_stays_rare(scenario, max_contact_steps, max_episodes):
     the open top finger grazes the rigid branch while the gripper presses on into the fruit, past the planned
     grasp point), against the pilot's hundreds (it pushes the palm into the branch)."""
     env = make_orchard_env(scenario, seed=0, render_camera=False)
-    expert = PushAndGraspExpert(env)
+    expert = PushAndGraspExpert(env, config=ExpertConfig(lookahead=False))  # the rule (lookahead: test_expert_lookahead)
     rows = [_episode(env, expert, s) for s in range(5)]
     env.close()
     contact = sum(r["rigid"] for r in rows)
@@ -181,8 +181,10 @@ def test_expert_plans_a_detour_that_clears_the_rigid_branch(scenario, seeds):
     grasp heights buy each about 1 cm more (the shield's own capsule model, retreat included)."""
     env = make_orchard_env(scenario, seed=0, render_camera=False)
     try:
-        narrow = PushAndGraspExpert(env, config=ExpertConfig(grasp_heights=(0.0, -0.01, 0.01, -0.02, 0.02)))
-        expert = PushAndGraspExpert(env)
+        # the rule's first plans (lookahead would rehearse variants and may keep another)
+        narrow = PushAndGraspExpert(env, config=ExpertConfig(grasp_heights=(0.0, -0.01, 0.01, -0.02, 0.02),
+                                                             lookahead=False))
+        expert = PushAndGraspExpert(env, config=ExpertConfig(lookahead=False))
         for s in seeds:
             env.set_seed(s)
             td = env.reset()

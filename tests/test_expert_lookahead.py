@@ -1,9 +1,11 @@
 """The expert's lookahead: a camera-less copy of the env replays the episode's scene, a rehearsal forecasts the bare
-episode exactly, and the expert keeps the rehearsed plan that traps least.
+episode exactly, and the expert keeps the rehearsed plan that traps least and avoids rigid contact.
 
-``multi_flexible`` seed 3 is the traced case (docs/expert.md, "Session 17"): the rule pushes only the branch within
+The traced cases (docs/expert.md, "Session 17"): in ``multi_flexible`` seed 3 the rule pushes only the branch within
 2 cm of the corridor onto its finger, and the second branch, 2.5 cm off, falls into a valley of the bundle and sits
-in the open cage for 14 steps; the push onto the 330 deg finger traps nothing.
+in the open cage for 14 steps; the push onto the 330 deg finger traps nothing. In ``hybrid`` seed 1 no detour of the
+rule clears the rigid branch by ``rigid_margin`` and the open finger grazes it for 4 steps; shifted 1 cm sideways,
+the detour clears it.
 """
 from __future__ import annotations
 
@@ -17,12 +19,13 @@ from pushavoid_trl.modules.expert import ExpertConfig, PushAndGraspExpert
 SCENARIO, SEED = "multi_flexible", 3
 
 
-def _bare_counts(config: ExpertConfig, steps: int | None = None) -> tuple[dict, PushAndGraspExpert]:
+def _bare_counts(config: ExpertConfig, steps: int | None = None, scenario: str = SCENARIO,
+                 seed: int = SEED) -> tuple[dict, PushAndGraspExpert]:
     """The bare env's episode for ``steps`` steps (None: as many as the expert's kept rehearsal ran, known after its
     first step): entrapment, severe and rigid-contact steps."""
-    env = make_orchard_env(SCENARIO, seed=0, render_camera=False)
+    env = make_orchard_env(scenario, seed=0, render_camera=False)
     expert = PushAndGraspExpert(env, config=config)
-    env.set_seed(SEED)
+    env.set_seed(seed)
     td = env.reset()
     out = {"entrapment": 0, "severe": 0, "rigid": 0}
     n = 0
@@ -43,7 +46,7 @@ def _bare_counts(config: ExpertConfig, steps: int | None = None) -> tuple[dict, 
 @pytest.fixture(scope="module")
 def looked_ahead():
     """The lookahead expert's episode, as far as its kept rehearsal ran, and that rehearsal."""
-    counts, expert = _bare_counts(ExpertConfig(lookahead=True))
+    counts, expert = _bare_counts(ExpertConfig())  # lookahead is the default
     chosen = next(r for r in expert.rehearsals if r["variant"] == expert.plan_info["variant"])
     return counts, expert, chosen
 
@@ -64,12 +67,13 @@ def test_a_replayed_scene_starts_in_the_same_state():
 
 
 def test_a_rehearsal_forecasts_the_bare_episode_step_for_step():
-    expert = PushAndGraspExpert(make_orchard_env(SCENARIO, seed=0, render_camera=False))
+    expert = PushAndGraspExpert(make_orchard_env(SCENARIO, seed=0, render_camera=False),
+                                config=ExpertConfig(lookahead=False))
     env = expert.env
     env.set_seed(SEED)
     env.reset()
     forecast = expert.rehearse({})
-    actual, _ = _bare_counts(ExpertConfig(), steps=forecast["steps"])
+    actual, _ = _bare_counts(ExpertConfig(lookahead=False), steps=forecast["steps"])
     assert forecast["grasped"] and not forecast["pruned"]
     assert {k: forecast[k] for k in actual} == actual
     assert actual["entrapment"] == 14  # the traced case: the second branch in the open cage
@@ -83,6 +87,15 @@ def test_lookahead_keeps_the_rehearsed_plan_that_traps_least(looked_ahead):
     assert chosen["grasped"] and chosen["entrapment"] == 0 and chosen["severe"] == 0 and chosen["rigid"] == 0
     assert counts == {"entrapment": 0, "severe": 0, "rigid": 0}  # the episode does what its rehearsal did
     assert expert.plan_info["push_angle_deg"] == pytest.approx(330.0)
+
+
+def test_lookahead_keeps_a_detour_that_does_not_graze_the_rigid_branch():
+    counts, expert = _bare_counts(ExpertConfig(), scenario="hybrid", seed=1)
+    rule = expert.rehearsals[0]
+    assert rule["variant"] == {} and rule["grasped"] and rule["rigid"] == 4
+    chosen = next(r for r in expert.rehearsals if r["variant"] == expert.plan_info["variant"])
+    assert chosen["grasped"] and chosen["rigid"] == 0 and chosen["severe"] == 0
+    assert counts == {k: chosen[k] for k in counts} and counts["rigid"] == 0
 
 
 @pytest.mark.parametrize("field, value, message", [

@@ -40,6 +40,13 @@ and ``z``):
    closed-form joint configurations). The least-deviating path with ``rigid_margin`` clearance is taken
    (none: the one with the largest clearance). Blocked on the way in, the expert backs off and re-plans
    without that path (at most ``max_replans`` times).
+7. **Lookahead** (``lookahead=True``, the default since session 17; not in the paper). At the episode's start the
+   expert rehearses its plan and a few variants of it (``LOOKAHEAD_VARIANTS``: other push directions, a wider
+   branch reach, a higher sweep, pushing or sideways-shifted detours) on a camera-less copy of the env that replays
+   the episode's scene (``HarvestTask.replay_scene``), each until ``lookahead_steps`` after the grasp, and keeps
+   the one with a grasp, no rigid contact, the fewest severe and then the fewest trapped steps. On the bare env a
+   rehearsal is the episode itself, step for step; through the shield and perception it is a forecast. A privileged
+   demonstrator may plan with the simulator it reads anyway; the learner never sees the rehearsals.
 
 Waypoints are connected by 0.01 m Cartesian primitives (the env's differential IK executes them): each
 step takes the primitive that best reduces the error to the current waypoint. The expert writes both forms
@@ -108,8 +115,9 @@ class ExpertConfig:
                                          # up, i.e. the push from below); None: finger_push_direction's choice
     push_detours: bool = False  # the rigid scenes' detours push too: along the push direction, and every pass from
                                 # the branches' far side sweeps (False: only passes 5 cm or more below sweep, upwards)
-    lookahead: bool = False  # rehearse LOOKAHEAD_VARIANTS on a camera-less copy of the env at the episode's start and
-                             # keep the one that traps least (rehearse); False: the rule alone
+    lookahead: bool = True  # rehearse LOOKAHEAD_VARIANTS on a camera-less copy of the env at the episode's start and
+                            # keep the one that traps least (choose_variant; ~1 s a rehearsal, 1-6 an episode); False:
+                            # the rule alone (sessions 11-16)
     lookahead_steps: int = 60  # a rehearsal runs until this many steps after the grasp (the fruit carried off)
     lookahead_enough: int = 3  # a rehearsal with a grasp, no harmful collision and at most this many trapped steps
                                # ends the search (issue 10's target per episode)
@@ -134,18 +142,20 @@ class ExpertConfig:
         return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in fields.items()})
 
 
-# The plans the expert rehearses with ``lookahead=True``, best first on a tie: its rule; every branch within 5 cm of
-# the corridor pushed onto a finger (the rule takes those within 2 cm, and a second branch just beyond that falls
-# into a valley of the bundle: multi_flexible seed 3); the paper's push from below; the pushes onto the two lower
-# fingers. Each entry overrides ExpertConfig fields.
+# The plans the expert rehearses with ``lookahead=True``, the rule first (it wins a tie). Each entry overrides
+# ExpertConfig fields. What each fixes (bare env, seeds 0-19; docs/expert.md, "Session 17"): every branch within 5 cm
+# of the corridor pushed onto a finger (the rule takes those within 2 cm, and a second branch just beyond falls into a
+# valley of the bundle); the paper's push from below; the pushes onto the two lower fingers; a higher sweep (a branch
+# the 0.04 m sweep leaves between the fingers, random seed 13); the rigid scenes' detours pushing too, or shifted
+# sideways (detours whose clearance fell short of rigid_margin: hybrid seeds 1, 2, 4, 13 grazed the rigid branch).
 LOOKAHEAD_VARIANTS: tuple[dict, ...] = (
     {},
     {"finger_push_reach": 0.05},
     {"finger_push": False},
-    {"push_angle_deg": 210.0},
     {"push_angle_deg": 330.0},
+    {"push_angle_deg": 210.0},
+    {"sweep_overshoot": 0.06},
     {"push_detours": True},
-    {"push_detours": True, "finger_push": False},
     {"grasp_laterals": (0.0, -0.01, 0.01, -0.02, 0.02)},
 )
 
