@@ -79,6 +79,15 @@ def test_a_rehearsal_forecasts_the_bare_episode_step_for_step():
     assert actual["entrapment"] == 14  # the traced case: the second branch in the open cage
 
 
+def test_a_rehearsal_looks_no_further_than_the_episode_limit():
+    env = make_orchard_env(SCENARIO, seed=0, max_steps=30, render_camera=False)
+    expert = PushAndGraspExpert(env, config=ExpertConfig(lookahead=False))
+    env.set_seed(SEED)
+    env.reset()
+    r = expert.rehearse({})
+    assert r["steps"] == 30 and not r["grasped"]  # the approach alone: the grasp comes ~80 steps in
+
+
 def test_lookahead_keeps_the_rehearsed_plan_that_traps_least(looked_ahead):
     counts, expert, chosen = looked_ahead
     rule = expert.rehearsals[0]

@@ -66,6 +66,8 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
+from dm_control import composer
+
 from pushavoid_trl.conventions.gripper import CLOSED_CLOSURE, FINGER_ANGLES, OPEN_CLOSURE, PALM_RADIUS
 from pushavoid_trl.envs.orchard import scenarios as sc
 from pushavoid_trl.envs.orchard.task import BIN_POS, GRASPING, PLACING
@@ -524,12 +526,24 @@ class PushAndGraspExpert(TensorDictModuleBase):
 
             task = self._task
             self._rehearsal_env = make_orchard_env(
-                task.scenario, render_camera=False, control_timestep=task.control_timestep,
+                task.scenario, max_steps=self._episode_limit(), render_camera=False, control_timestep=task.control_timestep,
                 physics_timestep=task.physics_timestep, grasp_radius=task.grasp_radius,
                 stem_break_force=task.stem_break_force, stem_break_distance=task.stem_break_distance,
                 pregrasp_standoff=task.pregrasp_standoff, closed_severity=task.closed_severity,
                 severe_entrapment_s=task.severe_entrapment_steps * task.control_timestep)._env
         return self._rehearsal_env
+
+    def _episode_limit(self) -> int:
+        """The real episode's step limit (its composer env's time limit): no rehearsal need look further."""
+        from pushavoid_trl.envs.torchrl_env import MAX_STEPS
+
+        env = self.env
+        while not isinstance(env, composer.Environment):
+            env = getattr(env, "_env", None) or getattr(env, "base_env", None)
+            if env is None:  # not an orchard env underneath: the orchard's default
+                return MAX_STEPS
+        limit = env._time_limit  # composer keeps it private; make_orchard_env sets (max_steps - 0.5) control steps
+        return max(1, round(limit / env.task.control_timestep + 0.5)) if math.isfinite(limit) else MAX_STEPS
 
     def rehearse(self, overrides: dict, worst: tuple | None = None) -> dict:
         """This episode's plan under ``overrides`` (ExpertConfig fields), run on the camera-less copy of the env from
@@ -567,9 +581,9 @@ class PushAndGraspExpert(TensorDictModuleBase):
         return (not r["grasped"], r["rigid"] > 0, r["severe"], r["entrapment"], r["rigid"], r["steps"])
 
     def choose_variant(self) -> dict:
-        """Rehearse LOOKAHEAD_VARIANTS in order, stopping at the first good enough one (a grasp, no rigid contact, no
-        severe entrapment, at most ``lookahead_enough`` trapped steps), and adopt the best for this episode; returns
-        its overrides."""
+        """Rehearse LOOKAHEAD_VARIANTS in order, stopping at the first good enough one (a grasp, or an episode limit
+        too short for one; no rigid contact, no severe entrapment, at most ``lookahead_enough`` trapped steps), and
+        adopt the best for this episode; returns its overrides."""
         self.rehearsals = []
         best = None
         for overrides in LOOKAHEAD_VARIANTS:
@@ -577,7 +591,9 @@ class PushAndGraspExpert(TensorDictModuleBase):
             self.rehearsals.append(r)
             if not r["pruned"] and (best is None or self._rehearsal_cost(r) < self._rehearsal_cost(best)):
                 best = r  # strictly better only: the earlier variant (the rule first) wins a tie
-            if r["grasped"] and r["rigid"] == 0 and r["severe"] == 0 and r["entrapment"] <= self._base_cfg.lookahead_enough:
+            # a grasp, or the whole of an episode too short for one (no variant grasps there either)
+            whole = r["grasped"] or r["steps"] >= self._episode_limit()
+            if whole and r["rigid"] == 0 and r["severe"] == 0 and r["entrapment"] <= self._base_cfg.lookahead_enough:
                 break
         self.cfg = dataclasses.replace(self._base_cfg, lookahead=False, **best["variant"])
         return best["variant"]

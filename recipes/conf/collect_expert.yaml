@@ -14,7 +14,8 @@ num_envs: 8                       # pipeline=full expert demos: envs batched in 
                                   # (make_env(num_envs=N), one expert per env; 1: one unbatched env). DAgger
                                   # rounds, DART and the raw pipeline run one env
 expert: null                      # ExpertConfig fields, e.g. 'expert={finger_push: false}': the paper's push from below
-                                  # (the default pushes each branch onto the finger that faces it, docs/expert.md;
+                                  # (the default pushes each branch onto the finger that faces it and rehearses a few
+                                  # variants of its plan first, lookahead: ~3x the wall time, docs/expert.md;
                                   # the committed bc/ae_td3 imitate the push from below, which BC clones better:
                                   # docs/agents.md, "Session 12")
 store_keys:                       # stored keys ("a/b" = nested); pipeline.REPLAY_EXCLUDED_KEYS are never stored
