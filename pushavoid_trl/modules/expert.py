@@ -178,6 +178,11 @@ def approach_frame(fruit: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarra
 FINGER_ANGLES_DEG = tuple(math.degrees(a) % 360.0 for a in FINGER_ANGLES)  # in the gripper's (lat, z) cross-section
 
 
+def cross_section_direction(angle_deg: float, lat: np.ndarray, z: np.ndarray) -> np.ndarray:
+    """The unit direction at ``angle_deg`` in the gripper's (lat, z) cross-section (90 = up)."""
+    return math.cos(math.radians(angle_deg)) * lat + math.sin(math.radians(angle_deg)) * z
+
+
 def _angle_between(a: float, b: float) -> float:
     return abs((a - b + 180.0) % 360.0 - 180.0)
 
@@ -221,7 +226,7 @@ def finger_push_direction(directions: np.ndarray, fruit: np.ndarray,
             return None
         v = np.sum([[math.cos(math.radians(a)), math.sin(math.radians(a))] for a, _ in sides], axis=0)
         angle = math.degrees(math.atan2(v[1], v[0]))
-    return math.cos(math.radians(angle)) * lat + math.sin(math.radians(angle)) * z, angle
+    return cross_section_direction(angle, lat, z), angle
 
 
 def closest_segment_points(p0, p1, q0, q1):
@@ -474,7 +479,7 @@ class PushAndGraspExpert(TensorDictModuleBase):
         if g and cfg.finger_push:
             if cfg.push_angle_deg is not None:
                 angle = float(cfg.push_angle_deg) % 360.0
-                found = (math.cos(math.radians(angle)) * lat + math.sin(math.radians(angle)) * z, angle)
+                found = (cross_section_direction(angle, lat, z), angle)
             else:
                 found = finger_push_direction(g["near_directions"], fruit, cfg.finger_push_max_deg)
             if found is not None:
@@ -571,8 +576,8 @@ class PushAndGraspExpert(TensorDictModuleBase):
                 after_grasp += 1
             if ts.last() or after_grasp >= self._base_cfg.lookahead_steps:
                 return out
-            if worst is not None and not worst[0] and (out["rigid"] > 0, out["severe"], out["entrapment"]) > worst[1:4]:
-                out["pruned"] = True  # already worse than the best so far, which grasped
+            if worst is not None and not worst[0] and self._rehearsal_cost(out)[1:4] > worst[1:4]:
+                out["pruned"] = True  # already worse than the best so far, which grasped, in all but the grasp
                 return out
 
     @staticmethod
