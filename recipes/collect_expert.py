@@ -57,7 +57,7 @@ from tqdm.auto import tqdm
 
 import pushavoid_trl
 from pushavoid_trl.envs import make_orchard_env
-from pushavoid_trl.envs.orchard.scenarios import SCENARIOS
+from pushavoid_trl.envs.orchard.scenarios import MIXTURES, SCENARIOS
 from pushavoid_trl.evaluation.methods import checkpoint_env_options, load_actor
 from pushavoid_trl.evaluation.runner import episode_queue
 from pushavoid_trl.evaluation.seeding import seed_pipeline
@@ -350,11 +350,14 @@ def ensure_expert_demos(cfg: DictConfig) -> Path:
     conf = OmegaConf.load(Path(__file__).parent / "conf" / "collect_expert.yaml")
     conf.pop("hydra", None)
     max_steps = int(cfg.env.max_steps)
-    conf.update({"episodes": n, "scenarios": [str(cfg.scenario.name)], "max_steps": max_steps,
+    name = str(cfg.scenario.name)  # a mixture (`lab`) collects its families in turn, as reproduce_checkpoints.sh does
+    conf.update({"episodes": n, "scenarios": list(MIXTURES.get(name, (name,))), "max_steps": max_steps,
                  "seed": int(cfg.seed), "out_dir": str(path), "resume": True,
                  "only_successful": bool(cfg.algo.bc.collect_only_successful),
                  "max_transitions": max(int(conf.max_transitions), n * max_steps)})
-    print(f"algo.bc.expert_path={str(path)!r} is missing: collecting {n} expert demonstrations there", flush=True)
+    what = f"holds {done} of {n}" if done else "is missing"
+    print(f"algo.bc.expert_path={str(path)!r} {what} expert demonstrations: collecting {n - done} there "
+          f"(algo.bc.collect_episodes={n})", flush=True)
     collect(conf)
     return path
 

@@ -163,3 +163,20 @@ def test_num_envs_must_be_a_positive_int(tmp_path):
     for bad in (0, -2, 1.5, True):
         with pytest.raises(ValueError, match="num_envs"):
             collect_expert.collect(_cfg(tmp_path, num_envs=bad))
+
+
+@pytest.mark.parametrize("scenario, families", [("lab", ["single_flexible", "multi_flexible", "rigid", "hybrid"]),
+                                                 ("random", ["random"])])
+def test_a_missing_demo_folder_is_collected_on_the_training_scenarios_families(tmp_path, monkeypatch, capsys,
+                                                                               scenario, families):
+    # recipes/train.py scenario=lab on a fresh clone: the mixture's name is not a scene family collect() knows
+    seen = {}
+    monkeypatch.setattr(collect_expert, "collect", lambda conf: seen.update(conf=conf))
+    cfg = OmegaConf.create({"algo": {"bc": {"expert_path": str(tmp_path / "demos"), "collect_episodes": 8,
+                                            "collect_only_successful": False}},
+                            "env": {"max_steps": 600}, "scenario": {"name": scenario}, "seed": 3})
+    assert collect_expert.ensure_expert_demos(cfg) == tmp_path / "demos"
+    conf = seen["conf"]
+    assert list(conf.scenarios) == families and conf.episodes == 8 and conf.seed == 3 and conf.resume
+    assert "is missing expert demonstrations: collecting 8" in capsys.readouterr().out
+    collect_expert.check_config(conf)  # the families pass collect()'s own validation
