@@ -5,7 +5,8 @@ The traced cases (docs/expert.md, "Session 17"): in ``multi_flexible`` seed 3 th
 2 cm of the corridor onto its finger, and the second branch, 2.5 cm off, falls into a valley of the bundle and sits
 in the open cage for 14 steps; the push onto the 330 deg finger traps nothing. In ``hybrid`` seed 1 no detour of the
 rule clears the rigid branch by ``rigid_margin`` and the open finger grazes it for 4 steps; shifted 1 cm sideways,
-the detour clears it.
+the detour clears it. In ``random`` seed 7 the branch the fingers close on with the fruit stays out of the cage
+only when pushed towards 180 deg, between two fingers' crests (a variant session 18 added).
 """
 from __future__ import annotations
 
@@ -105,6 +106,17 @@ def test_lookahead_keeps_a_detour_that_does_not_graze_the_rigid_branch():
     chosen = next(r for r in expert.rehearsals if r["variant"] == expert.plan_info["variant"])
     assert chosen["grasped"] and chosen["rigid"] == 0 and chosen["severe"] == 0
     assert counts == {k: chosen[k] for k in counts} and counts["rigid"] == 0
+
+
+def test_lookahead_frees_a_branch_the_fingers_crests_close_on_with_a_push_between_them():
+    # random seed 7: every variant up to session 17's closes a branch into the fingers with the fruit (the rule: 53
+    # severe steps); the push towards 180 deg, between two crests, traps nothing
+    counts, expert = _bare_counts(ExpertConfig(), scenario="random", seed=7)
+    rule = expert.rehearsals[0]
+    assert rule["variant"] == {} and rule["grasped"] and rule["severe"] == 53
+    assert all(r["severe"] > 0 or r["pruned"] for r in expert.rehearsals[1:8])
+    assert expert.plan_info["variant"] == {"push_angle_deg": 180.0}
+    assert counts == {"entrapment": 0, "severe": 0, "rigid": 0}
 
 
 @pytest.mark.parametrize("field, value, message", [

@@ -118,8 +118,8 @@ class ExpertConfig:
     push_detours: bool = False  # the rigid scenes' detours push too: along the push direction, and every pass from
                                 # the branches' far side sweeps (False: only passes 5 cm or more below sweep, upwards)
     lookahead: bool = True  # rehearse LOOKAHEAD_VARIANTS on a camera-less copy of the env at the episode's start and
-                            # keep the one that traps least (choose_variant; ~1 s a rehearsal, 1-6 an episode); False:
-                            # the rule alone (sessions 11-16)
+                            # keep the one that traps least (choose_variant; ~1 s a rehearsal, 1-14 an episode, 1.35-9.6
+                            # on average by scenario); False: the rule alone (sessions 11-16)
     lookahead_steps: int = 60  # a rehearsal runs until this many steps after the grasp (the fruit carried off)
     lookahead_enough: int = 3  # a rehearsal with a grasp, no harmful collision and at most this many trapped steps
                                # ends the search (issue 10's target per episode)
@@ -150,6 +150,9 @@ class ExpertConfig:
 # valley of the bundle); the paper's push from below; the pushes onto the two lower fingers; a higher sweep (a branch
 # the 0.04 m sweep leaves between the fingers, random seed 13); the rigid scenes' detours pushing too, or shifted
 # sideways (detours whose clearance fell short of rigid_margin: hybrid seeds 1, 2, 4, 13 grazed the rigid branch).
+# Session 18 added pushes 30 deg to either side of each finger's crest (the fingers stand at 90, 210 and 330 deg),
+# tried last: the severe entrapments left in random seeds 7 and 15 went to none at 180 and 240 deg, and
+# multi_flexible seeds 4 and 6 trapped 17 -> 10 and 18 -> 14 steps at 0 and 300 deg.
 LOOKAHEAD_VARIANTS: tuple[dict, ...] = (
     {},
     {"finger_push_reach": 0.05},
@@ -159,6 +162,12 @@ LOOKAHEAD_VARIANTS: tuple[dict, ...] = (
     {"sweep_overshoot": 0.06},
     {"push_detours": True},
     {"grasp_laterals": (0.0, -0.01, 0.01, -0.02, 0.02)},
+    {"push_angle_deg": 180.0},
+    {"push_angle_deg": 240.0},
+    {"push_angle_deg": 0.0},
+    {"push_angle_deg": 60.0},
+    {"push_angle_deg": 300.0},
+    {"push_angle_deg": 120.0},
 )
 
 
@@ -402,7 +411,8 @@ class PushAndGraspExpert(TensorDictModuleBase):
         guide = k_mean + normal * (PALM_RADIUS + radius + self.cfg.guide_margin)
         near = [c[3] for c in scored if c[0] < self.cfg.finger_push_reach] or [scored[0][3]]
         return {"branches": [c[1] for c in chosen], "distances": [c[0] for c in chosen], "keys": keys,
-                "near_directions": np.array(near), "baseline": baseline, "normal": normal, "key": k_mean, "guide": guide}
+                "near_directions": np.array(near), "baseline": baseline, "normal": normal, "key": k_mean,
+                "guide": guide}
 
     def _candidate(self, tcp, fruit, e_pass, d_rise, e_final, overshoot, e_lat=0.0, push=None):
         """One approach polyline: (points (K, 3), gripper per leg, labels) and its retreat. ``push`` (unit, in the
@@ -531,7 +541,8 @@ class PushAndGraspExpert(TensorDictModuleBase):
 
             task = self._task
             self._rehearsal_env = make_orchard_env(
-                task.scenario, max_steps=self._episode_limit(), render_camera=False, control_timestep=task.control_timestep,
+                task.scenario, max_steps=self._episode_limit(), render_camera=False,
+                control_timestep=task.control_timestep,
                 physics_timestep=task.physics_timestep, grasp_radius=task.grasp_radius,
                 stem_break_force=task.stem_break_force, stem_break_distance=task.stem_break_distance,
                 pregrasp_standoff=task.pregrasp_standoff, closed_severity=task.closed_severity,
@@ -569,7 +580,8 @@ class PushAndGraspExpert(TensorDictModuleBase):
             ts = env.step(np.array(a, dtype=np.int64))
             obs = ts.observation
             out["steps"] += 1
-            for name, key in (("entrapment", "entrapment"), ("severe", "severe_entrapment"), ("rigid", "rigid_contact")):
+            for name, key in (("entrapment", "entrapment"), ("severe", "severe_entrapment"),
+                              ("rigid", "rigid_contact")):
                 out[name] += int(obs[f"info/{key}"].any())
             if obs["info/grasped"].any():
                 out["grasped"] = True
