@@ -57,7 +57,8 @@ def _check_both_forms(td):
 @pytest.fixture(scope="module")
 def single_flexible():
     env = make_orchard_env("single_flexible", seed=0, render_camera=False)
-    expert = PushAndGraspExpert(env)
+    # the rule: what these tests are about (the lookahead's rehearsals cost ~40 s here; tests/test_expert_lookahead.py)
+    expert = PushAndGraspExpert(env, config=ExpertConfig(lookahead=False))
     pilot = ScriptedPilot()
     res = {"expert": [_episode(env, expert, s, check=_check_both_forms if s == 0 else None) for s in SEEDS],
            "pilot": [_episode(env, pilot, s) for s in SEEDS]}
