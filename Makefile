@@ -30,8 +30,10 @@ run: setup
 pilot: setup
 	$(PY) -m pushavoid_trl.run $(ARGS)
 
+# Two test processes (pytest-xdist), one torch thread each: the suite's cost is spread over many tests of a few to
+# 50 s, so two workers on a 2-core machine take ~6.7 min where one took ~18 (docs/testing.md).
 test: setup
-	$(PY) -m pytest -q tests
+	OMP_NUM_THREADS=1 $(PY) -m pytest -q -n 2 tests
 
 bench: setup
 	for b in benchmarks/*.py; do $(PY) $$b || exit 1; done

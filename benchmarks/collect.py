@@ -1,9 +1,11 @@
 """Collected frames per second of the full pipeline (env, perception, map, render, shield, policy).
 
-Measured in one run, each printed with its ratio against the first line (issue 11 target in brackets):
+Measured in one run, each printed with its ratio against the first line (issue 11 target in brackets). Every
+collector steps the env a recipe's collector steps (:func:`collector_env`: no camera frames, no map in the output):
 
 - 1 worker, ``--num-envs`` envs batched in its process (``Collector`` over ``make_env(num_envs=N)``);
-- 2 workers x N envs (``MultiSyncCollector``, each worker process one batched env) [>= 1.8x];
+- 2 workers x N envs (``MultiSyncCollector``, each worker process one batched env) [>= 1.8x], and the same with
+  ``MultiAsyncCollector`` (each worker's batch handed over as it comes);
 - 1 worker, 1 env (for reference), and optionally ``RayCollector`` with 2 local actors x N envs (``--ray``).
 
 The CPU name and core count are printed: 2 workers can only reach 2x on a machine with 2 free cores.
@@ -22,10 +24,20 @@ import pstats
 import time
 
 import torch
-from torchrl.collectors import Collector, MultiSyncCollector
+from torchrl.collectors import Collector, MultiAsyncCollector, MultiSyncCollector
 
 import pushavoid_trl
 from pushavoid_trl.modules.random_policy import RandomPolicy
+from pushavoid_trl.pipeline import ROLLOUT_EXCLUDED_KEYS
+from pushavoid_trl.transforms import ExcludeSubtrees
+from torchrl.envs import TransformedEnv
+
+
+def collector_env(scenario: str, seed: int, num_envs: int = 1):
+    """The env a recipe's collector steps (``recipes/utils.py::make_env(rollout=True)``): the full pipeline without
+    the camera frames and the map in its output, which its transforms keep themselves (2.8 MB a frame otherwise)."""
+    env = pushavoid_trl.make_env(scenario, seed=seed, num_envs=num_envs)
+    return TransformedEnv(env, ExcludeSubtrees(*ROLLOUT_EXCLUDED_KEYS))
 
 
 def _policy_for(env) -> RandomPolicy:
@@ -133,8 +145,8 @@ def main() -> None:
     n = args.num_envs
     fpb = 10 * n  # ten batched steps per batch
     total = args.frames + fpb
-    make = functools.partial(pushavoid_trl.make_env, args.scenario, seed=0, num_envs=n)
-    make2 = functools.partial(pushavoid_trl.make_env, args.scenario, seed=n, num_envs=n)
+    make = functools.partial(collector_env, args.scenario, seed=0, num_envs=n)
+    make2 = functools.partial(collector_env, args.scenario, seed=n, num_envs=n)
     probe = pushavoid_trl.make_env(args.scenario, seed=0)
     policy = _policy_for(probe)
     probe.close()
@@ -146,8 +158,11 @@ def main() -> None:
         # a parameter-free policy has no weights to share: build it in each worker instead
         MultiSyncCollector([make, make2], policy_factory=factory, frames_per_batch=2 * fpb,
                            total_frames=total), 2 * fpb)
+    # the asynchronous one hands over each worker's batch as it comes: no worker waits for the slower one
+    results[f"2 workers x {n} envs (MultiAsyncCollector)"] = fps_of(
+        MultiAsyncCollector([make, make2], policy_factory=factory, frames_per_batch=fpb, total_frames=total), fpb)
     results["1 worker x 1 env (Collector)"] = fps_of(
-        Collector(functools.partial(pushavoid_trl.make_env, args.scenario, seed=0), policy,
+        Collector(functools.partial(collector_env, args.scenario, seed=0), policy,
                   frames_per_batch=fpb // n * 4, total_frames=args.frames // 4 + fpb // n * 4), fpb // n * 4)
     if args.ray:
         try:
