@@ -12,7 +12,7 @@ The CPU name and core count are printed: 2 workers can only reach 2x on a machin
 ``--ceiling`` also prints what this machine allows two processes at all: raw ``mj_step`` of the orchard model in
 two processes at once against one alone (no torch, no pipe, no collector), the bound the 2-worker ratio is read
 against.
-Run: ``.venv/bin/python benchmarks/collect.py [--frames 800] [--num-envs 8] [--ceiling]``
+Run: ``.venv/bin/python benchmarks/collect.py [--frames 800] [--num-envs 8] [--rounds 3] [--ceiling]``
 """
 from __future__ import annotations
 
@@ -21,6 +21,7 @@ import cProfile
 import functools
 import os
 import pstats
+import statistics
 import time
 
 import torch
@@ -139,6 +140,7 @@ def main() -> None:
     ap.add_argument("--scenario", default="random")
     ap.add_argument("--ray", action="store_true", help="also time RayCollector (2 local actors)")
     ap.add_argument("--no-profile", action="store_true")
+    ap.add_argument("--rounds", type=int, default=1, help="rounds of the 1- and 2-worker collectors, interleaved")
     ap.add_argument("--ceiling", action="store_true", help="also time raw physics in 2 processes against 1")
     args = ap.parse_args()
     torch.set_num_threads(1)
@@ -151,16 +153,24 @@ def main() -> None:
     policy = _policy_for(probe)
     probe.close()
     factory = functools.partial(RandomPolicy, policy.mode, seed=0)
-    results = {}
-    results[f"1 worker x {n} envs (Collector, batched env)"] = fps_of(
-        Collector(make, policy, frames_per_batch=fpb, total_frames=total), fpb)
-    results[f"2 workers x {n} envs (MultiSyncCollector)"] = fps_of(
+    one = f"1 worker x {n} envs (Collector, batched env)"
+    configs = {
+        one: lambda: fps_of(Collector(make, policy, frames_per_batch=fpb, total_frames=total), fpb),
         # a parameter-free policy has no weights to share: build it in each worker instead
-        MultiSyncCollector([make, make2], policy_factory=factory, frames_per_batch=2 * fpb,
-                           total_frames=total), 2 * fpb)
-    # the asynchronous one hands over each worker's batch as it comes: no worker waits for the slower one
-    results[f"2 workers x {n} envs (MultiAsyncCollector)"] = fps_of(
-        MultiAsyncCollector([make, make2], policy_factory=factory, frames_per_batch=fpb, total_frames=total), fpb)
+        f"2 workers x {n} envs (MultiSyncCollector)": lambda: fps_of(
+            MultiSyncCollector([make, make2], policy_factory=factory, frames_per_batch=2 * fpb,
+                               total_frames=total), 2 * fpb),
+        # the asynchronous one hands over each worker's batch as it comes: no worker waits for the slower one
+        f"2 workers x {n} envs (MultiAsyncCollector)": lambda: fps_of(
+            MultiAsyncCollector([make, make2], policy_factory=factory, frames_per_batch=fpb, total_frames=total), fpb),
+    }
+    # rounds interleave the configurations, and each ratio is taken within its round: the machine's speed drifts
+    # by tens of percent over minutes, which a ratio of runs minutes apart would read as scaling
+    per_round = [{k: run() for k, run in configs.items()} for _ in range(args.rounds)]
+    for r, res in enumerate(per_round):
+        print(f"round {r + 1}: " + ", ".join(f"{k} {v:.1f} fps (x{v / res[one]:.2f})" for k, v in res.items()))
+    results = {k: statistics.median(res[k] for res in per_round) for k in configs}
+    ratios = {k: statistics.median(res[k] / res[one] for res in per_round) for k in configs}
     results["1 worker x 1 env (Collector)"] = fps_of(
         Collector(functools.partial(collector_env, args.scenario, seed=0), policy,
                   frames_per_batch=fpb // n * 4, total_frames=args.frames // 4 + fpb // n * 4), fpb // n * 4)
@@ -179,11 +189,11 @@ def main() -> None:
             ray.shutdown()
         except ImportError:
             print("ray not installed: skipping RayCollector (pip install -e .[distributed])")
-    first = next(iter(results.values()))
+    first = results[one]
     print(f"collected frames/s, scenario={args.scenario}, CPU: {cpu_name()}, {os.cpu_count()} cores, "
-          f"torch threads 1:")
+          f"torch threads 1; median of {args.rounds} round(s), ratios taken within each round:")
     for k, v in results.items():
-        print(f"  {k:50s} {v:7.1f} fps   x{v / first:.2f} vs 1 worker x {n} envs")
+        print(f"  {k:50s} {v:7.1f} fps   x{ratios.get(k, v / first):.2f} vs 1 worker x {n} envs")
     if args.ceiling:
         one, two = two_process_ceiling(args.scenario)
         print(f"  machine ceiling: raw mj_step x 25, 1 process {one:7.1f} steps/s, 2 processes at once {two:7.1f} "
