@@ -29,6 +29,15 @@ steps executed it: such a folder trains BC (``algo.bc.dagger_paths``), never a c
     python recipes/collect_expert.py learner=assets/checkpoints/bc.pt expert_share=0.25 only_successful=false \
         first_episode=1000 episodes=1100 out_dir=data/dagger/round1
 
+Hand-over demonstrations (``learner=<actor checkpoint> handover=[low, high]``): the learner drives for ``k`` steps
+(drawn per episode in ``[low, high]``, seeded), then the expert takes over, plans afresh from the state the learner
+left (:class:`~pushavoid_trl.modules.dagger.HandoverPolicy`; without its lookahead, which rehearses from an episode's
+first state) and drives to the end. Only its steps are stored, each label the action it executed, so BC sees how
+the expert recovers from the learner's own drift (``algo.bc.dagger_paths``)::
+
+    python recipes/collect_expert.py learner=runs/bc/actor.pt handover=[20,300] seed=7000 episodes=80 \
+        scenarios=[single_flexible,multi_flexible,rigid,hybrid] out_dir=data/handover/lab80
+
 Noise-injected demonstrations (DART, Laskey et al. 2017; ``perturb_share=p``): the expert drives, but a seeded
 share ``p`` of its steps execute a uniformly random Cartesian primitive instead, and every step stores the
 expert's label. The expert stays in control (its waypoint tracking is closed-loop on the TCP, so a 1 cm nudge
@@ -42,6 +51,7 @@ at p = 0.2 lowered BC's validation harvest (docs/agents.md, "Session 8")::
 from __future__ import annotations
 
 import csv
+import dataclasses
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -61,7 +71,7 @@ from pushavoid_trl.envs.orchard.scenarios import MIXTURES, SCENARIOS
 from pushavoid_trl.evaluation.methods import checkpoint_env_options, load_actor
 from pushavoid_trl.evaluation.runner import episode_queue
 from pushavoid_trl.evaluation.seeding import seed_pipeline
-from pushavoid_trl.modules.dagger import ExpertLabelledPolicy
+from pushavoid_trl.modules.dagger import ExpertLabelledPolicy, HandoverPolicy
 from pushavoid_trl.modules.expert import BatchedExpert, ExpertConfig, PushAndGraspExpert
 from pushavoid_trl.modules.random_policy import RandomPolicy
 from pushavoid_trl.pipeline import REPLAY_EXCLUDED_KEYS
@@ -94,9 +104,17 @@ def check_config(cfg) -> None:
             raise ValueError(f"learner={str(cfg.learner)!r} is not an actor checkpoint file")
         if cfg.pipeline != "full":
             raise ValueError("learner: a DAgger round needs pipeline=full (the learner reads the 425-d observation)")
-        if cfg.only_successful:
+        if cfg.only_successful and not cfg.get("handover"):
             raise ValueError("learner: a DAgger round keeps every episode (its failures hold the states BC lacks); "
                              "pass only_successful=false")
+    if cfg.get("handover") is not None:
+        h = cfg.handover
+        if not cfg.get("learner"):
+            raise ValueError("handover: the learner drives until the hand-over; pass learner=<actor checkpoint>")
+        if not (OmegaConf.is_list(h) or isinstance(h, (list, tuple))) or len(h) != 2 \
+                or not all(isinstance(x, int) and not isinstance(x, bool) for x in h) or not 0 <= h[0] <= h[1]:
+            raise ValueError(f"handover must be [low, high], ints with 0 <= low <= high (the step the expert takes "
+                             f"over at), got {h!r}")
     if not 0.0 <= float(cfg.get("expert_share", 1.0)) <= 1.0:
         raise ValueError(f"expert_share must lie in [0, 1], got {cfg.expert_share!r}")
     perturb = cfg.get("perturb_share", 0.0)
@@ -184,10 +202,19 @@ def _single_env_episodes(cfg, expert_cfg, pending: list[tuple[int, str, int]]) -
                             other, share = load_actor(str(cfg.learner), envs[scenario])[0], float(cfg.expert_share)
                         else:
                             other, share = RandomPolicy("one_hot", n=6), 1.0 - float(cfg.perturb_share)
-                        expert = PushAndGraspExpert(envs[scenario], action_key="expert_index",
-                                                    pref_key="expert_action", config=expert_cfg)
-                        experts[scenario] = ExpertLabelledPolicy(expert, other, seed=int(cfg.seed),
-                                                                 expert_share=share)
+                        if cfg.get("handover") is not None:
+                            # the expert plans afresh at the hand-over; its lookahead rehearses from the episode's
+                            # first state, so it takes over without it
+                            expert = PushAndGraspExpert(envs[scenario], action_key="expert_index",
+                                                        pref_key="expert_action",
+                                                        config=dataclasses.replace(expert_cfg, lookahead=False))
+                            experts[scenario] = HandoverPolicy(expert, other, seed=int(cfg.seed),
+                                                               handover=tuple(int(x) for x in cfg.handover))
+                        else:
+                            expert = PushAndGraspExpert(envs[scenario], action_key="expert_index",
+                                                        pref_key="expert_action", config=expert_cfg)
+                            experts[scenario] = ExpertLabelledPolicy(expert, other, seed=int(cfg.seed),
+                                                                     expert_share=share)
                     else:
                         experts[scenario] = PushAndGraspExpert(envs[scenario], action_key="expert_index",
                                                                pref_key="action", config=expert_cfg)
@@ -197,7 +224,7 @@ def _single_env_episodes(cfg, expert_cfg, pending: list[tuple[int, str, int]]) -
                     experts[scenario] = PushAndGraspExpert(envs[scenario], config=expert_cfg)
             env, expert = envs[scenario], experts[scenario]
             _seed_episode(env, seed)
-            if isinstance(expert, ExpertLabelledPolicy):
+            if isinstance(expert, (ExpertLabelledPolicy, HandoverPolicy)):
                 expert.manual_seed(seed)  # per episode: a resumed round draws the same steps and perturbations
             with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
                 r = env.rollout(cfg.max_steps, expert, break_when_any_done=True)
@@ -275,15 +302,18 @@ def collect(cfg) -> dict:
         if new_log:
             writer.writeheader()
         bar = tqdm(total=cfg.episodes - first, initial=attempted,
-                   desc="DAgger round: learner drives, expert labels" if cfg.get("learner")
+                   desc="hand-over demonstrations: learner drives, expert takes over" if cfg.get("handover")
+                   else "DAgger round: learner drives, expert labels" if cfg.get("learner")
                    else "noise-injected expert demonstrations" if cfg.get("perturb_share", 0.0)
                    else "collecting expert demonstrations")
         for i, scenario, seed, r in episodes:
             harvested = bool(r["next", "info", "harvested"][-1])
-            if harvested or not cfg.only_successful:
-                if len(rb) + r.shape[0] > cfg.max_transitions:
+            # a hand-over episode's demonstrations are the expert's steps only
+            stored = r[r["expert_executed"]] if cfg.get("handover") is not None else r
+            if (harvested or not cfg.only_successful) and stored.shape[0]:
+                if len(rb) + stored.shape[0] > cfg.max_transitions:
                     raise RuntimeError(f"storage full ({len(rb)} of {cfg.max_transitions}); raise max_transitions")
-                rb.extend(select(r, cfg.store_keys, i, seed))
+                rb.extend(select(stored, cfg.store_keys, i, seed))
                 rb.dumps(buf_dir)
             successes += harvested
             attempted += 1

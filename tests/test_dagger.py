@@ -1,7 +1,9 @@
 """DAgger: the learner drives, the privileged expert labels every visited state, and BC clones demos + rounds.
 
 The mixture policy executes the expert on ``expert_share`` of the steps (seeded); a DAgger round stores the
-expert's label as ``action``; ``algo.bc.dagger_paths`` adds the rounds to BC's data and nothing else."""
+expert's label as ``action``; a hand-over collection lets the learner drive for a seeded number of steps and stores
+only the expert's steps after it takes over; ``algo.bc.dagger_paths`` adds the rounds to BC's data and nothing
+else."""
 from __future__ import annotations
 
 import importlib.util
@@ -15,7 +17,7 @@ from tensordict.nn import TensorDictModuleBase
 
 from pushavoid_trl.algorithms.ae_td3 import load_bc_buffer, load_expert_buffer
 from pushavoid_trl.algorithms.base import ConfigError
-from pushavoid_trl.modules.dagger import ExpertLabelledPolicy
+from pushavoid_trl.modules.dagger import ExpertLabelledPolicy, HandoverPolicy
 from pushavoid_trl.modules.random_policy import RandomPolicy
 from recipes.utils import validate_config
 from tests.toy_env import compose, toy_overrides
@@ -142,11 +144,78 @@ def test_one_hot_random_policy_draws_cartesian_steps_from_its_seed():
      ({"perturb_share": 0.2, "pipeline": "raw"}, "perturb_share: .*pipeline=full"),
      ({"learner": "no/such/actor.pt"}, "learner='no/such/actor.pt'"),
      ({"learner": str(BC_ACTOR), "only_successful": True}, "only_successful=false"),
-     ({"learner": str(BC_ACTOR), "pipeline": "raw"}, "pipeline=full")],
+     ({"learner": str(BC_ACTOR), "pipeline": "raw"}, "pipeline=full"),
+     ({"handover": [10, 20]}, "handover: .*learner="),
+     ({"learner": str(BC_ACTOR), "handover": [20, 10]}, r"handover must be \[low, high\]"),
+     ({"learner": str(BC_ACTOR), "handover": [10]}, r"handover must be \[low, high\]")],
 )
 def test_bad_dagger_round_config_is_named(tmp_path, over, match):
     with pytest.raises(ValueError, match=match):
         collect_expert.check_config(_collect_cfg(tmp_path, "bad", **over))
+
+
+class _Expert(_Writes):
+    """Writes +1 labels and counts how often it was told to plan afresh."""
+
+    def __init__(self) -> None:
+        super().__init__("expert_action", 1.0)
+        self.starts = 0
+
+    def start_over(self) -> None:
+        self.starts += 1
+
+
+def _handover_steps(policy: HandoverPolicy, steps: int) -> TensorDict:
+    return torch.stack([policy(TensorDict({"observation": torch.zeros(1, 3)}, batch_size=[1])) for _ in range(steps)])
+
+
+def test_handover_lets_the_learner_drive_then_the_expert_plan_afresh_and_drive_to_the_end():
+    expert = _Expert()
+    policy = HandoverPolicy(expert, _Writes("action", -1.0), handover=(3, 12), seed=5)
+    k = policy.handover_step
+    assert 3 <= k <= 12
+    td = _handover_steps(policy, 20)[:, 0]
+    executed = td["expert_executed"]
+    assert not executed[:k].any() and executed[k:].all()
+    assert (td["action"][:k] == -1).all() and (td["action"][k:] == 1).all()
+    assert torch.equal(td["expert_action"], td["action"])  # before the hand-over the "label" is the learner's own
+    assert expert.starts == 1  # planned afresh once, at the hand-over
+    draws = set()
+    for seed in range(40):
+        policy.manual_seed(seed)  # a new episode: its own hand-over step, reproducible from the seed
+        drawn = policy.handover_step
+        draws.add(drawn)
+        policy.manual_seed(seed)
+        assert policy.handover_step == drawn
+    assert draws <= set(range(3, 13)) and len(draws) > 5
+    again = HandoverPolicy(_Expert(), _Writes("action", -1.0), handover=(3, 12), seed=5)
+    assert again.handover_step == k
+
+
+@pytest.mark.parametrize("handover", [(5, 2), (-1, 3), (2,), (1.5, 3)])
+def test_bad_handover_range_is_named(handover):
+    with pytest.raises(ValueError, match="handover must be two ints"):
+        HandoverPolicy(_Expert(), _Writes("action", -1.0), handover=handover, seed=0)
+
+
+def test_an_expert_with_its_lookahead_on_cannot_take_over():
+    from types import SimpleNamespace
+
+    expert = _Expert()
+    expert.cfg = SimpleNamespace(lookahead=True)
+    with pytest.raises(ValueError, match="lookahead=False"):
+        HandoverPolicy(expert, _Writes("action", -1.0), handover=(1, 2), seed=0)
+
+
+def test_handover_collection_stores_only_the_experts_steps_from_the_state_the_learner_left(tmp_path):
+    collect_expert.collect(_collect_cfg(tmp_path, "expert", expert={"lookahead": False}))
+    collect_expert.collect(_collect_cfg(tmp_path, "handover", learner=str(TD3_ACTOR), handover=[8, 8]))
+    expert, handover = (_stored(tmp_path, n) for n in ("expert", "handover"))
+    assert len(handover) == 25 - 8 and handover["expert_executed"].all()
+    # the learner drove the first 8 steps elsewhere: the expert took over from another state than its own step 8
+    assert not torch.equal(handover["observation"][0], expert["observation"][8])
+    a = handover["action"]  # what the expert executed, its graded preference with +1 on its choice
+    assert ((a == 1).sum(-1) == 1).all() and (a.argmax(-1) == handover["expert_index"].reshape(-1)).all()
 
 
 def _folder(path: Path, n: int, width: int = 16) -> Path:

@@ -17,7 +17,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 
-__all__ = ["ExpertLabelledPolicy"]
+__all__ = ["ExpertLabelledPolicy", "HandoverPolicy"]
 
 
 class ExpertLabelledPolicy(TensorDictModuleBase):
@@ -74,4 +74,78 @@ class ExpertLabelledPolicy(TensorDictModuleBase):
         action = td.get(self.action_key)
         td.set(self.action_key, torch.where(executed.unsqueeze(-1), label.to(action.dtype), action))
         td.set(self.executed_key, executed)
+        return td
+
+
+class HandoverPolicy(TensorDictModuleBase):
+    """The learner drives for the first ``k`` steps of an episode, then the expert takes over, plans afresh from
+    the state the learner left, and drives to the end; only the expert's steps are its demonstrations.
+
+    Why: learner-driven DAgger labelled the learner's states with a waypoint follower whose hidden state (waypoint
+    index, stall counters) the learner had made stale (docs/agents.md, "Session 4"). An expert that takes over
+    plans from the current pose, so each of its labels is the action it executes from a state the learner drove
+    to, and BC sees how to recover from the learner's own drift. ``k`` is drawn per episode, uniformly in
+    ``[low, high]``, from a generator that :meth:`manual_seed` restarts, so a collection is reproducible.
+
+    Args:
+        expert: a :class:`~pushavoid_trl.modules.expert.PushAndGraspExpert` writing its preference vector at
+            ``label_key``; its lookahead must be off (it rehearses from the episode's first state, not from the
+            hand-over).
+        learner: the actor; writes its preference vector at ``action_key``.
+
+    Keyword Args:
+        handover: ``(low, high)``, the range of ``k``, ints with ``0 <= low <= high``.
+        seed: seeds the draw of ``k``.
+        action_key, label_key, executed_key: as for :class:`ExpertLabelledPolicy`; before the hand-over the label
+            is the learner's own action and ``executed_key`` is False (such steps are not demonstrations).
+    """
+
+    def __init__(
+        self,
+        expert: TensorDictModuleBase,
+        learner: TensorDictModuleBase,
+        *,
+        handover: tuple[int, int],
+        seed: int,
+        action_key: NestedKey = "action",
+        label_key: NestedKey = "expert_action",
+        executed_key: NestedKey = "expert_executed",
+    ) -> None:
+        super().__init__()
+        pair = tuple(handover) if isinstance(handover, (list, tuple)) else ()
+        if not (len(pair) == 2 and all(isinstance(x, int) and not isinstance(x, bool) for x in pair)
+                and 0 <= pair[0] <= pair[1]):
+            raise ValueError(f"handover must be two ints (low, high) with 0 <= low <= high, got {handover!r}")
+        if getattr(getattr(expert, "cfg", None), "lookahead", False):
+            raise ValueError("HandoverPolicy: the expert's lookahead rehearses from the episode's first state; pass "
+                             "an expert with ExpertConfig(lookahead=False)")
+        self.expert, self.learner = expert, learner
+        self.low, self.high = pair
+        self.action_key, self.label_key, self.executed_key = action_key, label_key, executed_key
+        self.generator = torch.Generator()
+        self.in_keys = list(dict.fromkeys([*expert.in_keys, *learner.in_keys]))
+        self.out_keys = [action_key, label_key, executed_key]
+        self.manual_seed(seed)
+
+    def manual_seed(self, seed: int) -> None:
+        """A new episode: draw its hand-over step from ``seed``."""
+        self.generator.manual_seed(int(seed))
+        self.handover_step = int(torch.randint(self.low, self.high + 1, (), generator=self.generator))
+        self._t = 0
+
+    def forward(self, td: TensorDictBase) -> TensorDictBase:
+        if td.batch_size.numel() != 1:
+            raise ValueError(f"HandoverPolicy drives one env; got batch size {tuple(td.batch_size)}")
+        if self._t < self.handover_step:
+            self.learner(td)
+            td.set(self.label_key, td.get(self.action_key).clone())
+            executed = False
+        else:
+            if self._t == self.handover_step:
+                self.expert.start_over()  # plan from here, as at an episode's first step
+            self.expert(td)
+            td.set(self.action_key, td.get(self.label_key).clone())  # float32, as the learner's
+            executed = True
+        self._t += 1
+        td.set(self.executed_key, torch.full(td.batch_size, executed, dtype=torch.bool))
         return td

@@ -633,6 +633,12 @@ class PushAndGraspExpert(TensorDictModuleBase):
         self._place = None
         self._planned = False
 
+    def start_over(self) -> None:
+        """Forget this episode's plan and progress: the next action plans afresh from the state the env is in (a
+        hand-over from another policy, :class:`~pushavoid_trl.modules.dagger.HandoverPolicy`)."""
+        self._reset_episode()
+        self._last_phase = None
+
     def _greedy(self, error: np.ndarray) -> int:
         """The primitive along the largest error axis; remembers the error for the preference ranking."""
         self._last_err = np.asarray(error, dtype=np.float64).copy()

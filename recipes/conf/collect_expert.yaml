@@ -33,6 +33,10 @@ store_keys:                       # stored keys ("a/b" = nested); pipeline.REPLA
   - next/truncated
 learner: null                     # an actor checkpoint: a DAgger round (the learner drives, the expert labels;
                                   # the stored action is the expert's label; needs only_successful=false)
+handover: null                    # [low, high] with learner: hand-over demos, the learner drives for k steps (k drawn
+                                  # per episode in [low, high]), then the expert takes over, plans afresh (without
+                                  # its lookahead) and drives to the end; only its steps are stored (BC data:
+                                  # algo.bc.dagger_paths; only_successful applies)
 expert_share: 1.0                 # DAgger's beta: share of steps that execute the expert's action (learner only)
 perturb_share: 0.0                # DART: share of the expert's steps that execute a random Cartesian primitive
                                   # instead; every step stores the expert's label (BC data: algo.bc.dagger_paths)
