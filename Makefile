@@ -31,7 +31,8 @@ pilot: setup
 	$(PY) -m pushavoid_trl.run $(ARGS)
 
 # Two test processes (pytest-xdist), one torch thread each: the suite's cost is spread over many tests of a few to
-# 50 s, so two workers on a 2-core machine take ~6.7 min where one took ~18 (docs/testing.md).
+# 50 s, so two workers share it evenly (401 s on a 2-core AMD EPYC; one worker took 1049-1104 s on a slower day
+# there: docs/testing.md).
 test: setup
 	OMP_NUM_THREADS=1 $(PY) -m pytest -q -n 2 tests
 
