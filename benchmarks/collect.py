@@ -26,12 +26,12 @@ import time
 
 import torch
 from torchrl.collectors import Collector, MultiAsyncCollector, MultiSyncCollector
+from torchrl.envs import TransformedEnv
 
 import pushavoid_trl
 from pushavoid_trl.modules.random_policy import RandomPolicy
 from pushavoid_trl.pipeline import ROLLOUT_EXCLUDED_KEYS
 from pushavoid_trl.transforms import ExcludeSubtrees
-from torchrl.envs import TransformedEnv
 
 
 def collector_env(scenario: str, seed: int, num_envs: int = 1):
@@ -195,9 +195,9 @@ def main() -> None:
     for k, v in results.items():
         print(f"  {k:50s} {v:7.1f} fps   x{ratios.get(k, v / first):.2f} vs 1 worker x {n} envs")
     if args.ceiling:
-        one, two = two_process_ceiling(args.scenario)
-        print(f"  machine ceiling: raw mj_step x 25, 1 process {one:7.1f} steps/s, 2 processes at once {two:7.1f} "
-              f"steps/s in all = x{two / one:.2f}")
+        alone, together = two_process_ceiling(args.scenario)
+        print(f"  machine ceiling: raw mj_step x 25, 1 process {alone:7.1f} steps/s, 2 processes at once "
+              f"{together:7.1f} steps/s in all = x{together / alone:.2f}")
     if not args.no_profile:
         profile_stages(args.scenario, 100)
 

@@ -71,7 +71,7 @@ from pushavoid_trl.envs.orchard.scenarios import MIXTURES, SCENARIOS
 from pushavoid_trl.evaluation.methods import checkpoint_env_options, load_actor
 from pushavoid_trl.evaluation.runner import episode_queue
 from pushavoid_trl.evaluation.seeding import seed_pipeline
-from pushavoid_trl.modules.dagger import ExpertLabelledPolicy, HandoverPolicy
+from pushavoid_trl.modules.dagger import ExpertLabelledPolicy, HandoverPolicy, check_handover
 from pushavoid_trl.modules.expert import BatchedExpert, ExpertConfig, PushAndGraspExpert
 from pushavoid_trl.modules.random_policy import RandomPolicy
 from pushavoid_trl.pipeline import REPLAY_EXCLUDED_KEYS
@@ -108,13 +108,9 @@ def check_config(cfg) -> None:
             raise ValueError("learner: a DAgger round keeps every episode (its failures hold the states BC lacks); "
                              "pass only_successful=false")
     if cfg.get("handover") is not None:
-        h = cfg.handover
         if not cfg.get("learner"):
             raise ValueError("handover: the learner drives until the hand-over; pass learner=<actor checkpoint>")
-        if not (OmegaConf.is_list(h) or isinstance(h, (list, tuple))) or len(h) != 2 \
-                or not all(isinstance(x, int) and not isinstance(x, bool) for x in h) or not 0 <= h[0] <= h[1]:
-            raise ValueError(f"handover must be [low, high], ints with 0 <= low <= high (the step the expert takes "
-                             f"over at), got {h!r}")
+        check_handover(cfg.handover)
     if not 0.0 <= float(cfg.get("expert_share", 1.0)) <= 1.0:
         raise ValueError(f"expert_share must lie in [0, 1], got {cfg.expert_share!r}")
     perturb = cfg.get("perturb_share", 0.0)
@@ -209,7 +205,7 @@ def _single_env_episodes(cfg, expert_cfg, pending: list[tuple[int, str, int]]) -
                                                         pref_key="expert_action",
                                                         config=dataclasses.replace(expert_cfg, lookahead=False))
                             experts[scenario] = HandoverPolicy(expert, other, seed=int(cfg.seed),
-                                                               handover=tuple(int(x) for x in cfg.handover))
+                                                               handover=check_handover(cfg.handover))
                         else:
                             expert = PushAndGraspExpert(envs[scenario], action_key="expert_index",
                                                         pref_key="expert_action", config=expert_cfg)

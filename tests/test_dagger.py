@@ -194,7 +194,7 @@ def test_handover_lets_the_learner_drive_then_the_expert_plan_afresh_and_drive_t
 
 @pytest.mark.parametrize("handover", [(5, 2), (-1, 3), (2,), (1.5, 3)])
 def test_bad_handover_range_is_named(handover):
-    with pytest.raises(ValueError, match="handover must be two ints"):
+    with pytest.raises(ValueError, match=r"handover must be \[low, high\], two ints with 0 <= low <= high"):
         HandoverPolicy(_Expert(), _Writes("action", -1.0), handover=handover, seed=0)
 
 

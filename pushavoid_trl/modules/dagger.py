@@ -12,12 +12,14 @@ ships a DAgger mixture policy, hence this module.
 """
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 
-__all__ = ["ExpertLabelledPolicy", "HandoverPolicy"]
+__all__ = ["ExpertLabelledPolicy", "HandoverPolicy", "check_handover"]
 
 
 class ExpertLabelledPolicy(TensorDictModuleBase):
@@ -77,6 +79,17 @@ class ExpertLabelledPolicy(TensorDictModuleBase):
         return td
 
 
+def check_handover(handover) -> tuple[int, int]:
+    """``(low, high)``, the range a hand-over step is drawn from; anything but two ints with ``0 <= low <= high``
+    is named (the recipe's config check and :class:`HandoverPolicy` share this)."""
+    pair = tuple(handover) if isinstance(handover, Sequence) and not isinstance(handover, str) else ()
+    if not (len(pair) == 2 and all(isinstance(x, int) and not isinstance(x, bool) for x in pair)
+            and 0 <= pair[0] <= pair[1]):
+        raise ValueError(f"handover must be [low, high], two ints with 0 <= low <= high (the step the expert takes "
+                         f"over at), got {handover!r}")
+    return pair
+
+
 class HandoverPolicy(TensorDictModuleBase):
     """The learner drives for the first ``k`` steps of an episode, then the expert takes over, plans afresh from
     the state the learner left, and drives to the end; only the expert's steps are its demonstrations.
@@ -112,15 +125,11 @@ class HandoverPolicy(TensorDictModuleBase):
         executed_key: NestedKey = "expert_executed",
     ) -> None:
         super().__init__()
-        pair = tuple(handover) if isinstance(handover, (list, tuple)) else ()
-        if not (len(pair) == 2 and all(isinstance(x, int) and not isinstance(x, bool) for x in pair)
-                and 0 <= pair[0] <= pair[1]):
-            raise ValueError(f"handover must be two ints (low, high) with 0 <= low <= high, got {handover!r}")
+        self.low, self.high = check_handover(handover)
         if getattr(getattr(expert, "cfg", None), "lookahead", False):
             raise ValueError("HandoverPolicy: the expert's lookahead rehearses from the episode's first state; pass "
                              "an expert with ExpertConfig(lookahead=False)")
         self.expert, self.learner = expert, learner
-        self.low, self.high = pair
         self.action_key, self.label_key, self.executed_key = action_key, label_key, executed_key
         self.generator = torch.Generator()
         self.in_keys = list(dict.fromkeys([*expert.in_keys, *learner.in_keys]))
