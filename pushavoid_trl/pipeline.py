@@ -33,6 +33,7 @@ def make_env(
     action: Literal["preference", "index"] = "preference",
     shield_options: dict | None = None,
     mask_gripper_noops: bool = True,
+    gripper_mask: dict | None = None,
     max_steps: int = 600,
     num_envs: int | None = None,
     primitive_history: int = 1,
@@ -50,7 +51,7 @@ def make_env(
     unshielded baselines. With the shield on, ``mask_gripper_noops`` (default) also masks 'open' on an open
     gripper, 'close' on a closed one and either once the fingers stall
     (:class:`~pushavoid_trl.transforms.gripper_mask.GripperNoOpMask`: a deterministic actor that picks a no-op
-    never leaves that state). ``noise`` / ``map_cfg`` / ``render_cfg`` configure perception
+    never leaves that state; ``gripper_mask`` takes its keywords, e.g. ``{"open_patience": 12}``). ``noise`` / ``map_cfg`` / ``render_cfg`` configure perception
     (``SegmenterNoise.off()`` for exact classes); every other keyword goes to the env and an unknown one
     raises there. The segmenter and the map are seeded from ``seed``.
 
@@ -85,7 +86,7 @@ def make_env(
         env.append_transform(t)
     env.append_transform(make_orchard_shield(enabled=shield, action_mode=action, **(shield_options or {})))
     if shield and mask_gripper_noops:  # read by the shield's argmax (and ActionMask) at the next step
-        env.append_transform(GripperNoOpMask())
+        env.append_transform(GripperNoOpMask(**(gripper_mask or {})))
     if action == "index" and shield:
         env.append_transform(ActionMask())
     env.append_transform(PreviousPrimitive())  # the step's executed primitive, one-hot (read by actors that want it)

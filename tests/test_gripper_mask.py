@@ -37,7 +37,7 @@ def test_the_last_feasible_primitive_is_never_masked():
 
 
 def test_a_command_that_moves_nothing_is_masked_after_patience_executions_until_the_fingers_move():
-    t = GripperNoOpMask(patience=3)
+    t = GripperNoOpMask(patience=3, open_patience=None)  # None: open shares patience
     prev = t._reset(None, _td([0.23]))  # fingers held open at 0.23 by a branch
     masked = []
     for _ in range(4):
@@ -47,6 +47,17 @@ def test_a_command_that_moves_nothing_is_masked_after_patience_executions_until_
     assert masked == [False, False, True, True]
     nxt = t._step(prev, _td([0.40], executed=[4]))  # the branch lets go: the closure moves
     assert nxt["action_mask"][0, OPEN] and nxt["shield", "gripper_stall"][0, :2].tolist() == [0.0, 0.0]
+
+
+def test_open_patience_masks_a_held_open_sooner_and_leaves_close_its_own_patience():
+    t = GripperNoOpMask(patience=3, open_patience=1)
+    prev = t._reset(None, _td([0.14, 0.40]))  # env 0: fingers held by a branch; env 1: closed on the fruit
+    nxt = t._step(prev, _td([0.14, 0.40], executed=[OPEN, CLOSE]))
+    assert not nxt["action_mask"][0, OPEN] and nxt["action_mask"][1, CLOSE]  # one stalled open is enough
+    for _ in range(2):
+        nxt = t._step(nxt, _td([0.14, 0.40], executed=[4, CLOSE]))
+    assert not nxt["action_mask"][1, CLOSE]  # close keeps patience=3
+    assert GripperNoOpMask(patience=5, open_patience=None).open_patience == 5  # None: the shared patience
 
 
 def test_a_partial_reset_clears_only_the_reset_envs_stall():
@@ -60,7 +71,8 @@ def test_a_partial_reset_clears_only_the_reset_envs_stall():
 
 
 @pytest.mark.parametrize(("kwargs", "name"), [({"open_below": 0.9, "closed_above": 0.5}, "open_below"),
-                                               ({"patience": 0}, "patience"), ({"stall_tol": -1.0}, "stall_tol")])
+                                               ({"patience": 0}, "patience"), ({"stall_tol": -1.0}, "stall_tol"),
+                                               ({"open_patience": 0}, "open_patience")])
 def test_bad_settings_are_named(kwargs, name):
     with pytest.raises(ValueError, match=name):
         GripperNoOpMask(**kwargs)
@@ -72,18 +84,20 @@ def test_nan_closure_is_named():
 
 
 def test_the_expert_through_the_pipeline_is_the_same_with_and_without_the_mask():
-    """The expert never commands a no-op, so the mask changes nothing it does (the demos stay valid)."""
+    """The expert never commands a no-op, so the mask changes nothing it does (the demos stay valid). Seed 600
+    holds its fingers open on a branch for two 'open's in a row, as many as ``open_patience`` lets pass."""
     import pushavoid_trl
     from pushavoid_trl.modules.expert import PushAndGraspExpert
 
     runs = []
     for on in (True, False):
-        env = pushavoid_trl.make_env("single_flexible", seed=0, max_steps=400, mask_gripper_noops=on)
+        env = pushavoid_trl.make_env("single_flexible", seed=600, max_steps=400, mask_gripper_noops=on)
         expert = PushAndGraspExpert(env, action_key="expert_index", pref_key="action")
         with torch.no_grad():
             runs.append(env.rollout(400, expert, break_when_any_done=True))
         env.close()
     with_mask, without = runs
     assert bool(with_mask["next", "info", "harvested"][-1])
+    assert with_mask["next", "shield", "gripper_stall"][:, 0].max() == GripperNoOpMask().open_patience == 2
     assert torch.equal(with_mask["next", "shield", "action_index"], without["next", "shield", "action_index"])
     assert torch.equal(with_mask["next", "observation"], without["next", "observation"])

@@ -7,8 +7,13 @@ the fingers at rest at closure 0.084 and 0.231 (held by branches), where 'open' 
 masked, seed 1000006 then closed on a branch for 412 steps. The expert never commands these: over the 600
 demos (163,201 steps) 'open' only at closure > 0.1, 'close' only below 0.85, and a command whose fingers do not
 move at most 11 times in a row (its grip-stall and re-grasp rules), so with ``patience=12`` masking removes
-nothing it does. This is invalid-action masking (Huang & Ontanon 2022), beside the shield's safety mask: one more transform that ANDs into
-``action_mask`` and leaves the rest of the shield alone. It never masks the last feasible primitive: with
+nothing it does. A held 'open' gets less: since session 13 the expert waits one step on fingers a branch holds
+(its 320 lookahead lab demos repeat a stalled 'open' at most twice, ``benchmarks/gripper_noop_mask.py --demos``),
+while the committed BC actor repeated it 14-20 times with a branch in the opening cage, a branch in the cage for
+1 s (severe) in 11 of its 21 harmful validation harvests. ``open_patience=2`` masks it after the expert's two:
+16 of 76 harvests harmful instead of 21 of 75 (docs/shield.md). This is invalid-action masking (Huang & Ontanon
+2022), beside the shield's safety mask: one more transform that ANDs into ``action_mask`` and leaves the rest of
+the shield alone. It never masks the last feasible primitive: with
 everything else masked, the no-op (which is at least harmless) stays.
 """
 from __future__ import annotations
@@ -43,6 +48,8 @@ class GripperNoOpMask(Transform):
         closed_above: defaults to 0.95 (closed on nothing).
         patience: stalled executions of one command before it is masked. Defaults to 12.
         stall_tol: closure change that counts as moving. Defaults to 0.01.
+        open_patience: the same count for 'open' alone (None: ``patience``). Defaults to 2, the most the expert
+            repeats a held 'open' (see the module docstring).
         gripper_key: the closure ``(..., 1)``; mask_key: ``(..., 8)`` bool; index_key: the primitive executed
             this step (``MaskedArgmax``'s); stall_key: ``(..., 3)`` float, [open count, close count, reference].
     """
@@ -53,6 +60,7 @@ class GripperNoOpMask(Transform):
         closed_above: float = 0.95,
         patience: int = 12,
         stall_tol: float = 0.01,
+        open_patience: int | None = 2,
         *,
         gripper_key: NestedKey = ("gripper", "state"),
         mask_key: NestedKey = "action_mask",
@@ -64,11 +72,15 @@ class GripperNoOpMask(Transform):
                              f"{open_below}, closed_above={closed_above}")
         if isinstance(patience, bool) or not isinstance(patience, int) or patience < 1:
             raise ValueError(f"GripperNoOpMask: patience must be a positive int, got {patience!r}")
+        if open_patience is not None and (isinstance(open_patience, bool) or not isinstance(open_patience, int)
+                                          or open_patience < 1):
+            raise ValueError(f"GripperNoOpMask: open_patience must be a positive int or None, got {open_patience!r}")
         if not stall_tol >= 0.0:
             raise ValueError(f"GripperNoOpMask: stall_tol must be >= 0, got {stall_tol}")
         super().__init__(in_keys=[gripper_key, mask_key, index_key], out_keys=[mask_key, stall_key])
         self.open_below, self.closed_above = float(open_below), float(closed_above)
         self.patience, self.stall_tol = patience, float(stall_tol)
+        self.open_patience = patience if open_patience is None else open_patience
         self.gripper_key, self.mask_key, self.index_key, self.stall_key = gripper_key, mask_key, index_key, stall_key
 
     def _closure(self, td: TensorDictBase, mask: torch.Tensor) -> torch.Tensor:
@@ -103,7 +115,7 @@ class GripperNoOpMask(Transform):
             counts = torch.where(moved, torch.zeros_like(counts), counts)
             stall = torch.cat([counts, torch.where(moved, closure, ref)], -1)
         noop = torch.zeros_like(mask)
-        noop[..., OPEN] = (closure[..., 0] <= self.open_below) | (stall[..., 0] >= self.patience)
+        noop[..., OPEN] = (closure[..., 0] <= self.open_below) | (stall[..., 0] >= self.open_patience)
         noop[..., CLOSE] = (closure[..., 0] >= self.closed_above) | (stall[..., 1] >= self.patience)
         reduced = mask & ~noop
         keep = reduced.any(-1, keepdim=True)  # never leave nothing feasible: the fallback stays the shield's
@@ -141,4 +153,4 @@ class GripperNoOpMask(Transform):
 
     def __repr__(self) -> str:
         return (f"{type(self).__name__}(open_below={self.open_below}, closed_above={self.closed_above}, "
-                f"patience={self.patience}, stall_tol={self.stall_tol})")
+                f"patience={self.patience}, open_patience={self.open_patience}, stall_tol={self.stall_tol})")
