@@ -10,7 +10,7 @@ move at most 11 times in a row (its grip-stall and re-grasp rules), so with ``pa
 nothing it does. A held 'open' gets less: since session 13 the expert waits one step on fingers a branch holds
 (its 320 lookahead lab demos repeat a stalled 'open' at most twice, ``benchmarks/gripper_noop_mask.py --demos``),
 while the committed BC actor repeated it 14-20 times with a branch in the opening cage, a branch in the cage for
-1 s (severe) in 11 of its 21 harmful validation harvests. ``open_patience=2`` masks it after the expert's two:
+1 s (severe) in 10 of its 21 harmful validation harvests. ``open_patience=2`` masks it after the expert's two:
 16 of 76 harvests harmful instead of 21 of 75 (docs/shield.md). This is invalid-action masking (Huang & Ontanon
 2022), beside the shield's safety mask: one more transform that ANDs into ``action_mask`` and leaves the rest of
 the shield alone. It never masks the last feasible primitive: with
