@@ -51,22 +51,30 @@ def cycle_kind(names: list[str]) -> str:
     return "wander"
 
 
+def rerun_steps(method: str, scenario: str, seed: int, checkpoint: str, max_steps: int, **options):
+    """Rerun one evaluation trial on one env (``orchard_episode``'s seeding), deterministically: yields
+    ``(env, next)`` after every step, until done or ``max_steps``. ``options`` go to ``make_method_env``."""
+    env = make_method_env(method, scenario, seed, **{**checkpoint_env_options(checkpoint), **options})
+    policy = load_policy(method, env=env, checkpoint=checkpoint, seed=seed)
+    try:
+        with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+            seed_pipeline(env, seed, scene=False)
+            td = env.reset()
+            for _ in range(max_steps):
+                td = env.step(policy(td))
+                yield env, td["next"]
+                if bool(td["next", "done"].any()):
+                    break
+                td = step_mdp(td)
+    finally:
+        env.close()
+
+
 def trace(method: str, scenario: str, seed: int, checkpoint: str, max_steps: int) -> dict:
     """One episode, one env: the final TCP in the approach frame (cm), the phase, the tail's primitives."""
-    env = make_method_env(method, scenario, seed, **checkpoint_env_options(checkpoint))
-    policy = load_policy(method, env=env, checkpoint=checkpoint, seed=seed)
     executed = []
-    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
-        seed_pipeline(env, seed, scene=False)
-        td = env.reset()
-        for _ in range(max_steps):
-            td = env.step(policy(td))
-            nxt = td["next"]
-            executed.append(PRIMITIVE_NAMES[int(nxt["shield", "action_index"].reshape(()))])
-            if bool(nxt["done"].any()):
-                break
-            td = step_mdp(td)
-    env.close()
+    for _, nxt in rerun_steps(method, scenario, seed, checkpoint, max_steps):
+        executed.append(PRIMITIVE_NAMES[int(nxt["shield", "action_index"].reshape(()))])
     tcp = nxt["arm", "ee_pos"].reshape(3).double().numpy()
     fruit = nxt["info", "fruit_pos"].reshape(3).double().numpy()
     h, lat, _ = approach_frame(fruit)

@@ -6,10 +6,10 @@ perception noise reseeded by ``seed_pipeline``), once with the mask (``make_env(
 default) and once without, and prints per condition: harvests, harmful collisions, mean length, and the longest
 run of one gripper primitive executed in a row (the no-op fixed point the mask breaks).
 
-``--demos FOLDER`` instead counts, in a ``recipes/collect_expert.py`` folder (full pipeline), the runs of 'open' and
-of 'close' that the expert executed in a row without moving the fingers (the closure within ``stall_tol`` of where
-the run began, the transform's own rule): the longest is the least ``patience`` / ``open_patience`` that masks
-nothing the expert does.
+``--demos FOLDER`` instead replays the default ``GripperNoOpMask`` over a ``recipes/collect_expert.py`` folder (full
+pipeline: stored closures and executed primitives) and counts, per episode, the largest stall count its counter
+reaches for 'open' and for 'close': at or below ``open_patience`` / ``patience``, the mask removes nothing the
+expert does.
 
 Run: ``MUJOCO_GL=egl OMP_NUM_THREADS=1 .venv/bin/python benchmarks/gripper_noop_mask.py
 --checkpoint assets/checkpoints/bc.pt --episodes 10``, or ``... --demos data/expert/s17/lab320``
@@ -27,6 +27,7 @@ import pushavoid_trl
 from pushavoid_trl.evaluation.methods import checkpoint_env_options, load_actor
 from pushavoid_trl.evaluation.seeding import seed_pipeline
 from pushavoid_trl.kinematics import CLOSE, OPEN
+from pushavoid_trl.transforms.gripper_mask import GripperNoOpMask
 from pushavoid_trl.transforms.perception import PROPRIO_SLOTS
 
 HELD_OUT = 1000003  # recipes/conf/config.yaml eval.seed_offset
@@ -41,35 +42,34 @@ def longest_gripper_run(index: torch.Tensor) -> int:
     return best
 
 
-def stalled_runs(folder: Path, stall_tol: float = 0.01) -> dict[int, Counter]:
-    """{OPEN: Counter(run length -> runs), CLOSE: ...}: the expert's executed gripper commands that moved nothing."""
+def largest_stall_counts(folder: Path, mask: GripperNoOpMask) -> dict[int, Counter]:
+    """{OPEN: Counter(count -> episodes), CLOSE: ...}: per demo episode, the largest stall count that ``mask``'s own
+    counter (``shield/gripper_stall``) reaches, replayed over the stored closures and executed primitives. A
+    command is masked once its count is at ``patience`` before it runs, so a largest count at or below it means
+    the mask removed nothing the expert did."""
+    from tensordict import TensorDict
+
     from pushavoid_trl.algorithms.ae_td3 import read_buffer_folder
 
     td = read_buffer_folder(folder, "--demos")
     grip = 400 + PROPRIO_SLOTS["gripper"].start  # observation = gaussian_obs (400) + proprio (docs/interfaces.md)
     executed = torch.where(td["action_mask"], td["action"], torch.full_like(td["action"], -torch.inf)).argmax(-1)
-    closure, closure_next = td["observation"][:, grip].tolist(), td["next", "observation"][:, grip].tolist()
-    episode = td["episode"].reshape(-1).tolist()
-    runs: dict[int, Counter] = {OPEN: Counter(), CLOSE: Counter()}
-    for cmd in (OPEN, CLOSE):
-        count, ref = 0, None
-        for t, a in enumerate(executed.tolist()):
-            if t and episode[t] != episode[t - 1] or a != cmd:  # a new episode or another primitive ends a run
-                if count:
-                    runs[cmd][count] += 1
-                count, ref = 0, None
-            if a != cmd:
-                continue
-            ref = closure[t] if ref is None else ref
-            if abs(closure_next[t] - ref) < stall_tol:
-                count += 1
-            else:  # the fingers moved: the run starts again from here
-                if count:
-                    runs[cmd][count] += 1
-                count, ref = 0, closure_next[t]
-        if count:
-            runs[cmd][count] += 1
-    return runs
+    closure, closure_next = td["observation"][:, grip:grip + 1], td["next", "observation"][:, grip:grip + 1]
+    episode = td["episode"].reshape(-1)
+    feasible = torch.ones(1, 8, dtype=torch.bool)
+    out: dict[int, Counter] = {OPEN: Counter(), CLOSE: Counter()}
+    for e in episode.unique().tolist():
+        rows = (episode == e).nonzero().reshape(-1).tolist()  # an episode's rows are stored whole, in step order
+        prev = mask._reset(None, TensorDict({("gripper", "state"): closure[rows[0]][None], "action_mask": feasible},
+                                            batch_size=[1]))
+        best = torch.zeros(2)
+        for t in rows:
+            prev = mask._step(prev, TensorDict({("gripper", "state"): closure_next[t][None], "action_mask": feasible,
+                                                ("shield", "action_index"): executed[t].reshape(1, 1)}, batch_size=[1]))
+            best = torch.maximum(best, prev["shield", "gripper_stall"][0, :2])
+        out[OPEN][int(best[0])] += 1
+        out[CLOSE][int(best[1])] += 1
+    return out
 
 
 def main() -> None:
@@ -83,13 +83,14 @@ def main() -> None:
     a = p.parse_args()
     torch.set_num_threads(1)
     if a.demos is not None:
-        runs = stalled_runs(a.demos)
-        print(f"{a.demos}: runs of one gripper command executed without moving the fingers")
-        print("| command | runs (length: count) | longest |")
-        print("|---|---|---|")
-        for cmd, name in ((OPEN, "open"), (CLOSE, "close")):
-            hist = ", ".join(f"{k}: {v}" for k, v in sorted(runs[cmd].items())) or "none"
-            print(f"| {name} | {hist} | {max(runs[cmd], default=0)} |")
+        mask = GripperNoOpMask()
+        counts = largest_stall_counts(a.demos, mask)
+        print(f"{a.demos}: per episode, the largest stall count of {mask!r} over the expert's steps")
+        print("| command | episodes (largest count: episodes) | largest | patience |")
+        print("|---|---|---|---|")
+        for cmd, name, patience in ((OPEN, "open", mask.open_patience), (CLOSE, "close", mask.patience)):
+            hist = ", ".join(f"{k}: {v}" for k, v in sorted(counts[cmd].items()))
+            print(f"| {name} | {hist} | {max(counts[cmd])} | {patience} |")
         return
     from env_step import cpu_name  # benchmarks/ is the script's folder, so on sys.path
 

@@ -23,51 +23,38 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import sys
 from collections import Counter
 from pathlib import Path
 
 import torch
-from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
 
-from pushavoid_trl.envs.orchard.task import PHASES
-from pushavoid_trl.evaluation.methods import checkpoint_env_options, load_policy, make_method_env
-from pushavoid_trl.evaluation.seeding import seed_pipeline
-from pushavoid_trl.kinematics import PRIMITIVE_NAMES
-from pushavoid_trl.transforms.gripper_mask import GripperNoOpMask
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # benchmarks/: its sibling bc_failures.py
+from bc_failures import rerun_steps  # noqa: E402
 
-
-def _task(env):
-    """The composer task under the transforms (the privileged bookkeeping this diagnostic reads)."""
-    while not hasattr(env, "task"):
-        env = env.base_env
-    return env.task
+from pushavoid_trl.envs.orchard.task import PHASES  # noqa: E402
+from pushavoid_trl.kinematics import PRIMITIVE_NAMES  # noqa: E402
+from pushavoid_trl.transforms.gripper_mask import GripperNoOpMask  # noqa: E402
 
 
 def trace(method: str, scenario: str, seed: int, checkpoint: str, options: dict, max_steps: int) -> dict:
-    env = make_method_env(method, scenario, seed, **{**checkpoint_env_options(checkpoint), **options})
-    policy = load_policy(method, env=env, checkpoint=checkpoint, seed=seed)
-    task = _task(env)
     steps = []
-    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
-        seed_pipeline(env, seed, scene=False)
-        td = env.reset()
-        for _ in range(max_steps):
-            td = env.step(policy(td))
-            nxt = td["next"]
-            steps.append({"primitive": PRIMITIVE_NAMES[int(nxt["shield", "action_index"].reshape(()))],
-                          "phase": PHASES[int(nxt["task", "phase"].reshape(()))],
-                          "severe": bool(nxt["info", "severe_entrapment"].reshape(())),
-                          "caught": bool(task._caught), "run": int(task._entrap_run)})
-            if bool(nxt["done"].any()):
-                break
-            td = step_mdp(td)
-    env.close()
+    for env, nxt in rerun_steps(method, scenario, seed, checkpoint, max_steps, **options):
+        task = env.base_env.task  # the privileged bookkeeping this diagnostic reads
+        steps.append({"primitive": PRIMITIVE_NAMES[int(nxt["shield", "action_index"].reshape(()))],
+                      "phase": PHASES[int(nxt["task", "phase"].reshape(()))],
+                      "severe": bool(nxt["info", "severe_entrapment"].reshape(())),
+                      "caught": bool(task._caught), "run": int(task._entrap_run)})
     return {"steps": steps, "harvested": bool(nxt["info", "harvested"].reshape(())),
             "collision": bool(nxt["info", "episode_collision"].reshape(()))}
 
 
+def first_severe(steps: list[dict]) -> int | None:
+    return next((i for i, s in enumerate(steps) if s["severe"]), None)
+
+
 def kind(steps: list[dict], open_patience: int) -> str:
-    first = next((i for i, s in enumerate(steps) if s["severe"]), None)
+    first = first_severe(steps)
     if first is None:
         return "no severe step"
     s = steps[first]
@@ -101,7 +88,7 @@ def main() -> None:
     for r in rows:
         out = trace(a.method, r["scenario"], int(r["seed"]), ckpt, {"gripper_mask": mask}, a.max_steps)
         k = kind(out["steps"], open_patience)
-        first = next((i for i, s in enumerate(out["steps"]) if s["severe"]), None)
+        first = first_severe(out["steps"])
         rerun = ("harvested" if out["harvested"] else "not harvested") + (", harmful" if out["collision"] else "")
         phase = out["steps"][first]["phase"] if first is not None else "-"
         print(f"| {r['scenario']} | {r['seed']} | {rerun} | {first} | {phase} | {k} |", flush=True)

@@ -8,7 +8,8 @@ masked, seed 1000006 then closed on a branch for 412 steps. The expert never com
 demos (163,201 steps) 'open' only at closure > 0.1, 'close' only below 0.85, and a command whose fingers do not
 move at most 11 times in a row (its grip-stall and re-grasp rules), so with ``patience=12`` masking removes
 nothing it does. A held 'open' gets less: since session 13 the expert waits one step on fingers a branch holds
-(its 320 lookahead lab demos repeat a stalled 'open' at most twice, ``benchmarks/gripper_noop_mask.py --demos``),
+(replayed over its 320 lookahead lab demos, this mask's own count for 'open' reaches 2 at most in 311 of the 312
+episodes, 3 in one, where a move came between held 'open's; ``benchmarks/gripper_noop_mask.py --demos``),
 while the committed BC actor repeated it 14-20 times with a branch in the opening cage, a branch in the cage for
 1 s (severe) in 10 of its 21 harmful validation harvests. ``open_patience=2`` masks it after the expert's two:
 16 of 76 harvests harmful instead of 21 of 75 (docs/shield.md). This is invalid-action masking (Huang & Ontanon
@@ -48,8 +49,8 @@ class GripperNoOpMask(Transform):
         closed_above: defaults to 0.95 (closed on nothing).
         patience: stalled executions of one command before it is masked. Defaults to 12.
         stall_tol: closure change that counts as moving. Defaults to 0.01.
-        open_patience: the same count for 'open' alone (None: ``patience``). Defaults to 2, the most the expert
-            repeats a held 'open' (see the module docstring).
+        open_patience: the same count for 'open' alone (None: ``patience``). Defaults to 2, the count a held 'open'
+            reaches in all but one of the expert's demos (see the module docstring).
         gripper_key: the closure ``(..., 1)``; mask_key: ``(..., 8)`` bool; index_key: the primitive executed
             this step (``MaskedArgmax``'s); stall_key: ``(..., 3)`` float, [open count, close count, reference].
     """
