@@ -19,17 +19,20 @@ def table(folder: Path) -> str:
     files = sorted(folder.glob("*.pt"), key=lambda p: (ORDER.index(p.stem) if p.stem in ORDER else 99, p.stem))
     if not files:
         raise SystemExit(f"{folder}: no *.pt actor files")
-    lines = ["| algo | frames | episodes | updates | BC steps | final eval: episodes | success | collision | return"
-             " | length | git revision |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+    lines = ["| actor | trained as | frames | episodes | updates | BC steps | final eval: episodes | success | collision"
+             " | return | length | git revision |", "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for f in files:
         s = load_actor_file(f)
         c, ev, cfg = s.get("counters", {}), s.get("final_eval", {}), s["config"]
         n = cfg.get("eval", {}).get("episodes", "?")
+        bc = cfg.get("algo", {}).get("bc", {}) or {}
+        init = bc.get("init_actor")  # a fine-tune (algo.bc.init_actor): say from what and on which demos
+        trained = f"{s['algo']}, from `{Path(str(init)).name}` on `{bc.get('expert_path')}`" if init else s["algo"]
         fmt = lambda k: f"{ev[k]:.2f}" if k in ev else "-"  # noqa: E731
-        lines.append(f"| {s['algo']} | {c.get('frames', '-')} | {c.get('episodes', '-')} | {c.get('updates', '-')} | "
+        lines.append(f"| {f.stem} | {trained} | {c.get('frames', '-')} | {c.get('episodes', '-')} | {c.get('updates', '-')} | "
                      f"{c.get('bc_pretrain_steps', '-')} | {n} | {fmt('success')} | {fmt('collision')} | "
                      f"{ev['return']:.1f} | {ev.get('length', float('nan')):.0f} | `{str(s.get('git_revision', '?'))[:10]}` |"
-                     if "return" in ev else f"| {s['algo']} | - | - | - | - | - | - | - | - | - | - |")
+                     if "return" in ev else f"| {f.stem} | {trained} | - | - | - | - | - | - | - | - | - | - |")
     return "\n".join(lines)
 
 

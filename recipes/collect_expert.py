@@ -15,6 +15,18 @@ that finishes takes the next episode): the per-step cost of perception, map, ren
 all N. Episode ``i`` is seeded alike either way (scene ``seed + i``, the k-th seeded transform ``seed + i + k``),
 so it does not depend on the episodes collected before it or beside it.
 
+Self-imitation demonstrations (``learner=<actor checkpoint> labels=learner``): the learner drives, batched like the
+expert, and its own executed preference vector is the label (``expert_index``: the primitive the shield ran).
+``explore_eps`` of its steps hand the top preference to a random other feasible Cartesian move
+(:class:`~pushavoid_trl.modules.exploration.EpisodeSeededSwitch`, seeded per episode), and ``scene_repeats=K``
+runs each scene K times (episode ``i`` plays scene ``seed + i // K``), so that a scene the greedy learner gets wrong
+also has explored rollouts. With ``only_successful`` and BC's ``algo.bc.clean_demos_only``, BC then clones the
+learner's own clean harvests (filtered BC, or self-imitation, Oh et al. 2018)::
+
+    python recipes/collect_expert.py learner=assets/checkpoints/bc.pt labels=learner explore_eps=0.05 \
+        scene_repeats=4 seed=5000000 episodes=400 scenarios=[single_flexible,multi_flexible,rigid,hybrid] \
+        out_dir=data/self/lab400
+
 Each stored transition carries the configured keys plus ``episode`` and ``seed``. The buffer lives in
 ``out_dir/buffer`` (TorchRL's ``dumps`` layout, refreshed after every stored episode, so an interrupted run keeps
 what it finished); ``out_dir/episodes.csv`` has one row per attempted episode (seed, scenario, harvested, steps).
@@ -56,6 +68,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import hydra
+import numpy as np
 import torch
 from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDict
@@ -73,6 +86,7 @@ from pushavoid_trl.evaluation.runner import episode_queue
 from pushavoid_trl.evaluation.seeding import seed_pipeline
 from pushavoid_trl.modules.dagger import ExpertLabelledPolicy, HandoverPolicy, check_handover
 from pushavoid_trl.modules.expert import BatchedExpert, ExpertConfig, PushAndGraspExpert
+from pushavoid_trl.modules.exploration import EpisodeSeededSwitch
 from pushavoid_trl.modules.random_policy import RandomPolicy
 from pushavoid_trl.pipeline import REPLAY_EXCLUDED_KEYS
 
@@ -104,7 +118,7 @@ def check_config(cfg) -> None:
             raise ValueError(f"learner={str(cfg.learner)!r} is not an actor checkpoint file")
         if cfg.pipeline != "full":
             raise ValueError("learner: a DAgger round needs pipeline=full (the learner reads the 425-d observation)")
-        if cfg.only_successful and not cfg.get("handover"):
+        if cfg.only_successful and not cfg.get("handover") and cfg.get("labels", "expert") != "learner":
             raise ValueError("learner: a DAgger round keeps every episode (its failures hold the states BC lacks); "
                              "pass only_successful=false")
     if cfg.get("handover") is not None:
@@ -123,6 +137,24 @@ def check_config(cfg) -> None:
     n = cfg.get("num_envs", 1)
     if isinstance(n, bool) or not isinstance(n, int) or n < 1:
         raise ValueError(f"num_envs must be a positive int, got {n!r}")
+    labels = cfg.get("labels", "expert")
+    if labels not in ("expert", "learner"):
+        raise ValueError(f"labels must be 'expert' or 'learner', got {labels!r}")
+    if labels == "learner" and (not cfg.get("learner") or cfg.get("handover") is not None
+                                or float(cfg.get("expert_share", 1.0)) != 1.0):
+        raise ValueError("labels=learner: the learner drives and labels itself; pass learner=<actor checkpoint> "
+                         "and no handover or expert_share")
+    eps = cfg.get("explore_eps", 0.0)
+    if isinstance(eps, bool) or not isinstance(eps, (int, float)) or not 0.0 <= float(eps) <= 1.0:
+        raise ValueError(f"explore_eps must lie in [0, 1], got {eps!r}")
+    if eps and labels != "learner":
+        raise ValueError("explore_eps: only a learner that labels itself explores (labels=learner)")
+    repeats = cfg.get("scene_repeats", 1)
+    if isinstance(repeats, bool) or not isinstance(repeats, int) or repeats < 1:
+        raise ValueError(f"scene_repeats must be a positive int, got {repeats!r}")
+    if repeats > 1 and labels != "learner":
+        raise ValueError("scene_repeats: a scene replays the same episode unless the learner explores "
+                         "(labels=learner explore_eps>0)")
     if cfg.max_transitions < cfg.max_steps:
         raise ValueError(f"max_transitions ({cfg.max_transitions}) must hold at least one episode ({cfg.max_steps})")
 
@@ -150,6 +182,9 @@ def read_log(path: Path) -> list[dict]:
 
 
 def select(rollout: TensorDict, keys, episode: int, seed: int) -> TensorDict:
+    if ("next", "shield", "action_index") in rollout.keys(True):  # a self-labelled learner (labels=learner)
+        rollout = rollout.clone(False)
+        rollout.set("expert_index", rollout["next", "shield", "action_index"])
     out = rollout.select(*[_key(k) for k in keys], strict=True).clone()
     if "expert_executed" in rollout.keys():  # a DAgger round: the stored action is the expert's label
         out.set("action", rollout["expert_action"].clone())
@@ -160,10 +195,27 @@ def select(rollout: TensorDict, keys, episode: int, seed: int) -> TensorDict:
     return out
 
 
+def episode_scene(cfg, i: int) -> tuple[str, int]:
+    """Episode ``i``'s scenario and scene seed: scene ``i // scene_repeats`` of the collection."""
+    scene = i // int(cfg.get("scene_repeats", 1))
+    return cfg.scenarios[scene % len(cfg.scenarios)], int(cfg.seed) + scene
+
+
+def exploration_seed(cfg, i: int) -> int:
+    """The seed of episode ``i``'s exploration draws (labels=learner): distinct per episode, from the config."""
+    return int(np.random.SeedSequence([int(cfg.seed), i]).generate_state(1)[0])
+
+
+def _self_labelled(cfg) -> bool:
+    return cfg.get("labels", "expert") == "learner"
+
+
 def _episode_keys(cfg) -> list:
     """What a step keeps for the buffer: the configured keys, DAgger's labels and the per-step flags logged."""
     keys = [_key(k) for k in cfg.store_keys]
     keys += [("next", "info", k) for k in ("harvested", "entrapment", "severe_entrapment", "rigid_contact")]
+    if _self_labelled(cfg):  # the label is what the learner executed: the shield's index, written under next
+        return [k for k in keys if k != "expert_index"] + [("next", "shield", "action_index"), "explore_switch"]
     if cfg.get("learner") or cfg.get("perturb_share", 0.0):
         keys += ["expert_action", "expert_executed"]
     return keys
@@ -241,15 +293,22 @@ def _batched_episodes(cfg, expert_cfg, pending: list[tuple[int, str, int]]) -> I
         groups.setdefault(ep[1], []).append(ep)
     for scenario, eps in groups.items():
         n = min(int(cfg.get("num_envs", 1)), len(eps))
-        if n == 1:
+        if n == 1 and not _self_labelled(cfg):
             yield from _single_env_episodes(cfg, expert_cfg, eps)
             continue
-        env = pushavoid_trl.make_env(scenario, seed=eps[0][2], max_steps=cfg.max_steps, shield=True,
-                                     action="preference", num_envs=n)
-        expert = BatchedExpert(env, action_key="expert_index", pref_key="action", config=expert_cfg)
+        on_assign = None
+        if _self_labelled(cfg):  # the learner drives, exploring with per-episode draws
+            env = pushavoid_trl.make_env(scenario, seed=eps[0][2], max_steps=cfg.max_steps, shield=True,
+                                         action="preference", num_envs=n, **checkpoint_env_options(str(cfg.learner)))
+            policy = EpisodeSeededSwitch(load_actor(str(cfg.learner), env)[0], float(cfg.explore_eps), n)
+            on_assign = lambda slot, k: policy.reseed(slot, exploration_seed(cfg, eps[k][0]))  # noqa: E731
+        else:
+            env = pushavoid_trl.make_env(scenario, seed=eps[0][2], max_steps=cfg.max_steps, shield=True,
+                                         action="preference", num_envs=n)
+            policy = BatchedExpert(env, action_key="expert_index", pref_key="action", config=expert_cfg)
         try:
-            for k, rollout in episode_queue(env, expert, [ep[2] for ep in eps], [cfg.max_steps] * len(eps),
-                                            lambda td: td.select(*keys, strict=False)):
+            for k, rollout in episode_queue(env, policy, [ep[2] for ep in eps], [cfg.max_steps] * len(eps),
+                                            lambda td: td.select(*keys, strict=False), on_assign=on_assign):
                 yield (*eps[k], rollout)
         finally:
             env.close()
@@ -274,7 +333,8 @@ def collect(cfg) -> dict:
         ep, counts = rb["episode"].unique(return_counts=True)
         missing = [(int(e), int(c)) for e, c in zip(ep, counts) if int(e) >= first and int(e) not in logged]
         for e, c in missing:
-            rows.append({"episode": e, "seed": int(cfg.seed) + e, "scenario": cfg.scenarios[e % len(cfg.scenarios)],
+            scenario, seed = episode_scene(cfg, e)
+            rows.append({"episode": e, "seed": seed, "scenario": scenario,
                          "harvested": "True", "steps": c, "entrapment_steps": "", "severe_entrapment_steps": "",
                          "rigid_contact_steps": ""})
             logged.add(e)
@@ -285,12 +345,12 @@ def collect(cfg) -> dict:
                     w.writeheader()
                 w.writerows(rows[-len(missing):])
     # episodes end out of order on a batched env: a resumed run does the ones not logged yet
-    pending = [(i, cfg.scenarios[i % len(cfg.scenarios)], int(cfg.seed) + i)
-               for i in range(first, cfg.episodes) if i not in logged]
+    pending = [(i, *episode_scene(cfg, i)) for i in range(first, cfg.episodes) if i not in logged]
     logger = CSVLogger(exp_name="collect_expert", log_dir=str(out / "logs"))
     ours = [r for r in rows if first <= int(r["episode"]) < cfg.episodes]
     successes, attempted = sum(r["harvested"] == "True" for r in ours), len(ours)
-    batched = cfg.pipeline == "full" and not cfg.get("learner") and not cfg.get("perturb_share", 0.0)
+    batched = cfg.pipeline == "full" and (_self_labelled(cfg) or (not cfg.get("learner")
+                                                                   and not cfg.get("perturb_share", 0.0)))
     episodes = (_batched_episodes if batched else _single_env_episodes)(cfg, expert_cfg, pending)
     new_log = not log_path.exists() or log_path.stat().st_size == 0
     with log_path.open("w" if new_log else "a", newline="") as f:
@@ -298,7 +358,8 @@ def collect(cfg) -> dict:
         if new_log:
             writer.writeheader()
         bar = tqdm(total=cfg.episodes - first, initial=attempted,
-                   desc="hand-over demonstrations: learner drives, expert takes over" if cfg.get("handover")
+                   desc="self-imitation demonstrations: the learner drives and labels itself" if _self_labelled(cfg)
+                   else "hand-over demonstrations: learner drives, expert takes over" if cfg.get("handover")
                    else "DAgger round: learner drives, expert labels" if cfg.get("learner")
                    else "noise-injected expert demonstrations" if cfg.get("perturb_share", 0.0)
                    else "collecting expert demonstrations")

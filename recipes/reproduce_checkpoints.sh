@@ -16,6 +16,8 @@
 #      ONLY="bc ae_td3" limits a rerun to those agents), each keeping its best evaluated
 #      actor (eval.keep_best: best_actor.pt, the starting actor included);
 #   4. AE-TD3's shipped actor chosen on 80 validation trials between its starting actor and keep_best's (below);
+#   4b. its self-imitation round (SELF=1, the default): that actor drives 800 explored lab episodes and is
+#      fine-tuned on its own clean harvests; the result ships if it makes more clean harvests on the validation trials;
 #   5. the actors copied to assets/checkpoints/ and their table and training curves written.
 # Every run batches its 8 envs in one process (collector.envs_per_worker=8) with one torch thread.
 set -euo pipefail
@@ -46,10 +48,10 @@ collect() {  # collect OUT_DIR FIRST LAST SCENARIOS [overrides...]: one shard (s
   $PY recipes/collect_expert.py first_episode=$first episodes=$last "scenarios=$scenarios" out_dir="$out" "$@" \
     > "$RUNS/collect_$(basename "$out").log" 2>&1
 }
+lab="[single_flexible,multi_flexible,rigid,hybrid]"
 if [ ! -f "$EXPERT/episodes.csv" ]; then
   # the paper's 600 on `random` (episodes 0-599), then 320 on the four lab families (episodes 600-919, seeds
   # 600-919; the evaluation trials' seeds are SeedSequence hashes, runner.paired_seed), two shards at a time
-  lab="[single_flexible,multi_flexible,rigid,hybrid]"
   (collect data/expert/random_0 0 300 "[random]" "$EXPERT_PUSH"; collect data/expert/lab320_0 600 760 "$lab" "$EXPERT_PUSH") &
   (collect data/expert/random_1 300 600 "[random]" "$EXPERT_PUSH"; collect data/expert/lab320_1 760 920 "$lab" "$EXPERT_PUSH") &
   wait
@@ -110,6 +112,35 @@ elif [ -f "$RUNS/ae_td3/start_actor.pt" ] && [ -f "$ae_pick" ]; then
   done
   if [ "$(harvests "$RUNS/validation/ae_td3_start/records.csv")" -ge "$(harvests "$RUNS/validation/ae_td3_best/records.csv")" ]; then
     ae_pick="$RUNS/ae_td3/start_actor.pt"
+  fi
+fi
+
+# 4b. Self-imitation (session 21, docs/agents.md): the picked actor drives 800 lab episodes, 4 explored rollouts of each
+# of 200 scenes (explore_eps 0.05: a random Cartesian move instead of its choice on 5% of steps, seeded per episode;
+# scene seeds 5000000+, disjoint from the demos' and from the evaluations' SeedSequence trials), two shards; BC
+# fine-tunes it on its own clean harvests (no severe entrapment, no rigid contact; 3000 steps at lr 1e-4), and the
+# fine-tuned actor ships if it makes more clean harvests than the picked one on the 80 validation trials.
+SELF=${SELF:-1}
+clean_harvests() { $PY -c "import csv, sys; print(sum(r['harvested'] == 'True' and r['harmful_collision'] == 'False' for r in csv.DictReader(open(sys.argv[1]))))" "$1"; }
+validate() {  # validate NAME ACTOR: 80 validation trials, redone once the actor file is newer than its records
+  [ "$RUNS/validation/$1/records.csv" -nt "$2" ] || $PY recipes/evaluate.py methods=[ae_td3] reference=ae_td3 seed=1 \
+    trials=20 video=false workers=2 checkpoints.ae_td3="$2" run_dir="$RUNS/validation/$1" > "$RUNS/validation_$1.log" 2>&1
+}
+if [[ "$SELF" = 1 && " $ONLY " == *" ae_td3 "* && -f "$ae_pick" ]]; then
+  self=(learner="$ae_pick" labels=learner explore_eps=0.05 scene_repeats=4 seed=5000000 max_transitions=120000)
+  collect data/self/lab_0 0 400 "$lab" "${self[@]}" & collect data/self/lab_1 400 800 "$lab" "${self[@]}" &
+  wait
+  [ -f data/self/lab800/episodes.csv ] || $PY recipes/collect_expert.py "+merge=[data/self/lab_0,data/self/lab_1]" \
+    out_dir=data/self/lab800 max_transitions=220000
+  # algo=ae_td3 with no frames: its BC pre-training alone (= algo=bc's, bit for bit) from the picked actor
+  [ -f "$RUNS/ae_td3_self/actor.pt" ] || $PY -m recipes.train algo=ae_td3 train.total_frames=0 preset=cpu scenario=$SCENARIO seed=0 num_threads=1 \
+    progress=false algo.bc.expert_path=data/self/lab800 algo.bc.collect_episodes=0 algo.bc.clean_demos_only=true \
+    algo.bc.init_actor="$ae_pick" algo.bc.pretrain_steps=3000 algo.bc.pretrain_lr=1e-4 run_dir="$RUNS/ae_td3_self" \
+    > "$RUNS/ae_td3_self.log" 2>&1
+  validate ae_td3_pick "$ae_pick"
+  validate ae_td3_self "$RUNS/ae_td3_self/actor.pt"
+  if [ "$(clean_harvests "$RUNS/validation/ae_td3_self/records.csv")" -gt "$(clean_harvests "$RUNS/validation/ae_td3_pick/records.csv")" ]; then
+    ae_pick="$RUNS/ae_td3_self/actor.pt"
   fi
 fi
 

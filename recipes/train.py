@@ -28,7 +28,7 @@ from omegaconf import DictConfig, OmegaConf
 from pushavoid_trl import checkpoint as ckpt_io
 from pushavoid_trl.algorithms import get_algorithm, params
 from pushavoid_trl.algorithms.ae_td3 import (hard_sync_target_actor, load_bc_buffer, load_expert_buffer,
-                                           mixed_batch)
+                                           load_init_actor, mixed_batch)
 from recipes import utils
 from recipes.collect_expert import ensure_expert_demos
 
@@ -53,6 +53,8 @@ def train(cfg: DictConfig) -> dict:
 
     # ---- agent, loss, optimisers, schedulers, buffers -----------------------------------------
     agent = algorithm.make_agent(cfg, eval_env)
+    if algorithm.uses_expert and ckpt is None:  # algo.bc.init_actor: BC starts from that actor (a resume has its own)
+        load_init_actor(cfg, agent.actor)
     loss_module, target_updater = algorithm.make_loss(cfg, agent, eval_env)
     optimizers = algorithm.make_optimizers(cfg, loss_module)
     schedulers = utils.make_scheduler(cfg, optimizers)

@@ -9,6 +9,7 @@ import pytest
 import torch
 
 from recipes.train import train
+from pushavoid_trl.algorithms.base import ConfigError
 from pushavoid_trl.checkpoint import latest_checkpoint
 from tests.toy_env import compose, toy_overrides, write_expert_buffer
 
@@ -226,3 +227,23 @@ def test_final_eval_reuses_the_periodic_eval_run_at_the_same_frame(tmp_path: Pat
     last = [float(v) for _, v in csv.reader(open(scalars / "return.csv"))][-1]
     assert out["final_eval"]["return"] == pytest.approx(last)
     assert torch.load(run / "actor.pt", weights_only=True)["final_eval"]["return"] == pytest.approx(last)
+
+
+def test_bc_starts_from_algo_bc_init_actor_and_a_mismatched_one_is_named(tmp_path: Path, expert_path: Path):
+    """algo.bc.init_actor: BC pre-training starts from that actor's weights (fine-tuning) instead of a fresh one;
+    with no BC step the saved actor is that actor. An actor that does not fit is refused, naming the key."""
+    first = train(compose(toy_overrides("bc", tmp_path / "a", expert_path) + ["algo.bc.pretrain_steps=20"]))
+    assert first["counters"]["bc_pretrain_steps"] == 20
+    init = tmp_path / "a" / "actor.pt"
+    train(compose(toy_overrides("bc", tmp_path / "b", expert_path)
+                  + [f"algo.bc.init_actor={init}", "algo.bc.pretrain_steps=0"]))
+    a, b = (torch.load(tmp_path / d / "actor.pt", weights_only=True)["actor"] for d in ("a", "b"))
+    fresh = train(compose(toy_overrides("bc", tmp_path / "c", expert_path) + ["algo.bc.pretrain_steps=0"]))
+    c = torch.load(tmp_path / "c" / "actor.pt", weights_only=True)["actor"]
+    assert fresh["counters"]["bc_pretrain_steps"] == 0
+    assert all(torch.equal(a[k], b[k]) for k in a) and not all(torch.equal(a[k], c[k]) for k in a)
+    dqn = Path(__file__).resolve().parents[1] / "assets" / "checkpoints" / "dqn.pt"
+    with pytest.raises(ConfigError, match="algo.bc.init_actor=.*does not fit"):
+        train(compose(toy_overrides("bc", tmp_path / "d", expert_path) + [f"algo.bc.init_actor={dqn}"]))
+    with pytest.raises(ConfigError, match="algo.bc.init_actor='no/such.pt'"):
+        train(compose(toy_overrides("bc", tmp_path / "e", expert_path) + ["algo.bc.init_actor=no/such.pt"]))

@@ -131,7 +131,7 @@ def _brush_into_closed_cage(env, steps: int) -> list[tuple[bool, bool, bool]]:
     assert float(nxt["gripper", "state"]) > 0.95 and not env.task._closing  # the closing has ended
     script = iter([True] * steps + [False] * 3)
     real = env.task._check_entrapment
-    env.task._check_entrapment = lambda physics: next(script)
+    env.task._check_entrapment = lambda physics, closure: next(script)
     try:
         a = _along(_palm_frame(env)[1], 2)
         return [_flags(_step(env, a)) for _ in range(steps + 3)]

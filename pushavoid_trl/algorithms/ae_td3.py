@@ -53,7 +53,28 @@ def check_bc_config(cfg: DictConfig) -> None:
         raise ConfigError(f"algo.bc.criterion={cfg.algo.bc.criterion!r} is not one of {BC_CRITERIA}")
     check_positive(cfg, "algo.bc.temperature", integer=False)
     check_positive(cfg, "algo.bc.gripper_weight", integer=False)
+    init = cfg.algo.bc.get("init_actor", None)
+    if init and not Path(str(init)).is_file():
+        raise ConfigError(f"algo.bc.init_actor={str(init)!r} is not an actor file (recipes/train.py writes one as "
+                          "<run_dir>/actor.pt)")
     check_expert_paths(cfg)
+
+
+def load_init_actor(cfg: DictConfig, actor: torch.nn.Module) -> bool:
+    """``algo.bc.init_actor``: load that file's actor weights into ``actor`` (before the loss takes its
+    parameters), refusing one whose layers do not match, naming the file and the mismatch. Returns whether it did."""
+    init = cfg.algo.bc.get("init_actor", None)
+    if not init:
+        return False
+    from pushavoid_trl.checkpoint import load_actor_file
+
+    saved = load_actor_file(Path(str(init)))
+    try:
+        actor.load_state_dict(saved["actor"])
+    except RuntimeError as e:
+        raise ConfigError(f"algo.bc.init_actor={str(init)!r}: its {saved['algo']} actor does not fit this run's "
+                          f"actor ({' '.join(str(e).split())[:300]})") from None
+    return True
 
 
 def check_expert_paths(cfg: DictConfig) -> None:

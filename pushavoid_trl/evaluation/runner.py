@@ -460,8 +460,8 @@ def orchard_episode(spec: EpisodeSpec) -> EpisodeOutcome:
     return EpisodeOutcome(record, planner=info, **video)
 
 
-def episode_queue(env, policy, seeds: Sequence[int], max_steps: Sequence[int],
-                  keep: Callable) -> Iterator[tuple[int, TensorDictBase]]:
+def episode_queue(env, policy, seeds: Sequence[int], max_steps: Sequence[int], keep: Callable,
+                  on_assign: Callable[[int, int], None] | None = None) -> Iterator[tuple[int, TensorDictBase]]:
     """Run episode ``k`` (seed ``seeds[k]``, at most ``max_steps[k]`` steps) for every ``k`` on one batched env,
     ``env.batch_size[0]`` at a time, and yield ``(k, its steps stacked)`` as each ends.
 
@@ -470,7 +470,9 @@ def episode_queue(env, policy, seeds: Sequence[int], max_steps: Sequence[int],
     ``max_steps``) yields it and takes the next. Slots with no episode left step on, ignored, and are reset when
     done, so no done env is ever stepped. ``keep(td)`` picks, once per step for all envs, what a step keeps of the
     stepped TensorDict (batch ``(n,)``); row ``i`` of it goes to env ``i``'s episode. The evaluator's batched
-    trials and the expert's batched demos (``recipes/collect_expert.py``) both run through it.
+    trials and the expert's batched demos (``recipes/collect_expert.py``) both run through it. ``on_assign(i, k)``,
+    if given, is called when env slot ``i`` takes episode ``k``, before its reset (a policy with per-episode random
+    state reseeds slot ``i`` there).
     """
     import torch
     from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
@@ -487,6 +489,8 @@ def episode_queue(env, policy, seeds: Sequence[int], max_steps: Sequence[int],
         steps[i] = []
         if slot[i] is not None:
             seed_slot(env, i, seeds[slot[i]])
+            if on_assign is not None:
+                on_assign(i, slot[i])
 
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
         for i in range(n):

@@ -37,6 +37,12 @@ handover: null                    # [low, high] with learner: hand-over demos, t
                                   # per episode in [low, high]), then the expert takes over, plans afresh (without
                                   # its lookahead) and drives to the end; only its steps are stored (BC data:
                                   # algo.bc.dagger_paths; only_successful applies)
+labels: expert                    # learner (with learner=): the learner drives, batched, and its own executed preference
+                                  # vector is the stored label (self-imitation demos: BC on the learner's own harvests)
+explore_eps: 0.0                  # labels=learner: share of steps whose top preference moves to a random other Cartesian
+                                  # move (never open/close: EpisodeSeededSwitch, seeded per episode from seed)
+scene_repeats: 1                  # episode i plays scene seed + i // scene_repeats (labels=learner: K explored rollouts
+                                  # of each scene)
 expert_share: 1.0                 # DAgger's beta: share of steps that execute the expert's action (learner only)
 perturb_share: 0.0                # DART: share of the expert's steps that execute a random Cartesian primitive
                                   # instead; every step stores the expert's label (BC data: algo.bc.dagger_paths)

@@ -25,6 +25,8 @@ critic_warmup_steps: 500  # critic-only updates on the demos after BC pre-traini
 bc:
   expert_path: data/expert/${scenario.name}   # a ReplayBuffer.dumps() folder, or a collect_expert.py out_dir
   collect_episodes: 600  # expert_path missing: recipes/train.py collects this many demos there (paper: 600; 0: refuse)
+  init_actor: null      # an actor file (<run_dir>/actor.pt): BC pre-training starts from its weights instead of a
+                        # fresh actor, e.g. to fine-tune it on its own clean harvests (not in the paper)
   dagger_paths: []      # DAgger rounds (recipes/collect_expert.py learner=...): expert-labelled learner states, BC only
   collect_only_successful: true  # keep harvested demos only (tests with short episodes: false)
   clean_demos_only: false  # drop demo episodes with a severe entrapment or rigid contact (their episodes.csv row):
