@@ -215,7 +215,7 @@ def _episode_keys(cfg) -> list:
     keys = [_key(k) for k in cfg.store_keys]
     keys += [("next", "info", k) for k in ("harvested", "entrapment", "severe_entrapment", "rigid_contact")]
     if _self_labelled(cfg):  # the label is what the learner executed: the shield's index, written under next
-        return [k for k in keys if k != "expert_index"] + [("next", "shield", "action_index"), "explore_switch"]
+        return [k for k in keys if k != "expert_index"] + [("next", "shield", "action_index")]
     if cfg.get("learner") or cfg.get("perturb_share", 0.0):
         keys += ["expert_action", "expert_executed"]
     return keys

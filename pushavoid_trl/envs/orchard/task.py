@@ -277,8 +277,8 @@ class HarvestTask(composer.Task):
         self._detector_id = int(physics.bind(self.gripper.detector).element_id)
         self._stem_id = int(physics.bind(self._stem).element_id)
         self._grasp_id = int(physics.bind(self._grasp).element_id)
-        # read straight from MjData in the per-step bookkeeping: a ``physics.bind`` there costs ~10-100 us a call
-        # (dm_control re-synchronises the binding's views), several times a step (docs/speed.md, session 21)
+        # the per-step bookkeeping reads these straight from MjData instead of through ``physics.bind`` (the same
+        # values; no measurable step-time change, docs/speed.md, session 21)
         self._tcp_site_id = int(physics.bind(self.arm.tcp_site).element_id)
         self._fruit_body_id = int(physics.bind(self.fruit.body).element_id)
         self._finger_qpos = np.array([m.jnt_qposadr[physics.bind(j).element_id] for j in self.gripper.finger_joints])
