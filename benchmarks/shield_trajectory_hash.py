@@ -6,7 +6,7 @@ a batch of 2) and 40 steps of the full orchard pipeline (``make_env``, rigid see
 A refactor must print the same hash as its base commit:
     git archive <base> pushavoid_trl | tar -x -C /tmp/base && PYTHONPATH=/tmp/base python benchmarks/shield_trajectory_hash.py
     PYTHONPATH=$PWD python benchmarks/shield_trajectory_hash.py
-(~1-2 min of CPU; run through /work/bin/heavy on the shared machine.) ``--toy`` skips the orchard part.
+(~1-2 min of CPU.) ``--toy`` skips the orchard part.
 """
 import hashlib
 import sys

@@ -3,7 +3,7 @@
 A refactor that claims "same behaviour" must print the same hash as its base commit:
     git archive <base> pushavoid_trl | tar -x -C /tmp/base && PYTHONPATH=/tmp/base python benchmarks/trajectory_hash.py
     PYTHONPATH=$PWD python benchmarks/trajectory_hash.py
-(~60 s of CPU; run through /work/bin/heavy on the shared machine.)
+(~15-60 s of CPU.)
 """
 import hashlib
 import numpy as np, torch

@@ -50,16 +50,20 @@ def test_a_demo_buffer_without_td_keys_is_named():
         mixed_batch(_buffer(10, 0.0, "a"), bare, 8, 0.5)
 
 
-def _demo_folder(path, severe_column: bool = True):
-    """A collect_expert.py out_dir of four 10-step episodes: 1 has a severe entrapment, 2 a rigid contact."""
+FOUR_EPISODES = [(0, 10, 0, 0), (1, 10, 3, 0), (2, 10, 0, 1), (3, 10, 0, 0)]  # (seed, steps, severe, rigid)
+
+
+def _demo_folder(path, severe_column: bool = True, episodes=FOUR_EPISODES):
+    """A collect_expert.py out_dir of 10-transition harvests, one row of ``episodes`` each (by default four: 1 has
+    a severe entrapment, 2 a rigid contact)."""
     import csv
 
     from torchrl.data import LazyMemmapStorage
 
-    n = 40
+    n = 10 * len(episodes)
     td = TensorDict({"observation": torch.randn(n, 425), "action": torch.rand(n, 8) * 2 - 1,
-                     "action_mask": torch.ones(n, 8, dtype=torch.bool),
-                     "episode": torch.arange(n) // 10, "seed": torch.arange(n) // 10}, [n])
+                     "action_mask": torch.ones(n, 8, dtype=torch.bool), "episode": torch.arange(n) // 10,
+                     "seed": torch.tensor([e[0] for e in episodes]).repeat_interleave(10)}, [n])
     rb = TensorDictReplayBuffer(storage=LazyMemmapStorage(n, scratch_dir=path / "buffer" / "storage"))
     rb.extend(td)
     rb.dumps(path / "buffer")
@@ -68,9 +72,13 @@ def _demo_folder(path, severe_column: bool = True):
     with (path / "episodes.csv").open("w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=fields, extrasaction="ignore")
         w.writeheader()
-        for e, (severe, rigid) in enumerate([(0, 0), (3, 0), (0, 1), (0, 0)]):
-            w.writerow({"episode": e, "seed": e, "scenario": "single_flexible", "harvested": True, "steps": 10,
-                        "entrapment_steps": severe, "severe_entrapment_steps": severe, "rigid_contact_steps": rigid})
+        for e, (seed, steps, severe, rigid) in enumerate(episodes):
+            w.writerow({"episode": e, "seed": seed, "scenario": "single_flexible", "harvested": True,
+                        "steps": steps, "entrapment_steps": severe, "severe_entrapment_steps": severe,
+                        "rigid_contact_steps": rigid})
+        # a rollout that did not harvest is logged but not stored (only_successful): never kept
+        w.writerow({"episode": len(episodes), "seed": 0, "scenario": "single_flexible", "harvested": False,
+                    "steps": 1, "entrapment_steps": 0, "severe_entrapment_steps": 0, "rigid_contact_steps": 0})
     return path
 
 
@@ -87,3 +95,27 @@ def test_clean_demos_only_drops_the_episodes_with_a_harmful_collision(tmp_path):
     old = _demo_folder(tmp_path / "old", severe_column=False)
     with pytest.raises(ConfigError, match="severe_entrapment_steps"):
         load_expert_buffer(compose(toy_overrides("bc", tmp_path / "run", old) + ["algo.bc.clean_demos_only=true"]))
+
+
+def test_shortest_per_scene_keeps_each_scenes_k_quickest_clean_harvests(tmp_path):
+    from pushavoid_trl.algorithms.ae_td3 import load_expert_buffer
+    from tests.toy_env import compose, toy_overrides
+
+    # scene 7: a harmful 250 beats the clean 300, 280 and 320; scene 8: clean 200 and 260 (tie to the earlier); 9: none
+    episodes = [(7, 300, 0, 0), (7, 250, 2, 0), (7, 280, 0, 0), (7, 320, 0, 0), (8, 260, 0, 0), (8, 200, 0, 0),
+                (8, 260, 0, 0), (9, 150, 0, 4)]
+    demos = _demo_folder(tmp_path / "demos", episodes=episodes)
+    clean = ["algo.bc.clean_demos_only=true"]
+
+    def kept(k: int) -> list[int]:
+        rb = load_expert_buffer(compose(toy_overrides("bc", tmp_path / "run", demos) + clean
+                                        + [f"algo.bc.shortest_per_scene={k}"]))
+        return rb[: len(rb)]["episode"].unique().tolist()
+
+    assert kept(0) == [0, 2, 3, 4, 5, 6]
+    assert kept(1) == [2, 5]
+    assert kept(2) == [0, 2, 4, 5]
+    assert kept(5) == kept(0)
+    for bad in (["algo.bc.shortest_per_scene=1"], clean + ["algo.bc.shortest_per_scene=-1"]):
+        with pytest.raises(ConfigError, match="algo.bc.shortest_per_scene"):
+            load_expert_buffer(compose(toy_overrides("bc", tmp_path / "run", demos) + bad))

@@ -122,37 +122,67 @@ def _in_ram_buffer(data: TensorDict, batch_size: int, seed: int) -> TensorDictRe
     return rb
 
 
-def harmful_episodes(path: Path) -> set[int]:
-    """The episodes of a ``recipes/collect_expert.py`` out_dir whose ``episodes.csv`` row logs a severe
-    entrapment or a rigid contact: the paper's harmful collision (docs/learning_signal.md)."""
+def _episode_rows(path: Path, key: str) -> list[dict[str, str]]:
+    """The rows of a ``recipes/collect_expert.py`` out_dir's ``episodes.csv``, with the collision counts that
+    ``key`` filters on."""
     log = path / "episodes.csv"
     if not log.is_file():
-        raise ConfigError(f"algo.bc.clean_demos_only: algo.bc.expert_path={str(path)!r} has no episodes.csv "
+        raise ConfigError(f"{key}: algo.bc.expert_path={str(path)!r} has no episodes.csv "
                           "(a recipes/collect_expert.py out_dir has one)")
     with log.open() as f:
         rows = list(csv.DictReader(f))
     if rows and "severe_entrapment_steps" not in rows[0]:
-        raise ConfigError(f"algo.bc.clean_demos_only: {str(log)!r} has no severe_entrapment_steps column "
+        raise ConfigError(f"{key}: {str(log)!r} has no severe_entrapment_steps column "
                           "(collected before session 14: collect the demos again)")
+    return rows
+
+
+def _is_harmful(row: dict[str, str]) -> bool:
     # a row recovered from the buffer after a kill logs no counts: it cannot be called clean
-    return {int(r["episode"]) for r in rows
-            if not r["severe_entrapment_steps"] or int(r["severe_entrapment_steps"]) > 0
-            or not r["rigid_contact_steps"] or int(r["rigid_contact_steps"]) > 0}
+    return (not row["severe_entrapment_steps"] or int(row["severe_entrapment_steps"]) > 0
+            or not row["rigid_contact_steps"] or int(row["rigid_contact_steps"]) > 0)
+
+
+def harmful_episodes(path: Path) -> set[int]:
+    """The episodes of a ``recipes/collect_expert.py`` out_dir whose ``episodes.csv`` row logs a severe
+    entrapment or a rigid contact: the paper's harmful collision (docs/learning_signal.md)."""
+    return {int(r["episode"]) for r in _episode_rows(path, "algo.bc.clean_demos_only") if _is_harmful(r)}
+
+
+def shortest_clean_harvests(path: Path, k: int) -> set[int]:
+    """Each scene's (``episodes.csv`` ``seed``) ``k`` shortest clean harvests, ties to the earlier episode: with
+    several rollouts of a scene (``scene_repeats``), BC then clones the quickest clean way through it only
+    (best-of-K rejection sampling)."""
+    by_scene: dict[str, list[tuple[int, int]]] = {}
+    for r in _episode_rows(path, "algo.bc.shortest_per_scene"):
+        if r["harvested"] == "True" and not _is_harmful(r):
+            by_scene.setdefault(r["seed"], []).append((int(r["steps"]), int(r["episode"])))
+    return {episode for runs in by_scene.values() for _, episode in sorted(runs)[:k]}
 
 
 def load_expert_buffer(cfg: DictConfig) -> TensorDictReplayBuffer:
     """The expert demos at ``algo.bc.expert_path``, in RAM, sampled with a generator seeded from ``seed + 1``.
     Real expert transitions: BC, the critic warm-up and the demo share of online batches read them.
     ``algo.bc.clean_demos_only`` drops the episodes with a harmful collision, so BC clones only harvests
-    that never trap a branch severely or touch a rigid limb (filtered BC; not in the paper)."""
+    that never trap a branch severely or touch a rigid limb (filtered BC; not in the paper);
+    ``algo.bc.shortest_per_scene=k`` keeps only each scene's k shortest of those."""
     path = Path(str(cfg.algo.bc.expert_path))
     data = read_buffer_folder(path, "algo.bc.expert_path")
+    shortest = int(cfg.algo.bc.get("shortest_per_scene", 0) or 0)
+    if shortest < 0 or (shortest and not cfg.algo.bc.get("clean_demos_only", False)):
+        raise ConfigError(f"algo.bc.shortest_per_scene={shortest} keeps each scene's k >= 1 shortest clean "
+                          "harvests: it needs algo.bc.clean_demos_only=true (0: off)")
     if cfg.algo.bc.get("clean_demos_only", False):
         if "episode" not in data.keys():
             raise ConfigError(f"algo.bc.clean_demos_only: algo.bc.expert_path={str(path)!r} stores no 'episode' "
                               "index to match episodes.csv against")
-        harmful = torch.tensor(sorted(harmful_episodes(path)), dtype=data["episode"].dtype)
-        data = data[~torch.isin(data["episode"].reshape(-1), harmful)]
+        episodes = data["episode"].reshape(-1)
+        if shortest:
+            kept = torch.tensor(sorted(shortest_clean_harvests(path, shortest)), dtype=episodes.dtype)
+            data = data[torch.isin(episodes, kept)]
+        else:
+            harmful = torch.tensor(sorted(harmful_episodes(path)), dtype=episodes.dtype)
+            data = data[~torch.isin(episodes, harmful)]
         if data.numel() == 0:
             raise ConfigError(f"algo.bc.clean_demos_only: every episode in {str(path)!r} has a harmful collision")
     if td3.reads_previous_primitive(cfg) and PREVIOUS_PRIMITIVE_KEY not in data.keys():

@@ -50,10 +50,7 @@ class PrimitiveSwitch(TensorDictModuleBase):
         g_flat = greedy.reshape(-1)
         n, k = flat.shape
         switch = torch.rand(n, generator=self.generator) < self.epsilon
-        allowed = torch.ones(n, k, dtype=torch.bool)
-        if self.mask_key in td.keys():
-            allowed = td.get(self.mask_key).reshape(n, k).bool().clone()
-        allowed[torch.arange(n), g_flat] = False
+        allowed = switch_targets(td, self.mask_key, g_flat, k)
         switch &= allowed.any(-1)
         if switch.any():
             rows = switch.nonzero().squeeze(-1)
@@ -63,6 +60,19 @@ class PrimitiveSwitch(TensorDictModuleBase):
         td.set(self.action_key, action)
         td.set("explore_switch", action.argmax(-1) != greedy)
         return td
+
+
+def switch_targets(td: TensorDictBase, mask_key: str, greedy: torch.Tensor, k: int,
+                   targets: tuple[int, ...] | None = None) -> torch.Tensor:
+    """(n, k) bool: the primitives a switch may hand row ``i``'s top preference to: those of ``targets`` (default:
+    all ``k``) that ``mask_key`` leaves feasible, when the td has it, and never the greedy one ``greedy[i]``."""
+    n = greedy.numel()
+    allowed = torch.zeros(n, k, dtype=torch.bool)
+    allowed[:, list(range(k)) if targets is None else list(targets)] = True
+    if mask_key in td.keys():
+        allowed &= td.get(mask_key).reshape(n, k).bool()
+    allowed[torch.arange(n), greedy] = False
+    return allowed
 
 
 def swap_top(flat: torch.Tensor, rows: torch.Tensor, j: torch.Tensor, greedy: torch.Tensor, margin: float) -> None:
@@ -113,11 +123,7 @@ class EpisodeSeededSwitch(TensorDictModuleBase):
         if n != len(self.generators):
             raise ValueError(f"EpisodeSeededSwitch holds {len(self.generators)} generators, got a batch of {n} envs")
         greedy = flat.argmax(-1)
-        allowed = torch.zeros(n, k, dtype=torch.bool)
-        allowed[:, list(self.targets)] = True
-        if self.mask_key in td.keys():
-            allowed &= td.get(self.mask_key).reshape(n, k).bool()
-        allowed[torch.arange(n), greedy] = False
+        allowed = switch_targets(td, self.mask_key, greedy, k, self.targets)
         draws = [(float(torch.rand((), generator=g)) < self.epsilon) for g in self.generators]
         rows = [i for i in range(n) if draws[i] and bool(allowed[i].any())]
         if rows:

@@ -277,11 +277,6 @@ class HarvestTask(composer.Task):
         self._detector_id = int(physics.bind(self.gripper.detector).element_id)
         self._stem_id = int(physics.bind(self._stem).element_id)
         self._grasp_id = int(physics.bind(self._grasp).element_id)
-        # the per-step bookkeeping reads these straight from MjData instead of through ``physics.bind`` (the same
-        # values; no measurable step-time change, docs/speed.md, session 21)
-        self._tcp_site_id = int(physics.bind(self.arm.tcp_site).element_id)
-        self._fruit_body_id = int(physics.bind(self.fruit.body).element_id)
-        self._finger_qpos = np.array([m.jnt_qposadr[physics.bind(j).element_id] for j in self.gripper.finger_joints])
         gc = np.zeros(ngeom, np.int64)
         gc[ids([self.tree.trunk_geom] + self.tree.rigid_geoms)] = classes.RIGID
         gc[self._flex_ids] = classes.FLEXIBLE
@@ -463,7 +458,7 @@ class HarvestTask(composer.Task):
     def _update_contacts(self, physics) -> None:
         """This step's rigid contact (seen at any substep), entrapment, severe entrapment and the episode flag."""
         self._rigid_contact = self._step_rigid
-        closure = self._gripper_closure(physics)
+        closure = self.gripper.closure(physics)
         self._entrapment = self._check_entrapment(physics, closure)
         self._entrap_run = self._entrap_run + 1 if self._entrapment else 0
         # a branch in the cage while the fingers close is caught, and stays caught while it stays in the cage
@@ -485,7 +480,8 @@ class HarvestTask(composer.Task):
         if self._phase == OBSERVATION and self._localized:
             self._phase = APPROACH
             completed += 1
-        tcp, fruit = self._tcp_and_fruit(physics)
+        tcp = physics.bind(self.arm.tcp_site).xpos
+        fruit = physics.bind(self.fruit.body).xpos
         gate = self.scene.fruit_radius if self.grasp_radius is None else self.grasp_radius
         if a == CLOSE and not self._grasped and self._phase == APPROACH:
             if np.linalg.norm(tcp - fruit) < gate:
@@ -549,7 +545,8 @@ class HarvestTask(composer.Task):
             self._localized = True
 
     def _distances(self, physics) -> dict:
-        tcp, fruit = self._tcp_and_fruit(physics)
+        tcp = physics.bind(self.arm.tcp_site).xpos
+        fruit = physics.bind(self.fruit.body).xpos
         goal = self.phase_target(physics)
         return {"phase": self._phase, "goal": float(np.linalg.norm(tcp - goal)),
                 "fruit": float(np.linalg.norm(tcp - fruit)), "bin": float(np.linalg.norm(tcp - self.bin_drop_point))}
@@ -559,7 +556,7 @@ class HarvestTask(composer.Task):
         return BIN_POS + np.array([0.0, 0.0, 0.6])
 
     def pregrasp_point(self, physics) -> np.ndarray:
-        fruit = physics.data.xpos[self._fruit_body_id].copy()
+        fruit = physics.bind(self.fruit.body).xpos.copy()
         horiz = np.append(fruit[:2] / np.linalg.norm(fruit[:2]), 0.0)
         return fruit - horiz * self.pregrasp_standoff
 
@@ -567,7 +564,7 @@ class HarvestTask(composer.Task):
         if self._phase in (OBSERVATION, APPROACH):
             return self.pregrasp_point(physics)
         if self._phase == GRASPING:
-            return physics.data.xpos[self._fruit_body_id].copy()
+            return physics.bind(self.fruit.body).xpos.copy()
         return self.bin_drop_point
 
     def _in_bin(self, p: np.ndarray) -> bool:
@@ -587,15 +584,6 @@ class HarvestTask(composer.Task):
         d = physics.data
         rows = (d.efc_type == int(mujoco.mjtConstraint.mjCNSTR_EQUALITY)) & (d.efc_id == self._stem_id)
         return float(np.linalg.norm(d.efc_force[rows][:3])) if rows.any() else 0.0
-
-    def _gripper_closure(self, physics) -> float:
-        """``Gripper.closure`` from the finger joints' qpos addresses (the same mean of the same values)."""
-        return float(np.mean(physics.data.qpos[self._finger_qpos]) / self.gripper.TRAVEL)
-
-    def _tcp_and_fruit(self, physics) -> tuple[np.ndarray, np.ndarray]:
-        """Views of the TCP site's and the fruit body's world positions (what ``physics.bind(...).xpos`` gives)."""
-        d = physics.data
-        return d.site_xpos[self._tcp_site_id], d.xpos[self._fruit_body_id]
 
     def _check_entrapment(self, physics, closure: float) -> bool:
         """A branch (flexible or rigid) inside the finger cage. The detector cylinder follows the fingers: its

@@ -31,6 +31,8 @@ bc:
   collect_only_successful: true  # keep harvested demos only (tests with short episodes: false)
   clean_demos_only: false  # drop demo episodes with a severe entrapment or rigid contact (their episodes.csv row):
                            # BC, critic warm-up and demo share see clean harvests only (not in the paper)
+  shortest_per_scene: 0    # k > 0 (with clean_demos_only): keep each scene's k shortest clean harvests only, of
+                           # several rollouts a scene (collect_expert.py scene_repeats; not in the paper)
   criterion: l2         # l2: the paper's || pi(o) - a* ||^2 | cross_entropy: the masked argmax of a* as the class of
                         # pi(o) / temperature over the feasible primitives (not in the paper; docs/agents.md)
   temperature: 0.1
