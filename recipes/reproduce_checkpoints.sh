@@ -17,7 +17,7 @@
 #      actor (eval.keep_best: best_actor.pt, the starting actor included);
 #   4. AE-TD3's shipped actor chosen on 80 validation trials between its starting actor and keep_best's (below);
 #   4b. its self-imitation round (SELF=1, the default): that actor drives 800 explored lab episodes and is
-#      fine-tuned on its own clean harvests; the result ships if it makes more clean harvests on the validation trials;
+#      fine-tuned on its own clean harvests; the result ships if it makes more clean harvests on 160 validation trials;
 #   5. the actors copied to assets/checkpoints/ and their table and training curves written.
 # Every run batches its 8 envs in one process (collector.envs_per_worker=8) with one torch thread.
 set -euo pipefail
@@ -119,12 +119,17 @@ fi
 # of 200 scenes (explore_eps 0.05: a random Cartesian move instead of its choice on 5% of steps, seeded per episode;
 # scene seeds 5000000+, disjoint from the demos' and from the evaluations' SeedSequence trials), two shards; BC
 # fine-tunes it on its own clean harvests (no severe entrapment, no rigid contact; 3000 steps at lr 1e-4), and the
-# fine-tuned actor ships if it makes more clean harvests than the picked one on the 80 validation trials.
+# fine-tuned actor ships if it makes more clean harvests than the picked one on 160 validation trials (seeds 1 and 2:
+# on the 80 of seed 1 alone, session 21's pick was luck, docs/agents.md "Session 22").
 SELF=${SELF:-1}
-clean_harvests() { $PY -c "import csv, sys; print(sum(r['harvested'] == 'True' and r['harmful_collision'] == 'False' for r in csv.DictReader(open(sys.argv[1]))))" "$1"; }
-validate() {  # validate NAME ACTOR: 80 validation trials, redone once the actor file is newer than its records
-  [ "$RUNS/validation/$1/records.csv" -nt "$2" ] || $PY recipes/evaluate.py methods=[ae_td3] reference=ae_td3 seed=1 \
-    trials=20 video=false workers=2 checkpoints.ae_td3="$2" run_dir="$RUNS/validation/$1" > "$RUNS/validation_$1.log" 2>&1
+clean_harvests() { $PY -c "import csv, sys; print(sum(r['harvested'] == 'True' and r['harmful_collision'] == 'False' for f in sys.argv[1:] for r in csv.DictReader(open(f))))" "$@"; }
+validate() {  # validate NAME ACTOR: 2 x 80 validation trials, redone once the actor file is newer than their records
+  local seed
+  for seed in 1 2; do
+    [ "$RUNS/validation_seed$seed/$1/records.csv" -nt "$2" ] || $PY recipes/evaluate.py methods=[ae_td3] reference=ae_td3 \
+      seed=$seed trials=20 video=false workers=2 checkpoints.ae_td3="$2" run_dir="$RUNS/validation_seed$seed/$1" \
+      > "$RUNS/validation_seed${seed}_$1.log" 2>&1
+  done
 }
 if [[ "$SELF" = 1 && " $ONLY " == *" ae_td3 "* && -f "$ae_pick" ]]; then
   self=(learner="$ae_pick" labels=learner explore_eps=0.05 scene_repeats=4 seed=5000000 max_transitions=120000)
@@ -139,7 +144,8 @@ if [[ "$SELF" = 1 && " $ONLY " == *" ae_td3 "* && -f "$ae_pick" ]]; then
     > "$RUNS/ae_td3_self.log" 2>&1
   validate ae_td3_pick "$ae_pick"
   validate ae_td3_self "$RUNS/ae_td3_self/actor.pt"
-  if [ "$(clean_harvests "$RUNS/validation/ae_td3_self/records.csv")" -gt "$(clean_harvests "$RUNS/validation/ae_td3_pick/records.csv")" ]; then
+  if [ "$(clean_harvests "$RUNS"/validation_seed{1,2}/ae_td3_self/records.csv)" -gt \
+       "$(clean_harvests "$RUNS"/validation_seed{1,2}/ae_td3_pick/records.csv)" ]; then
     ae_pick="$RUNS/ae_td3_self/actor.pt"
   fi
 fi
