@@ -51,9 +51,11 @@ def cycle_kind(names: list[str]) -> str:
     return "wander"
 
 
-def rerun_steps(method: str, scenario: str, seed: int, checkpoint: str, max_steps: int, **options):
+def rerun_steps(method: str, scenario: str, seed: int, checkpoint: str, max_steps: int, before_policy=None,
+                **options):
     """Rerun one evaluation trial on one env (``orchard_episode``'s seeding), deterministically: yields
-    ``(env, next)`` after every step, until done or ``max_steps``. ``options`` go to ``make_method_env``."""
+    ``(env, next)`` after every step, until done or ``max_steps``. ``before_policy(td) -> td`` (optional) edits
+    each step's input first (``oracle_close_mask.py``); ``options`` go to ``make_method_env``."""
     env = make_method_env(method, scenario, seed, **{**checkpoint_env_options(checkpoint), **options})
     policy = load_policy(method, env=env, checkpoint=checkpoint, seed=seed)
     try:
@@ -61,6 +63,8 @@ def rerun_steps(method: str, scenario: str, seed: int, checkpoint: str, max_step
             seed_pipeline(env, seed, scene=False)
             td = env.reset()
             for _ in range(max_steps):
+                if before_policy is not None:
+                    td = before_policy(td)
                 td = env.step(policy(td))
                 yield env, td["next"]
                 if bool(td["next", "done"].any()):
