@@ -6,11 +6,12 @@ a branch sits in the cage, this measures what the perfect version would buy: it 
 (``orchard_episode``'s seeding, one env an episode, as ``harmful_kinds.py`` does) with 'close' masked whenever the
 task's privileged detector (``info/entrapment``: a branch in the cage) fires, unless it is the last feasible
 primitive, and counts harvests and harmful collisions as the evaluator does (``record_from_rollout``). The same
-trials without the mask come from the records file, so the two are paired.
+trials without the mask come from the records file (batched there: a near-tie can flip over 600 steps,
+docs/speed.md), or from ``--no-mask``, the same one-env reruns without it.
 
 Run: ``OMP_NUM_THREADS=1 .venv/bin/python benchmarks/oracle_close_mask.py --records <records.csv> --method ae_td3
 --checkpoint assets/checkpoints/ae_td3.pt --scenarios multi_flexible [--part 0 --parts 2] --out part0.jsonl``;
-then ``--table part0.jsonl part1.jsonl``.
+then ``--records <records.csv> --table part0.jsonl part1.jsonl`` (``--no-mask`` runs the control).
 """
 from __future__ import annotations
 
@@ -46,13 +47,14 @@ def mask_close_when_caged(td: TensorDict) -> TensorDict:
     return td
 
 
-def rerun(method: str, scenario: str, seed: int, checkpoint: str) -> dict:
+def rerun(method: str, scenario: str, seed: int, checkpoint: str, mask: bool = True) -> dict:
     steps, masked = [], 0
 
     def hook(td: TensorDict) -> TensorDict:
         nonlocal masked
         before = bool(td["action_mask"][..., CLOSE].any())
-        td = mask_close_when_caged(td)
+        if mask:
+            td = mask_close_when_caged(td)
         masked += int(before and not bool(td["action_mask"][..., CLOSE].any()))
         return td
 
@@ -93,6 +95,7 @@ def main() -> None:
     ap.add_argument("--part", type=int, default=0)
     ap.add_argument("--parts", type=int, default=1)
     ap.add_argument("--out", default=None, help="jsonl to append one line per trial to")
+    ap.add_argument("--no-mask", action="store_true", help="the control: the same one-env reruns, no mask")
     ap.add_argument("--table", nargs="*", default=None, help="jsonl files to pool into the table instead")
     a = ap.parse_args()
     if a.table:
@@ -104,7 +107,7 @@ def main() -> None:
     trials = [(r["scenario"], int(r["seed"])) for r in csv.DictReader(open(a.records)) if r["method"] == a.method
               and (not a.scenarios or r["scenario"] in a.scenarios)]
     for scen, seed in trials[a.part::a.parts]:
-        row = rerun(a.method, scen, seed, a.checkpoint)
+        row = rerun(a.method, scen, seed, a.checkpoint, mask=not a.no_mask)
         print(json.dumps(row), flush=True)
         if a.out:
             with open(a.out, "a") as f:
