@@ -27,7 +27,8 @@ from tensordict import TensorDict
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # benchmarks/: its sibling bc_failures.py
 from bc_failures import rerun_steps  # noqa: E402
 
-from pushavoid_trl.evaluation.metrics import fruit_seen, record_from_rollout  # noqa: E402
+from pushavoid_trl.evaluation.metrics import record_from_rollout  # noqa: E402
+from pushavoid_trl.evaluation.runner import LOCALIZED_KEY, kept_step  # noqa: E402
 from pushavoid_trl.kinematics import CLOSE  # noqa: E402
 
 MAX_STEPS = 600
@@ -59,10 +60,9 @@ def rerun(method: str, scenario: str, seed: int, checkpoint: str, mask: bool = T
         return td
 
     for _, nxt in rerun_steps(method, scenario, seed, checkpoint, MAX_STEPS, before_policy=hook):
-        steps.append(TensorDict(next=TensorDict(info=nxt["info"].clone(), done=nxt["done"].clone(),
-                                                eval=TensorDict(localized=fruit_seen(nxt["gaussians"]).reshape(1)))))
+        steps.append(kept_step(nxt).clone())
     r = record_from_rollout(torch.stack(steps), method=method, scenario=scenario, seed=seed,
-                            localized_key=("eval", "localized"))
+                            localized_key=LOCALIZED_KEY)
     return {"scenario": scenario, "seed": seed, "harvested": r.harvested, "harmful": r.harmful_collision,
             "time_s": r.time_s, "close_masked_steps": masked}
 

@@ -26,7 +26,7 @@ from pushavoid_trl.evaluation.methods import RRT_METHODS  # these take the confi
 from pushavoid_trl.evaluation.metrics import TIME_BASES, EpisodeRecord, fruit_seen, record_from_rollout
 
 if TYPE_CHECKING:
-    from tensordict import TensorDictBase
+    from tensordict import TensorDict, TensorDictBase
 
 LEARNED = _ALGORITHMS  # these load a checkpoint; the registry (pushavoid_trl.algorithms) lists them
 # rrt_connect_push: the earlier RRT baseline (planned pre-grasp, straight final approach), an extra; not default
@@ -381,6 +381,21 @@ def _import(module: str, name: str, what: str):
         ) from e
 
 
+LOCALIZED_KEY = ("eval", "localized")  # a kept step's flag: the map holds the fruit (the paper counts those trials)
+
+
+def kept_step(nxt: TensorDictBase) -> TensorDict:
+    """What an evaluation keeps of a step's ``next`` for the episode's record (``record_from_rollout``): the info
+    flags, ``done`` and ``eval/localized``, not the map (a 600-step history of a 16k-Gaussian map would not fit).
+    Any batch size; the tensors are the step's own, so clone the result to keep it past the step."""
+    from tensordict import TensorDict
+
+    b = nxt.batch_size
+    localized = TensorDict(localized=fruit_seen(nxt["gaussians"]).reshape(*b, 1), batch_size=b)
+    return TensorDict(next=TensorDict(info=nxt["info"], done=nxt["done"], eval=localized, batch_size=b),
+                      batch_size=b)
+
+
 def orchard_episode(spec: EpisodeSpec) -> EpisodeOutcome:
     """One episode of ``spec.method`` in the orchard scenario, seeded by ``spec.seed``.
 
@@ -394,7 +409,6 @@ def orchard_episode(spec: EpisodeSpec) -> EpisodeOutcome:
     import tempfile
 
     import torch
-    from tensordict import TensorDict
     from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
 
     from pushavoid_trl.evaluation.seeding import seed_pipeline
@@ -421,11 +435,7 @@ def orchard_episode(spec: EpisodeSpec) -> EpisodeOutcome:
             for _ in range(spec.max_steps):
                 td = env.step(policy(td))
                 nxt = td["next"]
-                # keep the info flags, not the map: a 600-step history of a 16k-Gaussian map would not fit
-                keep = TensorDict(
-                    next=TensorDict(info=nxt["info"].clone(), done=nxt["done"].clone(),
-                                    eval=TensorDict(localized=fruit_seen(nxt["gaussians"]).reshape(1))),
-                )
+                keep = kept_step(nxt).clone()
                 if ("planner", "time_s") in td.keys(True):
                     keep["planner"] = td["planner"].clone()
                 steps.append(keep)
@@ -446,7 +456,7 @@ def orchard_episode(spec: EpisodeSpec) -> EpisodeOutcome:
         env.close()
     rollout = torch.stack(steps)
     record = record_from_rollout(rollout, method=spec.method, scenario=spec.scenario,
-                                 seed=spec.seed, localized_key=("eval", "localized"))
+                                 seed=spec.seed, localized_key=LOCALIZED_KEY)
     info = None
     if ("planner", "reason") in rollout.keys(True):
         from pushavoid_trl.planners.rrt_connect import REASONS
@@ -525,8 +535,6 @@ def orchard_episodes(specs: Sequence[EpisodeSpec], num_envs: int) -> list[Episod
     The specs run through :func:`episode_queue` under the one policy (a stateless deterministic actor, so
     batching it changes nothing but float rounding). Outcomes come back in the order of ``specs``.
     """
-    from tensordict import TensorDict
-
     specs = list(specs)
     if not specs:
         return []
@@ -552,17 +560,12 @@ def orchard_episodes(specs: Sequence[EpisodeSpec], num_envs: int) -> list[Episod
     policy = load_policy(s0.method, env=env, checkpoint=s0.checkpoint, seed=s0.seed)
     outcomes: list[EpisodeOutcome | None] = [None] * len(specs)
 
-    def keep(td):  # what orchard_episode keeps of a step
-        nxt = td["next"]
-        return TensorDict(next=TensorDict(info=nxt["info"], done=nxt["done"],
-                                          eval=TensorDict(localized=fruit_seen(nxt["gaussians"]).reshape(n, 1),
-                                                          batch_size=[n]), batch_size=[n]), batch_size=[n])
-
     try:
-        for k, rollout in episode_queue(env, policy, [s.seed for s in specs], [s.max_steps for s in specs], keep):
+        for k, rollout in episode_queue(env, policy, [s.seed for s in specs], [s.max_steps for s in specs],
+                                        lambda td: kept_step(td["next"])):
             spec = specs[k]
             outcomes[k] = EpisodeOutcome(record_from_rollout(rollout, method=spec.method, scenario=spec.scenario,
-                                                             seed=spec.seed, localized_key=("eval", "localized")))
+                                                             seed=spec.seed, localized_key=LOCALIZED_KEY))
     finally:
         env.close()
     return outcomes  # type: ignore[return-value]
