@@ -89,6 +89,7 @@ from pushavoid_trl.modules.expert import BatchedExpert, ExpertConfig, PushAndGra
 from pushavoid_trl.modules.exploration import EpisodeSeededSwitch
 from pushavoid_trl.modules.random_policy import RandomPolicy
 from pushavoid_trl.pipeline import REPLAY_EXCLUDED_KEYS
+from pushavoid_trl.transforms.cage_sensor import CAGE_SENSOR_KEY
 
 CSV_FIELDS = ("episode", "seed", "scenario", "harvested", "steps", "entrapment_steps", "severe_entrapment_steps",
               "rigid_contact_steps")
@@ -111,6 +112,8 @@ def check_config(cfg) -> None:
         raise ValueError(f"store_keys: {bad} must not be stored ({', '.join(NEVER)} stay out of replay buffers)")
     if cfg.pipeline not in ("full", "raw"):
         raise ValueError(f"pipeline must be 'full' (perception + shield) or 'raw' (the bare env), got {cfg.pipeline!r}")
+    if cfg.get("cage_sensor", False) and cfg.pipeline != "full":
+        raise ValueError("cage_sensor: the sensor is a key of the full pipeline (pipeline=full)")
     if not isinstance(cfg.first_episode, int) or not 0 <= cfg.first_episode < cfg.episodes:
         raise ValueError(f"first_episode must be an int in [0, episodes={cfg.episodes}), got {cfg.first_episode!r}")
     if cfg.get("learner"):
@@ -181,11 +184,12 @@ def read_log(path: Path) -> list[dict]:
         return list(csv.DictReader(f))
 
 
-def select(rollout: TensorDict, keys, episode: int, seed: int) -> TensorDict:
+def select(rollout: TensorDict, keys: list, episode: int, seed: int) -> TensorDict:
+    """One episode's rows as stored: ``keys`` (:func:`_stored_keys`), the label, the episode and scene seed."""
     if ("next", "shield", "action_index") in rollout.keys(True):  # a self-labelled learner (labels=learner)
         rollout = rollout.clone(False)
         rollout.set("expert_index", rollout["next", "shield", "action_index"])
-    out = rollout.select(*[_key(k) for k in keys], strict=True).clone()
+    out = rollout.select(*keys, strict=True).clone()
     if "expert_executed" in rollout.keys():  # a DAgger round: the stored action is the expert's label
         out.set("action", rollout["expert_action"].clone())
         out.set("expert_executed", rollout["expert_executed"].clone())
@@ -210,9 +214,22 @@ def _self_labelled(cfg) -> bool:
     return cfg.get("labels", "expert") == "learner"
 
 
-def _episode_keys(cfg) -> list:
-    """What a step keeps for the buffer: the configured keys, DAgger's labels and the per-step flags logged."""
+def _env_inputs(cfg) -> dict:
+    """What ``make_env`` adds for the stored rows: the learner's own inputs (``checkpoint_env_options``) and, with
+    ``cage_sensor=true``, the oracle cage sensor for an actor that will read it (``algo.cage_sensor``)."""
+    inputs = checkpoint_env_options(cfg.get("learner") or None)
+    return {**inputs, "cage_sensor": True} if cfg.get("cage_sensor", False) else inputs
+
+
+def _stored_keys(cfg) -> list:
+    """What the buffer stores of a step: ``store_keys``, and the cage sensor with ``cage_sensor=true``."""
     keys = [_key(k) for k in cfg.store_keys]
+    return keys + [CAGE_SENSOR_KEY, ("next", CAGE_SENSOR_KEY)] if cfg.get("cage_sensor", False) else keys
+
+
+def _episode_keys(cfg) -> list:
+    """What a step keeps for the buffer: the stored keys, DAgger's labels and the per-step flags logged."""
+    keys = _stored_keys(cfg)
     keys += [("next", "info", k) for k in ("harvested", "entrapment", "severe_entrapment", "rigid_contact")]
     if _self_labelled(cfg):  # the label is what the learner executed: the shield's index, written under next
         return [k for k in keys if k != "expert_index"] + [("next", "shield", "action_index")]
@@ -241,9 +258,8 @@ def _single_env_episodes(cfg, expert_cfg, pending: list[tuple[int, str, int]]) -
                 if cfg.pipeline == "full":
                     # perception and shield on: the stored observation is the 425-d state the actor sees, and
                     # the expert's graded preference vector is the action that the shield executes
-                    learner_inputs = checkpoint_env_options(cfg.get("learner") or None)  # a learner's history
                     envs[scenario] = pushavoid_trl.make_env(scenario, seed=cfg.seed, max_steps=cfg.max_steps,
-                                                            shield=True, action="preference", **learner_inputs)
+                                                            shield=True, action="preference", **_env_inputs(cfg))
                     if cfg.get("learner") or cfg.get("perturb_share", 0.0):
                         # DAgger (the learner drives) or DART (random Cartesian steps): the expert labels
                         if cfg.get("learner"):
@@ -299,12 +315,12 @@ def _batched_episodes(cfg, expert_cfg, pending: list[tuple[int, str, int]]) -> I
         on_assign = None
         if _self_labelled(cfg):  # the learner drives, exploring with per-episode draws
             env = pushavoid_trl.make_env(scenario, seed=eps[0][2], max_steps=cfg.max_steps, shield=True,
-                                         action="preference", num_envs=n, **checkpoint_env_options(str(cfg.learner)))
+                                         action="preference", num_envs=n, **_env_inputs(cfg))
             policy = EpisodeSeededSwitch(load_actor(str(cfg.learner), env)[0], float(cfg.explore_eps), n)
             on_assign = lambda slot, k: policy.reseed(slot, exploration_seed(cfg, eps[k][0]))  # noqa: E731
         else:
             env = pushavoid_trl.make_env(scenario, seed=eps[0][2], max_steps=cfg.max_steps, shield=True,
-                                         action="preference", num_envs=n)
+                                         action="preference", num_envs=n, **_env_inputs(cfg))
             policy = BatchedExpert(env, action_key="expert_index", pref_key="action", config=expert_cfg)
         try:
             for k, rollout in episode_queue(env, policy, [ep[2] for ep in eps], [cfg.max_steps] * len(eps),
@@ -370,7 +386,7 @@ def collect(cfg) -> dict:
             if (harvested or not cfg.only_successful) and stored.shape[0]:
                 if len(rb) + stored.shape[0] > cfg.max_transitions:
                     raise RuntimeError(f"storage full ({len(rb)} of {cfg.max_transitions}); raise max_transitions")
-                rb.extend(select(stored, cfg.store_keys, i, seed))
+                rb.extend(select(stored, _stored_keys(cfg), i, seed))
                 rb.dumps(buf_dir)
             successes += harvested
             attempted += 1

@@ -20,6 +20,7 @@ from pushavoid_trl.algorithms import td3
 from pushavoid_trl.algorithms.base import Agent, Algorithm, ConfigError, check_positive
 from pushavoid_trl.objectives import AETD3Loss
 from pushavoid_trl.objectives.bc import CRITERIA as BC_CRITERIA
+from pushavoid_trl.transforms.cage_sensor import CAGE_SENSOR_KEY
 from pushavoid_trl.transforms.previous_primitive import (
     PREVIOUS_PRIMITIVE_KEY,
     previous_primitive_from_transitions,
@@ -69,12 +70,26 @@ def load_init_actor(cfg: DictConfig, actor: torch.nn.Module) -> bool:
     from pushavoid_trl.checkpoint import load_actor_file
 
     saved = load_actor_file(Path(str(init)))
+    state = dict(saved["actor"])
+    if td3.reads_cage_sensor(cfg) and not saved["config"]["algo"].get("cage_sensor", False):
+        state = with_cage_sensor_input(state, actor)
     try:
-        actor.load_state_dict(saved["actor"])
+        actor.load_state_dict(state)
     except RuntimeError as e:
         raise ConfigError(f"algo.bc.init_actor={str(init)!r}: its {saved['algo']} actor does not fit this run's "
                           f"actor ({' '.join(str(e).split())[:300]})") from None
     return True
+
+
+def with_cage_sensor_input(state: dict[str, torch.Tensor], actor: torch.nn.Module) -> dict[str, torch.Tensor]:
+    """An actor file saved without ``algo.cage_sensor``, made to fit an actor that reads it: the first layer gets
+    a zero weight column for the sensor (its last input), so the widened actor acts exactly as the saved one until
+    training moves that column. A state that is not one input short is returned unchanged (and refused on load)."""
+    first = next(k for k, v in state.items() if k.endswith("weight") and v.dim() == 2)
+    target = actor.state_dict()[first]
+    if target.shape[0] == state[first].shape[0] and target.shape[1] == state[first].shape[1] + 1:
+        state[first] = torch.cat([state[first], state[first].new_zeros(state[first].shape[0], 1)], dim=1)
+    return state
 
 
 def check_expert_paths(cfg: DictConfig) -> None:
@@ -194,6 +209,10 @@ def load_expert_buffer(cfg: DictConfig) -> TensorDictReplayBuffer:
     history = td3.primitive_history_length(cfg)
     if history > 1:  # what make_env(primitive_history=K) writes, rebuilt per episode
         primitive_history_from_transitions(data, history)
+    if td3.reads_cage_sensor(cfg) and CAGE_SENSOR_KEY not in data.keys():
+        raise ConfigError(f"algo.cage_sensor=true: algo.bc.expert_path={str(cfg.algo.bc.expert_path)!r} has no "
+                          f"{CAGE_SENSOR_KEY!r} entry (collect the demos with recipes/collect_expert.py "
+                          "cage_sensor=true)")
     return _in_ram_buffer(data, int(cfg.algo.bc.batch_size), int(cfg.seed) + 1)
 
 
@@ -207,6 +226,8 @@ def load_bc_buffer(cfg: DictConfig, expert_buffer: TensorDictReplayBuffer) -> Te
         return expert_buffer
     memory = td3.memory_key(cfg)
     keys = ("observation", "action") + ((memory,) if memory is not None else ())
+    if td3.reads_cage_sensor(cfg):
+        keys = keys + (CAGE_SENSOR_KEY,)
     if cfg.algo.bc.get("criterion", "l2") == "cross_entropy":
         keys = keys + ("action_mask",)  # what the cloned choice ranks among
     parts = [expert_buffer[: len(expert_buffer)].select(*keys)]
@@ -221,6 +242,9 @@ def load_bc_buffer(cfg: DictConfig, expert_buffer: TensorDictReplayBuffer) -> Te
                               "which algo.previous_primitive=true needs (collect the round again)")
         if memory is not None and memory != PREVIOUS_PRIMITIVE_KEY and memory not in data.keys():
             primitive_history_from_transitions(data, td3.primitive_history_length(cfg))
+        if td3.reads_cage_sensor(cfg) and CAGE_SENSOR_KEY not in data.keys():
+            raise ConfigError(f"algo.bc.dagger_paths[{i}]={str(p)!r} has no {CAGE_SENSOR_KEY!r} entry, which "
+                              "algo.cage_sensor=true needs (collect the round with cage_sensor=true)")
         if data["observation"].shape[-1] != parts[0]["observation"].shape[-1]:
             raise ConfigError(f"algo.bc.dagger_paths[{i}]={str(p)!r}: observation width "
                               f"{data['observation'].shape[-1]} != the demos' {parts[0]['observation'].shape[-1]}")

@@ -13,15 +13,24 @@ from pushavoid_trl.algorithms.base import (Agent, Algorithm, ConfigError, Update
                                            optimizer_step)
 from pushavoid_trl.modules.exploration import PrimitiveSwitch
 from pushavoid_trl.modules.models import make_exploration, make_qvalue, make_td3_actor
+from pushavoid_trl.transforms.cage_sensor import CAGE_SENSOR_KEY
 from pushavoid_trl.transforms.previous_primitive import PREVIOUS_PRIMITIVE_KEY, PRIMITIVE_HISTORY_KEY
 
 
 def make_actor(cfg: DictConfig, obs_dim: int, action_spec: TensorSpec) -> nn.Module:
     """MLP -> tanh into the action bounds (also DDPG's and AE-TD3's actor); ``algo.previous_primitive`` adds the
-    last executed primitive as an input, ``algo.primitive_history`` the last K of them (docs/agents.md)."""
+    last executed primitive as an input, ``algo.primitive_history`` the last K of them, ``algo.cage_sensor`` the
+    oracle cage sensor (docs/agents.md)."""
     cells, act = mlp_sizes(cfg)
     return make_td3_actor(obs_dim, action_spec, cells, act, previous_primitive_key=memory_key(cfg),
-                          history_length=primitive_history_length(cfg))
+                          history_length=primitive_history_length(cfg),
+                          cage_sensor_key=CAGE_SENSOR_KEY if reads_cage_sensor(cfg) else None)
+
+
+def reads_cage_sensor(cfg: DictConfig) -> bool:
+    """Whether the actor reads ``cage_sensor`` (``algo.cage_sensor``; absent, as in the algos that do not
+    declare it: no)."""
+    return bool(cfg.algo.get("cage_sensor", False))
 
 
 def reads_previous_primitive(cfg: DictConfig) -> bool:

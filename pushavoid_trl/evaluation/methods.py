@@ -15,6 +15,7 @@ from torchrl.envs import EnvBase
 from pushavoid_trl.algorithms import ALGORITHMS, LEARNED, get_algorithm
 from pushavoid_trl.algorithms.td3 import primitive_history_length
 from pushavoid_trl.checkpoint import load_actor_file
+from pushavoid_trl.transforms.cage_sensor import CAGE_SENSOR_KEY
 from pushavoid_trl.transforms.previous_primitive import PRIMITIVE_HISTORY_KEY
 
 # How each method meets the env (paper section 3.3): the learned ones as the algorithm registry says (AE-TD3
@@ -94,13 +95,14 @@ def _rrt_connect_policy(env: EnvBase, seed: int, method: str = "rrt_connect",
 
 
 def build_actor(algo: str, obs_dim: int, action_spec, model_cfg: dict[str, Any], *, action_mask: bool = False,
-                previous_primitive: bool = False, primitive_history: int = 1):
+                previous_primitive: bool = False, primitive_history: int = 1, cage_sensor: bool = False):
     """The same network the registry's ``make_agent`` builds for ``algo`` (no exploration module)."""
     model = {"num_cells": list(model_cfg.get("num_cells", (512, 512))),
              "activation": str(model_cfg.get("activation", "relu"))}
     cfg = OmegaConf.create({"model": model, "algo": {"use_action_mask": bool(action_mask),
                                                      "previous_primitive": bool(previous_primitive),
-                                                     "primitive_history": int(primitive_history)}})
+                                                     "primitive_history": int(primitive_history),
+                                                     "cage_sensor": bool(cage_sensor)}})
     return get_algorithm(algo).make_actor(cfg, obs_dim, action_spec)
 
 
@@ -113,11 +115,19 @@ def saved_primitive_history(saved: dict[str, Any]) -> int:
 
 def checkpoint_env_options(checkpoint: str | Path | None) -> dict[str, Any]:
     """What ``make_env`` must add for the actor in ``checkpoint`` to find its inputs: ``primitive_history=K`` for
-    an actor that reads the last K executed primitives; nothing otherwise (or without a checkpoint)."""
+    an actor that reads the last K executed primitives, ``cage_sensor=True`` for one that reads the oracle cage
+    sensor; nothing otherwise (or without a checkpoint)."""
     if checkpoint is None:
         return {}
-    k = saved_primitive_history(load_actor_file(Path(checkpoint)))
-    return {"primitive_history": k} if k > 1 else {}
+    saved = load_actor_file(Path(checkpoint))
+    k = saved_primitive_history(saved)
+    return {**({"primitive_history": k} if k > 1 else {}),
+            **({"cage_sensor": True} if saved_cage_sensor(saved) else {})}
+
+
+def saved_cage_sensor(saved: dict[str, Any]) -> bool:
+    """Whether the saved actor reads ``cage_sensor`` (``algo.cage_sensor``; absent in older files: no)."""
+    return bool(saved["config"]["algo"].get("cage_sensor", False))
 
 
 def load_actor(checkpoint: str | Path, env: EnvBase) -> tuple[TensorDictModuleBase, dict[str, Any]]:
@@ -135,9 +145,13 @@ def load_actor(checkpoint: str | Path, env: EnvBase) -> tuple[TensorDictModuleBa
         raise ValueError(f"checkpoint {checkpoint} holds an actor that reads {PRIMITIVE_HISTORY_KEY!r} (the last "
                          f"{history} primitives), which the env does not write: build it with "
                          f"make_env(..., primitive_history={history}) (checkpoint_env_options)")
+    sensor = saved_cage_sensor(saved)
+    if sensor and CAGE_SENSOR_KEY not in env.observation_spec.keys():
+        raise ValueError(f"checkpoint {checkpoint} holds an actor that reads {CAGE_SENSOR_KEY!r}, which the env does "
+                         "not write: build it with make_env(..., cage_sensor=True) (checkpoint_env_options)")
     # the unbatched spec: an actor for a batched env (make_env(num_envs=N)) holds (8,) bounds, as trained
     actor = build_actor(algo, obs_dim, env.action_spec_unbatched, cfg["model"], action_mask=mask,
-                        previous_primitive=prev, primitive_history=history)
+                        previous_primitive=prev, primitive_history=history, cage_sensor=sensor)
     actor.load_state_dict(saved["actor"])
     actor.eval()
     return actor, saved

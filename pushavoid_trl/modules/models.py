@@ -65,6 +65,7 @@ def make_td3_actor(
     action_key: NestedKey = "action",
     previous_primitive_key: NestedKey | None = None,
     history_length: int = 1,
+    cage_sensor_key: NestedKey | None = None,
 ) -> TensorDictSequential:
     """Deterministic actor: MLP -> tanh squashed into the action bounds (TD3, AE-TD3, DDPG).
 
@@ -72,13 +73,17 @@ def make_td3_actor(
     output is always a valid preference vector, which is what the BC target (+-1) lives in.
     ``previous_primitive_key`` (e.g. ``"previous_primitive"``) adds the last executed primitive, one-hot over
     the action's dims, as a second input (torchrl's ``MLP`` concatenates its inputs); ``history_length`` K says
-    the key holds the last K of them (``primitive_history``, ``K * act_dim`` wide).
+    the key holds the last K of them (``primitive_history``, ``K * act_dim`` wide). ``cage_sensor_key`` adds the
+    one-wide cage sensor (``transforms.cage_sensor``) as the last input.
     """
     spec = _bounded(action_spec)
     act_dim = spec.shape[-1]
     in_keys = [obs_key] if previous_primitive_key is None else [obs_key, previous_primitive_key]
+    if cage_sensor_key is not None:
+        in_keys.append(cage_sensor_key)
     mlp = MLP(
-        in_features=obs_dim + (0 if previous_primitive_key is None else act_dim * int(history_length)),
+        in_features=obs_dim + (0 if previous_primitive_key is None else act_dim * int(history_length))
+        + (0 if cage_sensor_key is None else 1),
         out_features=act_dim,
         num_cells=list(num_cells),
         activation_class=_activation(activation),

@@ -46,6 +46,8 @@ scene_repeats: 1                  # episode i plays scene seed + i // scene_repe
 expert_share: 1.0                 # DAgger's beta: share of steps that execute the expert's action (learner only)
 perturb_share: 0.0                # DART: share of the expert's steps that execute a random Cartesian primitive
                                   # instead; every step stores the expert's label (BC data: algo.bc.dagger_paths)
+cage_sensor: false                # true (pipeline=full): also store cage_sensor, the task's entrapment detector as an
+                                  # input, for an actor with algo.cage_sensor=true (an oracle sensor; docs/agents.md)
 resume: true                      # continue from what out_dir holds (false: refuse a non-empty out_dir)
 
 hydra:
