@@ -53,9 +53,9 @@ def test_a_demo_buffer_without_td_keys_is_named():
 FOUR_EPISODES = [(0, 10, 0, 0), (1, 10, 3, 0), (2, 10, 0, 1), (3, 10, 0, 0)]  # (seed, steps, severe, rigid)
 
 
-def _demo_folder(path, severe_column: bool = True, episodes=FOUR_EPISODES):
+def _demo_folder(path, severe_column: bool = True, episodes=FOUR_EPISODES, extra: dict | None = None):
     """A collect_expert.py out_dir of 10-transition harvests, one row of ``episodes`` each (by default four: 1 has
-    a severe entrapment, 2 a rigid contact)."""
+    a severe entrapment, 2 a rigid contact); ``extra`` adds stored keys (one row per transition)."""
     import csv
 
     from torchrl.data import LazyMemmapStorage
@@ -63,7 +63,7 @@ def _demo_folder(path, severe_column: bool = True, episodes=FOUR_EPISODES):
     n = 10 * len(episodes)
     td = TensorDict({"observation": torch.randn(n, 425), "action": torch.rand(n, 8) * 2 - 1,
                      "action_mask": torch.ones(n, 8, dtype=torch.bool), "episode": torch.arange(n) // 10,
-                     "seed": torch.tensor([e[0] for e in episodes]).repeat_interleave(10)}, [n])
+                     "seed": torch.tensor([e[0] for e in episodes]).repeat_interleave(10), **(extra or {})}, [n])
     rb = TensorDictReplayBuffer(storage=LazyMemmapStorage(n, scratch_dir=path / "buffer" / "storage"))
     rb.extend(td)
     rb.dumps(path / "buffer")
