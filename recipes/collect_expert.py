@@ -188,7 +188,8 @@ def select(rollout: TensorDict, keys: list, episode: int, seed: int) -> TensorDi
     """One episode's rows as stored: ``keys`` (:func:`_stored_keys`), the label, the episode and scene seed."""
     if ("next", "shield", "action_index") in rollout.keys(True):  # a self-labelled learner (labels=learner)
         rollout = rollout.clone(False)
-        rollout.set("expert_index", rollout["next", "shield", "action_index"])
+        # stored as the expert's index is, one per row, so that both kinds of collection merge
+        rollout.set("expert_index", rollout["next", "shield", "action_index"].reshape(rollout.shape))
     out = rollout.select(*keys, strict=True).clone()
     if "expert_executed" in rollout.keys():  # a DAgger round: the stored action is the expert's label
         out.set("action", rollout["expert_action"].clone())
@@ -408,6 +409,20 @@ def collect(cfg) -> dict:
     return result
 
 
+def check_mergeable(first: TensorDict, row: TensorDict, part: Path) -> None:
+    """The rows of ``part`` store the keys the earlier parts do, each of the same per-row shape, or merging
+    stops here, naming the key (e.g. a self-labelled collection from before session 23 stored ``expert_index``
+    as ``(1,)`` a row; such folders can still be read side by side, as ``algo.bc.dagger_paths``)."""
+    a, b = first.keys(True, True), row.keys(True, True)
+    if set(a) != set(b):
+        raise ValueError(f"merge: {part} stores keys {sorted(map(str, set(b) ^ set(a)))} that the earlier parts "
+                         "do not, or lacks them")
+    for k in a:
+        if first[k].shape[1:] != row[k].shape[1:]:
+            raise ValueError(f"merge: {part} stores {k!r} as {tuple(row[k].shape[1:])} a row, the earlier parts as "
+                             f"{tuple(first[k].shape[1:])}")
+
+
 def merge(parts: list[str], out_dir: str, max_transitions: int) -> dict:
     """Concatenate shard folders (each a finished ``collect`` out_dir) into one buffer and one episodes.csv.
     Shards must not overlap in episode index: they would duplicate demos."""
@@ -426,7 +441,10 @@ def merge(parts: list[str], out_dir: str, max_transitions: int) -> dict:
         seen |= idx
         src = make_buffer(part / "buffer", max_transitions)
         src.loads(part / "buffer")
-        rb.extend(src[: len(src)])
+        rows_td = src[: len(src)]
+        if len(rb):
+            check_mergeable(rb[:1], rows_td[:1], part)
+        rb.extend(rows_td)
         rows += part_rows
     out.mkdir(parents=True, exist_ok=True)
     rb.dumps(out / "buffer")

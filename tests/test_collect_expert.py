@@ -8,6 +8,7 @@ from pathlib import Path
 import pytest
 import torch
 from omegaconf import OmegaConf
+from tensordict import TensorDict
 
 ROOT = Path(__file__).resolve().parent.parent
 _spec = importlib.util.spec_from_file_location("collect_expert", ROOT / "recipes" / "collect_expert.py")
@@ -180,3 +181,15 @@ def test_a_missing_demo_folder_is_collected_on_the_training_scenarios_families(t
     assert list(conf.scenarios) == families and conf.episodes == 8 and conf.seed == 3 and conf.resume
     assert "is missing expert demonstrations: collecting 8" in capsys.readouterr().out
     collect_expert.check_config(conf)  # the families pass collect()'s own validation
+
+
+def test_merging_parts_whose_rows_differ_in_shape_names_the_key(tmp_path):
+    check_mergeable = collect_expert.check_mergeable
+    demos = TensorDict({"expert_index": torch.zeros(4, dtype=torch.long), "observation": torch.zeros(4, 425)}, [4])
+    old_self = TensorDict({"expert_index": torch.zeros(4, 1, dtype=torch.long), "observation": torch.zeros(4, 425)},
+                          [4])
+    check_mergeable(demos, demos.clone(), tmp_path)
+    with pytest.raises(ValueError, match=r"'expert_index' as \(1,\) a row, the earlier parts as \(\)"):
+        check_mergeable(demos, old_self, tmp_path)
+    with pytest.raises(ValueError, match="cage_sensor"):
+        check_mergeable(demos, demos.clone().set("cage_sensor", torch.zeros(4, 1)), tmp_path)

@@ -31,7 +31,8 @@ def test_a_self_labelled_collection_stores_what_the_learner_executed_on_repeated
     rb.loads(tmp_path / "self" / "buffer")
     td = rb[:]
     # the label is the executed primitive (what the next step's previous_primitive one-hot records) ...
-    assert torch.equal(td["expert_index"].reshape(-1), td["next", "previous_primitive"].argmax(-1))
+    assert td["expert_index"].shape == td["episode"].shape  # one per row, as the expert's: the two kinds merge
+    assert torch.equal(td["expert_index"], td["next", "previous_primitive"].argmax(-1))
     # ... and the stored preference vector is the one the shield executed
     assert torch.equal(td["action"].argmax(-1), td["expert_index"].reshape(-1))
     a, b = (td[td["episode"] == e] for e in (0, 1))
