@@ -17,7 +17,7 @@ from tensordict.nn import TensorDictModuleBase
 
 from pushavoid_trl.algorithms.ae_td3 import load_bc_buffer, load_expert_buffer
 from pushavoid_trl.algorithms.base import ConfigError
-from pushavoid_trl.modules.dagger import ExpertLabelledPolicy, HandoverPolicy
+from pushavoid_trl.modules.dagger import ExpertLabelledPolicy, HandoverPolicy, TriggeredHandoverPolicy
 from pushavoid_trl.modules.random_policy import RandomPolicy
 from recipes.utils import validate_config
 from tests.toy_env import compose, toy_overrides
@@ -190,6 +190,22 @@ def test_handover_lets_the_learner_drive_then_the_expert_plan_afresh_and_drive_t
     assert draws <= set(range(3, 13)) and len(draws) > 5
     again = HandoverPolicy(_Expert(), _Writes("action", -1.0), handover=(3, 12), seed=5)
     assert again.handover_step == k
+
+
+def test_triggered_handover_lets_the_learner_drive_until_the_trigger_first_fires():
+    expert = _Expert()
+    policy = TriggeredHandoverPolicy(expert, _Writes("action", -1.0), trigger_key=("info", "entrapment"))
+    fired = [False, False, False, True, False, True, False]  # a branch enters the cage at step 3, leaves, comes back
+    out = [policy(TensorDict({"observation": torch.zeros(1, 3), "info": {"entrapment": torch.tensor([[f]])}},
+                             batch_size=[1])) for f in fired]
+    executed = [bool(td["expert_executed"]) for td in out]
+    assert executed == [False, False, False, True, True, True, True]  # the expert keeps it to the end
+    assert expert.starts == 1
+    policy.manual_seed(1)  # a new episode: the learner drives again
+    assert not bool(policy(TensorDict({"observation": torch.zeros(1, 3), "info": {"entrapment": torch.tensor([[False]])}},
+                                      batch_size=[1]))["expert_executed"])
+    with pytest.raises(KeyError, match="entrapment"):
+        policy(TensorDict({"observation": torch.zeros(1, 3)}, batch_size=[1]))
 
 
 @pytest.mark.parametrize("handover", [(5, 2), (-1, 3), (2,), (1.5, 3)])

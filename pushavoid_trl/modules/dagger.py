@@ -19,7 +19,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 
-__all__ = ["ExpertLabelledPolicy", "HandoverPolicy", "check_handover"]
+__all__ = ["ExpertLabelledPolicy", "HandoverPolicy", "TriggeredHandoverPolicy", "check_handover"]
 
 
 class ExpertLabelledPolicy(TensorDictModuleBase):
@@ -158,3 +158,36 @@ class HandoverPolicy(TensorDictModuleBase):
         self._t += 1
         td.set(self.executed_key, torch.full(td.batch_size, executed, dtype=torch.bool))
         return td
+
+
+class TriggeredHandoverPolicy(HandoverPolicy):
+    """The learner drives until ``trigger_key`` first reads true in an episode (e.g. ``("info", "entrapment")``: a
+    branch in the finger cage), then the expert takes over from that state, plans afresh and drives to the end.
+
+    Why: a teacher that acts on the event a signal reports. A sensor of the cage gave BC nothing to learn from
+    teachers whose choices ignore it (docs/agents.md, "Session 23"); an expert that takes over exactly when a
+    branch enters the cage shows what to do then. The trigger replaces :class:`HandoverPolicy`'s drawn step;
+    :meth:`manual_seed` starts an episode with no hand-over yet. Keyword arguments are
+    :class:`HandoverPolicy`'s, less ``handover`` and ``seed``.
+    """
+
+    def __init__(self, expert: TensorDictModuleBase, learner: TensorDictModuleBase, *, trigger_key: NestedKey,
+                 **keys: NestedKey) -> None:
+        super().__init__(expert, learner, handover=(0, 0), seed=0, **keys)
+        self.trigger_key = trigger_key
+        self.manual_seed(0)
+
+    def manual_seed(self, seed: int) -> None:
+        """A new episode: the learner drives until the trigger fires (``seed`` draws nothing)."""
+        super().manual_seed(seed)
+        self.handover_step = float("inf")
+
+    def forward(self, td: TensorDictBase) -> TensorDictBase:
+        if self.handover_step == float("inf"):
+            trigger = td.get(self.trigger_key, None)
+            if trigger is None:
+                raise KeyError(f"TriggeredHandoverPolicy: the step's input has no {self.trigger_key!r}")
+            if bool(trigger.any()):
+                self.handover_step = self._t
+        return super().forward(td)
+

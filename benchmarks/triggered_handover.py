@@ -1,0 +1,102 @@
+"""Is there a reactive teacher for a cage sensor? The learner drives an evaluation trial until a branch first enters
+its finger cage (the task's detector, ``info/entrapment``), then the expert takes over from that state
+(``TriggeredHandoverPolicy``, its lookahead off: it rehearses from an episode's first state) and drives to the end.
+
+If those episodes harvest cleanly where the learner alone collided, the expert knows what to do once the cage holds
+a branch, and demonstrations of it are worth collecting for an actor that reads ``cage_sensor``; if not, a sensor
+has no teacher here (docs/agents.md, "Session 23").
+
+Run: ``OMP_NUM_THREADS=1 .venv/bin/python benchmarks/triggered_handover.py --records
+docs/figures/records_validation2_ae_td3_shipped_s22.csv --scenario multi_flexible --out part.jsonl`` (one env an
+episode, ``orchard_episode``'s seeding), then ``--table part.jsonl [...] --records <the same records>``.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+from pathlib import Path
+
+import torch
+from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
+
+from pushavoid_trl.evaluation.methods import checkpoint_env_options, load_actor, make_method_env
+from pushavoid_trl.evaluation.metrics import record_from_rollout
+from pushavoid_trl.evaluation.runner import LOCALIZED_KEY, kept_step
+from pushavoid_trl.evaluation.seeding import seed_pipeline
+from pushavoid_trl.modules.dagger import TriggeredHandoverPolicy
+from pushavoid_trl.modules.expert import ExpertConfig, PushAndGraspExpert
+
+MAX_STEPS = 600
+TRIGGER = ("info", "entrapment")
+
+
+def episode(scenario: str, seed: int, checkpoint: str) -> dict:
+    env = make_method_env("ae_td3", scenario, seed, **checkpoint_env_options(checkpoint))
+    expert = PushAndGraspExpert(env, action_key="expert_index", pref_key="expert_action",
+                                config=ExpertConfig(lookahead=False))
+    policy = TriggeredHandoverPolicy(expert, load_actor(checkpoint, env)[0], trigger_key=TRIGGER,
+                                     label_key="expert_action")
+    steps = []
+    try:
+        with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+            seed_pipeline(env, seed, scene=False)
+            td = env.reset()
+            policy.manual_seed(seed)
+            for _ in range(MAX_STEPS):
+                td = env.step(policy(td))
+                steps.append(kept_step(td["next"]).clone())
+                if bool(td["next", "done"].any()):
+                    break
+                td = step_mdp(td)
+    finally:
+        env.close()
+    r = record_from_rollout(torch.stack(steps), method="ae_td3", scenario=scenario, seed=seed,
+                            localized_key=LOCALIZED_KEY)
+    handover = policy.handover_step
+    return {"scenario": scenario, "seed": seed, "harvested": r.harvested, "harmful": r.harmful_collision,
+            "time_s": r.time_s, "handover_step": None if handover == float("inf") else int(handover)}
+
+
+def table(paths: list[str], records: str) -> None:
+    rows = [json.loads(line) for p in paths for line in Path(p).read_text().splitlines() if line.strip()]
+    base = {(r["scenario"], int(r["seed"])): r for r in csv.DictReader(open(records))}
+    print("| scenario | trials | learner alone: harvests (harmful) | learner, expert from the first caged step: "
+          "harvests (harmful) | of them handed over | time, alone -> handed over |")
+    print("|---|---|---|---|---|---|")
+    for scen in sorted({r["scenario"] for r in rows}):
+        rs = [r for r in rows if r["scenario"] == scen]
+        b = [base[(scen, r["seed"])] for r in rs]
+        bh = sum(x["harvested"] == "True" for x in b)
+        bx = sum(x["harvested"] == "True" and x["harmful_collision"] == "True" for x in b)
+        h = sum(r["harvested"] for r in rs)
+        x = sum(r["harvested"] and r["harmful"] for r in rs)
+        t0 = sum(float(x["time_s"]) for x in b) / len(b)
+        t1 = sum(r["time_s"] for r in rs) / len(rs)
+        print(f"| {scen} | {len(rs)} | {bh} ({bx}) | {h} ({x}) | {sum(r['handover_step'] is not None for r in rs)} "
+              f"| {t0:.2f} s -> {t1:.2f} s |")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--records", required=True, help="an evaluation's records.csv: its trials are rerun")
+    ap.add_argument("--scenario", default="multi_flexible")
+    ap.add_argument("--checkpoint", default="assets/checkpoints/ae_td3.pt")
+    ap.add_argument("--part", type=int, default=0)
+    ap.add_argument("--parts", type=int, default=1)
+    ap.add_argument("--out", type=Path)
+    ap.add_argument("--table", nargs="+", help="jsonl parts to tabulate against --records")
+    args = ap.parse_args()
+    if args.table:
+        table(args.table, args.records)
+        return
+    torch.set_num_threads(1)
+    trials = [r for r in csv.DictReader(open(args.records)) if r["scenario"] == args.scenario]
+    with open(args.out, "w") as f:
+        for r in trials[args.part::args.parts]:
+            f.write(json.dumps(episode(args.scenario, int(r["seed"]), args.checkpoint)) + "\n")
+            f.flush()
+
+
+if __name__ == "__main__":
+    main()
