@@ -52,12 +52,14 @@ def cycle_kind(names: list[str]) -> str:
 
 
 def rerun_steps(method: str, scenario: str, seed: int, checkpoint: str, max_steps: int, before_policy=None,
-                **options):
+                make_policy=None, **options):
     """Rerun one evaluation trial on one env (``orchard_episode``'s seeding), deterministically: yields
     ``(env, next)`` after every step, until done or ``max_steps``. ``before_policy(td) -> td`` (optional) edits
-    each step's input first (``oracle_close_mask.py``); ``options`` go to ``make_method_env``."""
+    each step's input first (``oracle_close_mask.py``); ``make_policy(env)`` (optional) builds another policy than
+    the method's (``triggered_handover.py``); ``options`` go to ``make_method_env``."""
     env = make_method_env(method, scenario, seed, **{**checkpoint_env_options(checkpoint), **options})
-    policy = load_policy(method, env=env, checkpoint=checkpoint, seed=seed)
+    policy = (load_policy(method, env=env, checkpoint=checkpoint, seed=seed) if make_policy is None
+              else make_policy(env))
     try:
         with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
             seed_pipeline(env, seed, scene=False)

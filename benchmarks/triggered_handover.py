@@ -15,45 +15,39 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import sys
 from pathlib import Path
 
 import torch
-from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
 
-from pushavoid_trl.evaluation.methods import checkpoint_env_options, load_actor, make_method_env
-from pushavoid_trl.evaluation.metrics import record_from_rollout
-from pushavoid_trl.evaluation.runner import LOCALIZED_KEY, kept_step
-from pushavoid_trl.evaluation.seeding import seed_pipeline
-from pushavoid_trl.modules.dagger import TriggeredHandoverPolicy
-from pushavoid_trl.modules.expert import ExpertConfig, PushAndGraspExpert
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # benchmarks/: its sibling bc_failures.py
+from bc_failures import rerun_steps  # noqa: E402
+
+from pushavoid_trl.evaluation.methods import load_actor  # noqa: E402
+from pushavoid_trl.evaluation.metrics import record_from_rollout  # noqa: E402
+from pushavoid_trl.evaluation.runner import LOCALIZED_KEY, kept_step  # noqa: E402
+from pushavoid_trl.modules.dagger import TriggeredHandoverPolicy  # noqa: E402
+from pushavoid_trl.modules.expert import ExpertConfig, PushAndGraspExpert  # noqa: E402
 
 MAX_STEPS = 600
 TRIGGER = ("info", "entrapment")
 
 
 def episode(scenario: str, seed: int, checkpoint: str) -> dict:
-    env = make_method_env("ae_td3", scenario, seed, **checkpoint_env_options(checkpoint))
-    expert = PushAndGraspExpert(env, action_key="expert_index", pref_key="expert_action",
-                                config=ExpertConfig(lookahead=False))
-    policy = TriggeredHandoverPolicy(expert, load_actor(checkpoint, env)[0], trigger_key=TRIGGER,
-                                     label_key="expert_action")
-    steps = []
-    try:
-        with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
-            seed_pipeline(env, seed, scene=False)
-            td = env.reset()
-            policy.manual_seed(seed)
-            for _ in range(MAX_STEPS):
-                td = env.step(policy(td))
-                steps.append(kept_step(td["next"]).clone())
-                if bool(td["next", "done"].any()):
-                    break
-                td = step_mdp(td)
-    finally:
-        env.close()
+    policies = []
+
+    def make_policy(env):
+        expert = PushAndGraspExpert(env, action_key="expert_index", pref_key="expert_action",
+                                    config=ExpertConfig(lookahead=False))
+        policies.append(TriggeredHandoverPolicy(expert, load_actor(checkpoint, env)[0], trigger_key=TRIGGER,
+                                                label_key="expert_action"))
+        return policies[-1]
+
+    steps = [kept_step(nxt).clone()
+             for _, nxt in rerun_steps("ae_td3", scenario, seed, checkpoint, MAX_STEPS, make_policy=make_policy)]
     r = record_from_rollout(torch.stack(steps), method="ae_td3", scenario=scenario, seed=seed,
                             localized_key=LOCALIZED_KEY)
-    handover = policy.handover_step
+    handover = policies[0].handover_step
     return {"scenario": scenario, "seed": seed, "harvested": r.harvested, "harmful": r.harmful_collision,
             "time_s": r.time_s, "handover_step": None if handover == float("inf") else int(handover)}
 

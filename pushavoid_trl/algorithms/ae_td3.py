@@ -71,7 +71,7 @@ def load_init_actor(cfg: DictConfig, actor: torch.nn.Module) -> bool:
 
     saved = load_actor_file(Path(str(init)))
     state = dict(saved["actor"])
-    if td3.reads_cage_sensor(cfg) and not saved["config"]["algo"].get("cage_sensor", False):
+    if td3.reads_cage_sensor(cfg):  # a file saved without the sensor is one input short: widened
         state = with_cage_sensor_input(state, actor)
     try:
         actor.load_state_dict(state)

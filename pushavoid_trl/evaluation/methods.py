@@ -13,7 +13,7 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl.envs import EnvBase
 
 from pushavoid_trl.algorithms import ALGORITHMS, LEARNED, get_algorithm
-from pushavoid_trl.algorithms.td3 import primitive_history_length
+from pushavoid_trl.algorithms.td3 import primitive_history_length, reads_cage_sensor
 from pushavoid_trl.checkpoint import load_actor_file
 from pushavoid_trl.transforms.cage_sensor import CAGE_SENSOR_KEY
 from pushavoid_trl.transforms.previous_primitive import PRIMITIVE_HISTORY_KEY
@@ -127,7 +127,7 @@ def checkpoint_env_options(checkpoint: str | Path | None) -> dict[str, Any]:
 
 def saved_cage_sensor(saved: dict[str, Any]) -> bool:
     """Whether the saved actor reads ``cage_sensor`` (``algo.cage_sensor``; absent in older files: no)."""
-    return bool(saved["config"]["algo"].get("cage_sensor", False))
+    return reads_cage_sensor(OmegaConf.create({"algo": dict(saved["config"]["algo"])}))
 
 
 def load_actor(checkpoint: str | Path, env: EnvBase) -> tuple[TensorDictModuleBase, dict[str, Any]]:

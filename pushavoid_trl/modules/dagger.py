@@ -173,9 +173,9 @@ class TriggeredHandoverPolicy(HandoverPolicy):
 
     def __init__(self, expert: TensorDictModuleBase, learner: TensorDictModuleBase, *, trigger_key: NestedKey,
                  **keys: NestedKey) -> None:
-        super().__init__(expert, learner, handover=(0, 0), seed=0, **keys)
+        super().__init__(expert, learner, handover=(0, 0), seed=0, **keys)  # its manual_seed: no hand-over yet
         self.trigger_key = trigger_key
-        self.manual_seed(0)
+        self.in_keys = [*self.in_keys, trigger_key]
 
     def manual_seed(self, seed: int) -> None:
         """A new episode: the learner drives until the trigger fires (``seed`` draws nothing)."""
