@@ -33,12 +33,12 @@ MAX_STEPS = 600
 TRIGGER = ("info", "entrapment")
 
 
-def episode(scenario: str, seed: int, checkpoint: str) -> dict:
+def episode(scenario: str, seed: int, checkpoint: str, lookahead: bool = False) -> dict:
     policies = []
 
     def make_policy(env):
         expert = PushAndGraspExpert(env, action_key="expert_index", pref_key="expert_action",
-                                    config=ExpertConfig(lookahead=False))
+                                    config=ExpertConfig(lookahead=lookahead))
         policies.append(TriggeredHandoverPolicy(expert, load_actor(checkpoint, env)[0], trigger_key=TRIGGER,
                                                 label_key="expert_action"))
         return policies[-1]
@@ -48,8 +48,10 @@ def episode(scenario: str, seed: int, checkpoint: str) -> dict:
     r = record_from_rollout(torch.stack(steps), method="ae_td3", scenario=scenario, seed=seed,
                             localized_key=LOCALIZED_KEY)
     handover = policies[0].handover_step
+    variant = policies[0].expert.plan_info.get("variant") if handover != float("inf") else None
     return {"scenario": scenario, "seed": seed, "harvested": r.harvested, "harmful": r.harmful_collision,
-            "time_s": r.time_s, "handover_step": None if handover == float("inf") else int(handover)}
+            "time_s": r.time_s, "handover_step": None if handover == float("inf") else int(handover),
+            "lookahead": lookahead, "variant": variant}
 
 
 def table(paths: list[str], records: str) -> None:
@@ -76,6 +78,8 @@ def main() -> None:
     ap.add_argument("--records", required=True, help="an evaluation's records.csv: its trials are rerun")
     ap.add_argument("--scenario", default="multi_flexible")
     ap.add_argument("--checkpoint", default="assets/checkpoints/ae_td3.pt")
+    ap.add_argument("--lookahead", action="store_true",
+                    help="the expert rehearses its variants from the hand-over state (replay_history) before it drives")
     ap.add_argument("--part", type=int, default=0)
     ap.add_argument("--parts", type=int, default=1)
     ap.add_argument("--out", type=Path)
@@ -88,7 +92,7 @@ def main() -> None:
     trials = [r for r in csv.DictReader(open(args.records)) if r["scenario"] == args.scenario]
     with open(args.out, "w") as f:
         for r in trials[args.part::args.parts]:
-            f.write(json.dumps(episode(args.scenario, int(r["seed"]), args.checkpoint)) + "\n")
+            f.write(json.dumps(episode(args.scenario, int(r["seed"]), args.checkpoint, args.lookahead)) + "\n")
             f.flush()
 
 

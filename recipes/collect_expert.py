@@ -43,9 +43,12 @@ steps executed it: such a folder trains BC (``algo.bc.dagger_paths``), never a c
 
 Hand-over demonstrations (``learner=<actor checkpoint> handover=[low, high]``): the learner drives for ``k`` steps
 (drawn per episode in ``[low, high]``, seeded), then the expert takes over, plans afresh from the state the learner
-left (:class:`~pushavoid_trl.modules.dagger.HandoverPolicy`; without its lookahead, which rehearses from an episode's
-first state) and drives to the end. Only its steps are stored, each label the action it executed, so BC sees how
-the expert recovers from the learner's own drift (``algo.bc.dagger_paths``)::
+left (:class:`~pushavoid_trl.modules.dagger.HandoverPolicy`; with its lookahead on, the default, it first rehearses
+its variants from that state, ``PushAndGraspExpert.replay_history``) and drives to the end. Only its steps are stored,
+each label the action it executed, so BC sees how the expert recovers from the learner's own drift
+(``algo.bc.dagger_paths``). ``handover=caged`` hands over instead at the first step a branch is in the finger cage
+(:class:`~pushavoid_trl.modules.dagger.TriggeredHandoverPolicy`): demonstrations of what to do once the cage holds a
+branch, for an actor with the cage sensor (``cage_sensor=true``)::
 
     python recipes/collect_expert.py learner=runs/bc/actor.pt handover=[20,300] seed=7000 episodes=80 \
         scenarios=[single_flexible,multi_flexible,rigid,hybrid] out_dir=data/handover/lab80
@@ -63,7 +66,6 @@ at p = 0.2 lowered BC's validation harvest (docs/agents.md, "Session 8")::
 from __future__ import annotations
 
 import csv
-import dataclasses
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -84,7 +86,7 @@ from pushavoid_trl.envs.orchard.scenarios import MIXTURES, SCENARIOS
 from pushavoid_trl.evaluation.methods import checkpoint_env_options, load_actor
 from pushavoid_trl.evaluation.runner import episode_queue
 from pushavoid_trl.evaluation.seeding import seed_pipeline
-from pushavoid_trl.modules.dagger import ExpertLabelledPolicy, HandoverPolicy, check_handover
+from pushavoid_trl.modules.dagger import ExpertLabelledPolicy, HandoverPolicy, TriggeredHandoverPolicy, check_handover
 from pushavoid_trl.modules.expert import BatchedExpert, ExpertConfig, PushAndGraspExpert
 from pushavoid_trl.modules.exploration import EpisodeSeededSwitch
 from pushavoid_trl.modules.random_policy import RandomPolicy
@@ -93,6 +95,8 @@ from pushavoid_trl.transforms.cage_sensor import CAGE_SENSOR_KEY
 
 CSV_FIELDS = ("episode", "seed", "scenario", "harvested", "steps", "entrapment_steps", "severe_entrapment_steps",
               "rigid_contact_steps")
+CAGED = "caged"  # handover=caged: the expert takes over at the first step a branch is in the finger cage
+CAGED_TRIGGER = ("info", "entrapment")  # the task's cage detector (what the oracle cage sensor reads)
 NEVER = REPLAY_EXCLUDED_KEYS  # camera/*, gaussians/*, info/*, ...: the one list replay buffers never store
 
 
@@ -127,7 +131,12 @@ def check_config(cfg) -> None:
     if cfg.get("handover") is not None:
         if not cfg.get("learner"):
             raise ValueError("handover: the learner drives until the hand-over; pass learner=<actor checkpoint>")
-        check_handover(cfg.handover)
+        if cfg.handover != CAGED:
+            try:
+                check_handover(cfg.handover)
+            except ValueError as e:
+                raise ValueError(f"{e}, or {CAGED!r} (the expert takes over when a branch first enters the cage)") \
+                    from None
     if not 0.0 <= float(cfg.get("expert_share", 1.0)) <= 1.0:
         raise ValueError(f"expert_share must lie in [0, 1], got {cfg.expert_share!r}")
     perturb = cfg.get("perturb_share", 0.0)
@@ -268,13 +277,14 @@ def _single_env_episodes(cfg, expert_cfg, pending: list[tuple[int, str, int]]) -
                         else:
                             other, share = RandomPolicy("one_hot", n=6), 1.0 - float(cfg.perturb_share)
                         if cfg.get("handover") is not None:
-                            # the expert plans afresh at the hand-over; its lookahead rehearses from the episode's
-                            # first state, so it takes over without it
+                            # the expert plans afresh at the hand-over; its lookahead (if on) rehearses from there
                             expert = PushAndGraspExpert(envs[scenario], action_key="expert_index",
-                                                        pref_key="expert_action",
-                                                        config=dataclasses.replace(expert_cfg, lookahead=False))
-                            experts[scenario] = HandoverPolicy(expert, other, seed=int(cfg.seed),
-                                                               handover=check_handover(cfg.handover))
+                                                        pref_key="expert_action", config=expert_cfg)
+                            if cfg.handover == CAGED:
+                                experts[scenario] = TriggeredHandoverPolicy(expert, other, trigger_key=CAGED_TRIGGER)
+                            else:
+                                experts[scenario] = HandoverPolicy(expert, other, seed=int(cfg.seed),
+                                                                   handover=check_handover(cfg.handover))
                         else:
                             expert = PushAndGraspExpert(envs[scenario], action_key="expert_index",
                                                         pref_key="expert_action", config=expert_cfg)

@@ -27,6 +27,7 @@ _spec = importlib.util.spec_from_file_location("collect_expert", ROOT / "recipes
 collect_expert = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(collect_expert)
 BC_ACTOR = ROOT / "assets" / "checkpoints" / "bc.pt"
+AE_TD3_ACTOR = ROOT / "assets" / "checkpoints" / "ae_td3.pt"
 TD3_ACTOR = ROOT / "assets" / "checkpoints" / "td3.pt"  # a learner that leaves the expert's path at once
 
 
@@ -214,15 +215,6 @@ def test_bad_handover_range_is_named(handover):
         HandoverPolicy(_Expert(), _Writes("action", -1.0), handover=handover, seed=0)
 
 
-def test_an_expert_with_its_lookahead_on_cannot_take_over():
-    from types import SimpleNamespace
-
-    expert = _Expert()
-    expert.cfg = SimpleNamespace(lookahead=True)
-    with pytest.raises(ValueError, match="lookahead=False"):
-        HandoverPolicy(expert, _Writes("action", -1.0), handover=(1, 2), seed=0)
-
-
 def test_handover_collection_stores_only_the_experts_steps_from_the_state_the_learner_left(tmp_path):
     collect_expert.collect(_collect_cfg(tmp_path, "expert", expert={"lookahead": False}))
     collect_expert.collect(_collect_cfg(tmp_path, "handover", learner=str(TD3_ACTOR), handover=[8, 8]))
@@ -232,6 +224,19 @@ def test_handover_collection_stores_only_the_experts_steps_from_the_state_the_le
     assert not torch.equal(handover["observation"][0], expert["observation"][8])
     a = handover["action"]  # what the expert executed, its graded preference with +1 on its choice
     assert ((a == 1).sum(-1) == 1).all() and (a.argmax(-1) == handover["expert_index"].reshape(-1)).all()
+
+
+def test_caged_handover_stores_the_lookahead_experts_steps_from_the_first_caged_state(tmp_path):
+    # the shipped actor drives hybrid seed 3 until a branch enters its cage (its step 34's input, after 34 steps);
+    # the expert (lookahead on: rehearsed from that state) drives the rest, and only its steps are stored
+    cfg = _collect_cfg(tmp_path, "caged", learner=str(AE_TD3_ACTOR), handover="caged", cage_sensor=True,
+                       scenarios=["hybrid"], seed=3, max_steps=45)
+    collect_expert.collect(cfg)
+    caged = _stored(tmp_path, "caged")
+    assert len(caged) == 45 - 34 and caged["expert_executed"].all()
+    assert caged["cage_sensor"][0].item() == 1.0  # the first stored state is the first caged one
+    with pytest.raises(ValueError, match=r"or 'caged' \(the expert takes over when a branch first enters the cage\)"):
+        collect_expert.check_config(_collect_cfg(tmp_path, "bad", learner=str(AE_TD3_ACTOR), handover="cagd"))
 
 
 def _folder(path: Path, n: int, width: int = 16) -> Path:

@@ -1,5 +1,6 @@
-"""The expert's lookahead: a camera-less copy of the env replays the episode's scene, a rehearsal forecasts the bare
-episode exactly, and the expert keeps the rehearsed plan that traps least and avoids rigid contact.
+"""The expert's lookahead: a camera-less copy of the env replays the episode's scene and the primitives executed so
+far, a rehearsal forecasts the bare episode exactly (from its first state or from mid-episode, a hand-over's), and the
+expert keeps the rehearsed plan that traps least and avoids rigid contact.
 
 The traced cases (docs/expert.md, "Session 17"): in ``multi_flexible`` seed 3 the rule pushes only the branch within
 2 cm of the corridor onto its finger, and the second branch, 2.5 cm off, falls into a valley of the bundle and sits
@@ -127,3 +128,53 @@ def test_lookahead_frees_a_branch_the_fingers_crests_close_on_with_a_push_betwee
 def test_bad_lookahead_settings_are_named(field, value, message):
     with pytest.raises(ValueError, match=message):
         ExpertConfig(**{field: value})
+
+
+def _rule_steps(env, expert, steps: int):
+    """``steps`` steps of ``expert`` on ``env`` from a reset of ``SCENARIO`` seed ``SEED``; the last observation."""
+    env.set_seed(SEED)
+    td = env.reset()
+    with torch.no_grad():
+        for _ in range(steps):
+            td = env.step(expert(td))["next"]
+    return td
+
+
+def test_replay_history_brings_the_copy_to_the_envs_mid_episode_state():
+    env = make_orchard_env(SCENARIO, seed=0, render_camera=False)
+    expert = PushAndGraspExpert(env, config=ExpertConfig(lookahead=False))
+    _rule_steps(env, expert, 40)
+    assert len(env._env.task.executed_actions) == 40
+    expert.replay_history()
+    copy = expert._rehearsal()
+    np.testing.assert_array_equal(copy.physics.get_state(), env._env.physics.get_state())
+    assert copy.task.executed_actions == env._env.task.executed_actions and copy.task.phase == env._env.task.phase
+
+
+def test_a_copy_that_does_not_reach_the_envs_state_is_an_error():
+    env = make_orchard_env(SCENARIO, seed=0, render_camera=False)
+    expert = PushAndGraspExpert(env, config=ExpertConfig(lookahead=False))
+    _rule_steps(env, expert, 10)
+    acts = env._env.task.executed_actions
+    acts[3] = 4 if acts[3] != 4 else 5  # one primitive the env did not execute
+    with pytest.raises(RuntimeError, match=r"replayed 10 executed primitives but does not match the env"):
+        expert.replay_history()
+
+
+def test_a_rehearsal_from_mid_episode_forecasts_a_fresh_plan_from_there_step_for_step():
+    # a hand-over at step 40: the expert forgets its plan (start_over) and plans afresh from the state it is in; the
+    # rehearsal from that state, on the copy, must be that very continuation
+    env = make_orchard_env(SCENARIO, seed=0, render_camera=False)
+    expert = PushAndGraspExpert(env, config=ExpertConfig(lookahead=False))
+    td = _rule_steps(env, expert, 40)
+    forecast = expert.rehearse({"push_angle_deg": 330.0})
+    expert.start_over()
+    expert.cfg = expert._base_cfg = ExpertConfig(lookahead=False, push_angle_deg=330.0)
+    actual = {"entrapment": 0, "severe": 0, "rigid": 0}
+    with torch.no_grad():
+        for _ in range(forecast["steps"]):
+            td = env.step(expert(td))["next"]
+            actual["entrapment"] += int(td["info", "entrapment"])
+            actual["severe"] += int(td["info", "severe_entrapment"])
+            actual["rigid"] += int(td["info", "rigid_contact"])
+    assert forecast["grasped"] and {k: forecast[k] for k in actual} == actual

@@ -102,8 +102,8 @@ class HandoverPolicy(TensorDictModuleBase):
 
     Args:
         expert: a :class:`~pushavoid_trl.modules.expert.PushAndGraspExpert` writing its preference vector at
-            ``label_key``; its lookahead must be off (it rehearses from the episode's first state, not from the
-            hand-over).
+            ``label_key``; with its lookahead on, it rehearses its variants from the hand-over state (the scene
+            and the primitives executed so far replayed on its camera-less copy, ``replay_history``).
         learner: the actor; writes its preference vector at ``action_key``.
 
     Keyword Args:
@@ -126,9 +126,6 @@ class HandoverPolicy(TensorDictModuleBase):
     ) -> None:
         super().__init__()
         self.low, self.high = check_handover(handover)
-        if getattr(getattr(expert, "cfg", None), "lookahead", False):
-            raise ValueError("HandoverPolicy: the expert's lookahead rehearses from the episode's first state; pass "
-                             "an expert with ExpertConfig(lookahead=False)")
         self.expert, self.learner = expert, learner
         self.action_key, self.label_key, self.executed_key = action_key, label_key, executed_key
         self.generator = torch.Generator()

@@ -40,11 +40,12 @@ and ``z``):
    closed-form joint configurations). The least-deviating path with ``rigid_margin`` clearance is taken
    (none: the one with the largest clearance). Blocked on the way in, the expert backs off and re-plans
    without that path (at most ``max_replans`` times).
-7. **Lookahead** (``lookahead=True``, the default since session 17; not in the paper). At the episode's start the
-   expert rehearses its plan and a few variants of it (``LOOKAHEAD_VARIANTS``: other push directions, a wider
-   branch reach, a higher sweep, pushing or sideways-shifted detours) on a camera-less copy of the env that replays
-   the episode's scene (``HarvestTask.replay_scene``), each until ``lookahead_steps`` after the grasp, and keeps
-   the one with a grasp, no rigid contact, the fewest severe and then the fewest trapped steps. On the bare env a
+7. **Lookahead** (``lookahead=True``, the default since session 17; not in the paper). When it plans (the episode's
+   start, or a hand-over from another policy, ``start_over``) the expert rehearses its plan and a few variants of it
+   (``LOOKAHEAD_VARIANTS``: other push directions, a wider branch reach, a higher sweep, pushing or sideways-shifted
+   detours) on a camera-less copy of the env brought to the env's current state (``replay_history``: the episode's
+   scene, ``HarvestTask.replay_scene``, then the primitives executed so far), each until ``lookahead_steps`` after
+   the grasp, and keeps the one with a grasp, no rigid contact, the fewest severe and then the fewest trapped steps. On the bare env a
    rehearsal is the episode itself, step for step; through the shield and perception it is a forecast. A privileged
    demonstrator may plan with the simulator it reads anyway; the learner never sees the rehearsals.
 
@@ -74,6 +75,7 @@ from pushavoid_trl.envs.orchard.task import BIN_POS, GRASPING, PLACING
 from pushavoid_trl.kinematics import CLOSE, OPEN, PRIMITIVE_DIRECTIONS, STEP, ArmKinematics
 
 PAPER_PREGRASP_OFFSET = (0.45, 0.4)  # (back along the approach axis, below), paper section 2.4, metres
+REPLAY_TOLERANCE = 1e-9  # the largest qpos/qvel difference a replayed rehearsal copy may show (replay_history)
 
 
 @dataclass
@@ -561,15 +563,36 @@ class PushAndGraspExpert(TensorDictModuleBase):
         limit = env._time_limit  # composer keeps it private; make_orchard_env sets (max_steps - 0.5) control steps
         return max(1, round(limit / env.task.control_timestep + 0.5)) if math.isfinite(limit) else MAX_STEPS
 
+    def replay_history(self) -> None:
+        """Bring the camera-less copy to the real env's current state: replay the episode's scene, then the primitives
+        it has executed so far (``HarvestTask.executed_actions``, after any shield), one step each. The physics is
+        determined by the scene and those primitives, so the copy's joint positions and velocities must then equal the
+        real env's; a copy that does not (a physics that is not deterministic, a batched env's IK rounding differently)
+        is an error that names the step count and the largest difference, never a silently wrong forecast."""
+        env = self._rehearsal()
+        history = list(self._task.executed_actions)
+        env.task.replay_scene(self._task.scene)
+        ts = env.reset()
+        for a in history:
+            ts = env.step(np.array(a, dtype=np.int64))
+        real, copy = self._physics.data, env.physics.data
+        gap = max(float(np.abs(copy.qpos - real.qpos).max()), float(np.abs(copy.qvel - real.qvel).max()))
+        if gap > REPLAY_TOLERANCE or env.task.phase != self._task.phase:
+            raise RuntimeError(f"lookahead: the rehearsal copy replayed {len(history)} executed primitives but does not "
+                               f"match the env (largest qpos/qvel difference {gap:.3g}, tolerance {REPLAY_TOLERANCE}; "
+                               f"phase {env.task.phase} against {self._task.phase})")
+        self._replayed_obs = ts.observation
+
     def rehearse(self, overrides: dict, worst: tuple | None = None) -> dict:
         """This episode's plan under ``overrides`` (ExpertConfig fields), run on the camera-less copy of the env from
-        the episode's first state until ``lookahead_steps`` after the grasp: whether it grasped, and its entrapment,
-        severe-entrapment and rigid-contact steps. The copy replays the episode's scene; a rehearsal is a forecast,
-        exact for the bare env, approximate where a shield or perception stands between the expert and the env.
+        the env's current state (:meth:`replay_history`: the episode's first state at its first step, the state a
+        learner left at a hand-over) until ``lookahead_steps`` after the grasp: whether it grasped, and its
+        entrapment, severe-entrapment and rigid-contact steps from here on. A rehearsal is a forecast, exact for the
+        bare env, approximate where a shield or perception stands between the expert and the env.
         ``worst``: a :meth:`_rehearsal_cost` to beat; the rehearsal stops (``"pruned": True``) once it cannot."""
         env = self._rehearsal()
-        env.task.replay_scene(self._task.scene)
-        obs = env.reset().observation
+        self.replay_history()
+        obs = self._replayed_obs
         expert = PushAndGraspExpert(env, config=dataclasses.replace(self._base_cfg, lookahead=False, **overrides))
         out = {"variant": dict(overrides), "grasped": False, "entrapment": 0, "severe": 0, "rigid": 0, "steps": 0,
                "pruned": False}
@@ -609,7 +632,7 @@ class PushAndGraspExpert(TensorDictModuleBase):
             if not r["pruned"] and (best is None or self._rehearsal_cost(r) < self._rehearsal_cost(best)):
                 best = r  # strictly better only: the earlier variant (the rule first) wins a tie
             # a grasp, or the whole of an episode too short for one (no variant grasps there either)
-            whole = r["grasped"] or r["steps"] >= self._episode_limit()
+            whole = r["grasped"] or r["steps"] >= self._episode_limit() - len(self._task.executed_actions)
             if whole and r["rigid"] == 0 and r["severe"] == 0 and r["entrapment"] <= self._base_cfg.lookahead_enough:
                 break
         self.cfg = dataclasses.replace(self._base_cfg, lookahead=False, **best["variant"])

@@ -34,9 +34,10 @@ store_keys:                       # stored keys ("a/b" = nested); pipeline.REPLA
 learner: null                     # an actor checkpoint: a DAgger round (the learner drives, the expert labels;
                                   # the stored action is the expert's label; needs only_successful=false)
 handover: null                    # [low, high] with learner: hand-over demos, the learner drives for k steps (k drawn
-                                  # per episode in [low, high]), then the expert takes over, plans afresh (without
-                                  # its lookahead) and drives to the end; only its steps are stored (BC data:
-                                  # algo.bc.dagger_paths; only_successful applies)
+                                  # per episode in [low, high]), then the expert takes over, plans afresh (its
+                                  # lookahead, if on, rehearses from there) and drives to the end; only its steps are
+                                  # stored (BC data: algo.bc.dagger_paths; only_successful applies). caged: hand over
+                                  # at the first step a branch is in the finger cage (info/entrapment)
 labels: expert                    # learner (with learner=): the learner drives, batched, and its own executed preference
                                   # vector is the stored label (self-imitation demos: BC on the learner's own harvests)
 explore_eps: 0.0                  # labels=learner: share of steps whose top preference moves to a random other Cartesian

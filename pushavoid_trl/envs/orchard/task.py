@@ -261,6 +261,8 @@ class HarvestTask(composer.Task):
         self._reward_terms: dict[str, float] = {}
         self.scene: sc.Scene | None = None
         self._q_next: torch.Tensor | None = None
+        self.executed_actions: list[int] = []  # this episode's primitives as executed (after any shield), in order:
+                                               # with its scene they determine its physics (replay_history)
 
     def after_compile(self, physics, random_state):
         m = physics.model
@@ -393,6 +395,7 @@ class HarvestTask(composer.Task):
         if not 0 <= a < 8:
             raise ValueError(f"primitive index must be in 0..7, got {a}")
         self._action = a
+        self.executed_actions.append(a)
         # MuJoCo resets the state on a bad qacc/qpos and dm_control would raise mid-step, which leaves composer's
         # observation schedule stale; the task handles divergence itself in after_step instead.
         self._suppress = contextlib.ExitStack()
