@@ -97,6 +97,23 @@ def test_clean_demos_only_drops_the_episodes_with_a_harmful_collision(tmp_path):
         load_expert_buffer(compose(toy_overrides("bc", tmp_path / "run", old) + ["algo.bc.clean_demos_only=true"]))
 
 
+def test_clean_dagger_paths_drops_each_rounds_episodes_with_a_harmful_collision(tmp_path):
+    from pushavoid_trl.algorithms.ae_td3 import load_bc_buffer, load_expert_buffer
+    from tests.toy_env import compose, toy_overrides
+
+    demos, round1 = _demo_folder(tmp_path / "demos"), _demo_folder(tmp_path / "round1")
+    over = toy_overrides("bc", tmp_path / "run", demos) + [f"algo.bc.dagger_paths=[{round1}]",
+                                                           "algo.previous_primitive=false"]
+    for extra, rows in (([], 40 + 40), (["algo.bc.clean_dagger_paths=true"], 40 + 20)):
+        cfg = compose(over + extra)
+        assert len(load_bc_buffer(cfg, load_expert_buffer(cfg))) == rows  # the round's episodes 1 and 2 are harmful
+    old = _demo_folder(tmp_path / "old", severe_column=False)
+    cfg = compose(toy_overrides("bc", tmp_path / "run", demos) + [f"algo.bc.dagger_paths=[{old}]",
+                  "algo.previous_primitive=false", "algo.bc.clean_dagger_paths=true"])
+    with pytest.raises(ConfigError, match=r"algo.bc.clean_dagger_paths \(dagger_paths\[0\]\).*severe_entrapment_steps"):
+        load_bc_buffer(cfg, load_expert_buffer(cfg))
+
+
 def test_shortest_per_scene_keeps_each_scenes_k_quickest_clean_harvests(tmp_path):
     from pushavoid_trl.algorithms.ae_td3 import load_expert_buffer
     from tests.toy_env import compose, toy_overrides

@@ -158,10 +158,20 @@ def _is_harmful(row: dict[str, str]) -> bool:
             or not row["rigid_contact_steps"] or int(row["rigid_contact_steps"]) > 0)
 
 
-def harmful_episodes(path: Path) -> set[int]:
+def harmful_episodes(path: Path, key: str = "algo.bc.clean_demos_only") -> set[int]:
     """The episodes of a ``recipes/collect_expert.py`` out_dir whose ``episodes.csv`` row logs a severe
-    entrapment or a rigid contact: the paper's harmful collision (docs/learning_signal.md)."""
-    return {int(r["episode"]) for r in _episode_rows(path, "algo.bc.clean_demos_only") if _is_harmful(r)}
+    entrapment or a rigid contact: the paper's harmful collision (docs/learning_signal.md). ``key``: the option that
+    asks, named in errors."""
+    return {int(r["episode"]) for r in _episode_rows(path, key) if _is_harmful(r)}
+
+
+def drop_harmful_episodes(data: TensorDict, path: Path, key: str) -> TensorDict:
+    """``data``'s rows less those of the episodes ``harmful_episodes(path)`` names (``key``: the option, for errors)."""
+    if "episode" not in data.keys():
+        raise ConfigError(f"{key}: {str(path)!r} stores no 'episode' index to match episodes.csv against")
+    episodes = data["episode"].reshape(-1)
+    harmful = torch.tensor(sorted(harmful_episodes(path, key)), dtype=episodes.dtype)
+    return data[~torch.isin(episodes, harmful)]
 
 
 def shortest_clean_harvests(path: Path, k: int) -> set[int]:
@@ -196,8 +206,7 @@ def load_expert_buffer(cfg: DictConfig) -> TensorDictReplayBuffer:
             kept = torch.tensor(sorted(shortest_clean_harvests(path, shortest)), dtype=episodes.dtype)
             data = data[torch.isin(episodes, kept)]
         else:
-            harmful = torch.tensor(sorted(harmful_episodes(path)), dtype=episodes.dtype)
-            data = data[~torch.isin(episodes, harmful)]
+            data = drop_harmful_episodes(data, path, "algo.bc.clean_demos_only")
         if data.numel() == 0:
             raise ConfigError(f"algo.bc.clean_demos_only: every episode in {str(path)!r} has a harmful collision")
     if td3.reads_previous_primitive(cfg) and PREVIOUS_PRIMITIVE_KEY not in data.keys():
@@ -245,6 +254,8 @@ def load_bc_buffer(cfg: DictConfig, expert_buffer: TensorDictReplayBuffer) -> Te
         if td3.reads_cage_sensor(cfg) and CAGE_SENSOR_KEY not in data.keys():
             raise ConfigError(f"algo.bc.dagger_paths[{i}]={str(p)!r} has no {CAGE_SENSOR_KEY!r} entry, which "
                               "algo.cage_sensor=true needs (collect the round with cage_sensor=true)")
+        if cfg.algo.bc.get("clean_dagger_paths", False):
+            data = drop_harmful_episodes(data, Path(str(p)), f"algo.bc.clean_dagger_paths (dagger_paths[{i}])")
         if data["observation"].shape[-1] != parts[0]["observation"].shape[-1]:
             raise ConfigError(f"algo.bc.dagger_paths[{i}]={str(p)!r}: observation width "
                               f"{data['observation'].shape[-1]} != the demos' {parts[0]['observation'].shape[-1]}")

@@ -58,6 +58,7 @@ data trains the preference actor directly and a shield that masks its first choi
 """
 from __future__ import annotations
 
+import copy
 import dataclasses
 import math
 from dataclasses import dataclass
@@ -125,6 +126,9 @@ class ExpertConfig:
     lookahead_steps: int = 60  # a rehearsal runs until this many steps after the grasp (the fruit carried off)
     lookahead_enough: int = 3  # a rehearsal with a grasp, no harmful collision and at most this many trapped steps
                                # ends the search (issue 10's target per episode)
+    replan_on_cage: bool = False  # with lookahead: the first time a branch is in the finger cage, rehearse carrying on
+                                  # against every variant planned afresh from there (replay_history), keep the better
+                                  # (carrying on wins a tie); not in the paper
 
     def __post_init__(self):
         if self.push_angle_deg is not None and not (isinstance(self.push_angle_deg, (int, float))
@@ -171,6 +175,13 @@ LOOKAHEAD_VARIANTS: tuple[dict, ...] = (
     {"push_angle_deg": 300.0},
     {"push_angle_deg": 120.0},
 )
+
+
+# What an expert's plan and progress through it consist of (plan, act): copied onto a clone on the rehearsal copy
+# to rehearse carrying on (rehearse_carrying_on). ``_scene`` is the episode's Scene object, which the copy replays.
+PLAN_STATE = ("_scene", "_last_phase", "plan_info", "waypoints", "_h", "_grasp_offset", "_retreat", "_wp", "_replans",
+              "_excluded", "_recover", "_grip_hist", "_wp_steps", "_open_tries", "_best", "_since_best", "_closes",
+              "_place", "_planned", "_cage_replanned")
 
 
 def _unit(v: np.ndarray) -> np.ndarray:
@@ -592,10 +603,24 @@ class PushAndGraspExpert(TensorDictModuleBase):
         ``worst``: a :meth:`_rehearsal_cost` to beat; the rehearsal stops (``"pruned": True``) once it cannot."""
         env = self._rehearsal()
         self.replay_history()
-        obs = self._replayed_obs
         expert = PushAndGraspExpert(env, config=dataclasses.replace(self._base_cfg, lookahead=False, **overrides))
-        out = {"variant": dict(overrides), "grasped": False, "entrapment": 0, "severe": 0, "rigid": 0, "steps": 0,
-               "pruned": False}
+        return self._drive_rehearsal(expert, {"variant": dict(overrides)}, worst)
+
+    def rehearse_carrying_on(self, worst: tuple | None = None) -> dict:
+        """As :meth:`rehearse`, but the copy goes on with this expert's current plan and progress (a clone of its
+        state, its lookahead off) instead of planning afresh: what happens if it does not re-plan."""
+        env = self._rehearsal()
+        self.replay_history()
+        clone = PushAndGraspExpert(env, config=dataclasses.replace(self.cfg, lookahead=False))
+        for name in PLAN_STATE:
+            setattr(clone, name, copy.deepcopy(getattr(self, name)))
+        return self._drive_rehearsal(clone, {"variant": None}, worst)
+
+    def _drive_rehearsal(self, expert: "PushAndGraspExpert", out: dict, worst: tuple | None) -> dict:
+        """Step the replayed copy with ``expert`` until ``lookahead_steps`` after the grasp (or the episode's end, or
+        ``worst`` beaten): the counts of :meth:`rehearse`."""
+        env, obs = self._rehearsal(), self._replayed_obs
+        out.update({"grasped": False, "entrapment": 0, "severe": 0, "rigid": 0, "steps": 0, "pruned": False})
         after_grasp = 0
         while True:
             a = expert.act(obs["arm/ee_pos"].astype(np.float64), obs["info/fruit_pos"].astype(np.float64),
@@ -620,6 +645,12 @@ class PushAndGraspExpert(TensorDictModuleBase):
         """Lexicographic: a grasp first, then no rigid contact, then the fewest severe and the fewest trapped steps."""
         return (not r["grasped"], r["rigid"] > 0, r["severe"], r["entrapment"], r["rigid"], r["steps"])
 
+    def _good_enough(self, r: dict) -> bool:
+        """A rehearsal that ends the search: a grasp, or the whole of an episode too short for one (no variant grasps
+        there either), with no rigid contact, no severe entrapment and at most ``lookahead_enough`` trapped steps."""
+        whole = r["grasped"] or r["steps"] >= self._episode_limit() - len(self._task.executed_actions)
+        return whole and r["rigid"] == 0 and r["severe"] == 0 and r["entrapment"] <= self._base_cfg.lookahead_enough
+
     def choose_variant(self) -> dict:
         """Rehearse LOOKAHEAD_VARIANTS in order, stopping at the first good enough one (a grasp, or an episode limit
         too short for one; no rigid contact, no severe entrapment, at most ``lookahead_enough`` trapped steps), and
@@ -631,11 +662,32 @@ class PushAndGraspExpert(TensorDictModuleBase):
             self.rehearsals.append(r)
             if not r["pruned"] and (best is None or self._rehearsal_cost(r) < self._rehearsal_cost(best)):
                 best = r  # strictly better only: the earlier variant (the rule first) wins a tie
-            # a grasp, or the whole of an episode too short for one (no variant grasps there either)
-            whole = r["grasped"] or r["steps"] >= self._episode_limit() - len(self._task.executed_actions)
-            if whole and r["rigid"] == 0 and r["severe"] == 0 and r["entrapment"] <= self._base_cfg.lookahead_enough:
+            if self._good_enough(r):
                 break
         self.cfg = dataclasses.replace(self._base_cfg, lookahead=False, **best["variant"])
+        return best["variant"]
+
+    def replan_in_cage(self, tcp: np.ndarray, fruit: np.ndarray) -> dict | None:
+        """A branch is in the cage: rehearse carrying on, then the variants planned afresh from here, and re-plan with
+        the best variant only if it does strictly better (``replan_on_cage``); returns its overrides or None."""
+        best = self.rehearse_carrying_on()
+        self.cage_rehearsals = [best]
+        for overrides in LOOKAHEAD_VARIANTS:
+            r = self.rehearse(overrides, worst=self._rehearsal_cost(best))
+            self.cage_rehearsals.append(r)
+            if not r["pruned"] and self._rehearsal_cost(r) < self._rehearsal_cost(best):
+                best = r
+            if self._good_enough(best):
+                break
+        if best["variant"] is None:
+            return None
+        rehearsals, first_variant = self.rehearsals, self.plan_info.get("variant")
+        self._reset_episode()
+        self.rehearsals, self._cage_replanned = rehearsals, True
+        self.cfg = dataclasses.replace(self._base_cfg, lookahead=False, **best["variant"])
+        self.plan(tcp, fruit)
+        self._planned = True
+        self.plan_info.update(variant=first_variant, cage_variant=best["variant"])
         return best["variant"]
 
     # --------------------------------------------------------------------------------------- control
@@ -655,6 +707,8 @@ class PushAndGraspExpert(TensorDictModuleBase):
         self._closes = 0
         self._place = None
         self._planned = False
+        self._cage_replanned = False
+        self.cage_rehearsals: list[dict] = []
 
     def start_over(self) -> None:
         """Forget this episode's plan and progress: the next action plans afresh from the state the env is in (a
@@ -712,6 +766,11 @@ class PushAndGraspExpert(TensorDictModuleBase):
             if variant is not None:
                 self.plan_info["variant"] = variant
             self._planned = True
+        elif (self._base_cfg.lookahead and self._base_cfg.replan_on_cage and not self._cage_replanned
+              and phase != PLACING and self._task.entrapment):
+            self._cage_replanned = True
+            if self.replan_in_cage(tcp, fruit) is not None:
+                return self.act(tcp, fruit, phase, closure)
         h = self._h
         if phase == PLACING:
             if self._place is None:

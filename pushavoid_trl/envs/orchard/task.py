@@ -635,6 +635,10 @@ class HarvestTask(composer.Task):
         return dict(self._reward_terms)
 
     @property
+    def entrapment(self) -> bool:
+        return self._entrapment
+
+    @property
     def severe_entrapment(self) -> bool:
         return self._severe
 

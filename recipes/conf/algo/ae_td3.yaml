@@ -33,6 +33,8 @@ bc:
   collect_only_successful: true  # keep harvested demos only (tests with short episodes: false)
   clean_demos_only: false  # drop demo episodes with a severe entrapment or rigid contact (their episodes.csv row):
                            # BC, critic warm-up and demo share see clean harvests only (not in the paper)
+  clean_dagger_paths: false  # the same for every dagger_paths folder (each a collect_expert.py out_dir): e.g. only
+                             # the hand-overs after which the episode stayed clean (handover=caged; not in the paper)
   shortest_per_scene: 0    # k > 0 (with clean_demos_only): keep each scene's k shortest clean harvests only, of
                            # several rollouts a scene (collect_expert.py scene_repeats; not in the paper)
   criterion: l2         # l2: the paper's || pi(o) - a* ||^2 | cross_entropy: the masked argmax of a* as the class of
