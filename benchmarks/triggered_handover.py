@@ -1,14 +1,16 @@
-"""Is there a reactive teacher for a cage sensor? The learner drives an evaluation trial until a branch first enters
-its finger cage (the task's detector, ``info/entrapment``), then the expert takes over from that state
-(``TriggeredHandoverPolicy``, its lookahead off: it rehearses from an episode's first state) and drives to the end.
+"""What happens after a branch first enters the finger cage? The learner drives an evaluation trial until the task's
+detector (``info/entrapment``) first fires, then the expert takes over from that state (``TriggeredHandoverPolicy``;
+the rule, or with ``--lookahead`` its rehearsals from that state, ``PushAndGraspExpert.replay_history``) and drives
+to the end; or, with ``--reflex``, a fixed back-off sequence runs and the learner drives on (``CageReflex``).
 
-If those episodes harvest cleanly where the learner alone collided, the expert knows what to do once the cage holds
-a branch, and demonstrations of it are worth collecting for an actor that reads ``cage_sensor``; if not, a sensor
-has no teacher here (docs/agents.md, "Session 23").
+If the hand-over episodes harvest cleanly where the learner alone collided, the expert knows what to do once the
+cage holds a branch (a reactive teacher for an actor that reads ``cage_sensor``); if the reflex episodes do, an
+in-hand sensor alone would buy that much (docs/agents.md, "Session 23" and "Session 24").
 
 Run: ``OMP_NUM_THREADS=1 .venv/bin/python benchmarks/triggered_handover.py --records
-docs/figures/records_validation2_ae_td3_shipped_s22.csv --scenario multi_flexible --out part.jsonl`` (one env an
-episode, ``orchard_episode``'s seeding), then ``--table part.jsonl [...] --records <the same records>``.
+docs/figures/records_validation2_ae_td3_shipped_s22.csv --scenario multi_flexible [--lookahead | --reflex
+-x,-x,-x,-x,-x] --out part.jsonl`` (one env an episode, ``orchard_episode``'s seeding), then ``--table part.jsonl
+[...] --records <the same records>``.
 """
 from __future__ import annotations
 
@@ -28,15 +30,21 @@ from pushavoid_trl.evaluation.metrics import record_from_rollout  # noqa: E402
 from pushavoid_trl.evaluation.runner import LOCALIZED_KEY, kept_step  # noqa: E402
 from pushavoid_trl.modules.dagger import TriggeredHandoverPolicy  # noqa: E402
 from pushavoid_trl.modules.expert import ExpertConfig, PushAndGraspExpert  # noqa: E402
+from pushavoid_trl.modules.reflex import CageReflex  # noqa: E402
 
 MAX_STEPS = 600
 TRIGGER = ("info", "entrapment")
 
 
-def episode(scenario: str, seed: int, checkpoint: str, lookahead: bool = False) -> dict:
+def episode(scenario: str, seed: int, checkpoint: str, lookahead: bool = False, reflex: list[str] | None = None,
+            max_reflexes: int = 1) -> dict:
     policies = []
 
     def make_policy(env):
+        if reflex:
+            policies.append(CageReflex(load_actor(checkpoint, env)[0], reflex, trigger_key=TRIGGER,
+                                       max_reflexes=max_reflexes))
+            return policies[-1]
         expert = PushAndGraspExpert(env, action_key="expert_index", pref_key="expert_action",
                                     config=ExpertConfig(lookahead=lookahead))
         policies.append(TriggeredHandoverPolicy(expert, load_actor(checkpoint, env)[0], trigger_key=TRIGGER,
@@ -47,6 +55,10 @@ def episode(scenario: str, seed: int, checkpoint: str, lookahead: bool = False) 
              for _, nxt in rerun_steps("ae_td3", scenario, seed, checkpoint, MAX_STEPS, make_policy=make_policy)]
     r = record_from_rollout(torch.stack(steps), method="ae_td3", scenario=scenario, seed=seed,
                             localized_key=LOCALIZED_KEY)
+    if reflex:
+        return {"scenario": scenario, "seed": seed, "harvested": r.harvested, "harmful": r.harmful_collision,
+                "time_s": r.time_s, "handover_step": (policies[0].trigger_steps or [None])[0],
+                "reflex": reflex, "reflex_steps": policies[0].trigger_steps}
     handover = policies[0].handover_step
     variant = policies[0].expert.plan_info.get("variant") if handover != float("inf") else None
     return {"scenario": scenario, "seed": seed, "harvested": r.harvested, "harmful": r.harmful_collision,
@@ -57,8 +69,10 @@ def episode(scenario: str, seed: int, checkpoint: str, lookahead: bool = False) 
 def table(paths: list[str], records: str) -> None:
     rows = [json.loads(line) for p in paths for line in Path(p).read_text().splitlines() if line.strip()]
     base = {(r["scenario"], int(r["seed"])): r for r in csv.DictReader(open(records))}
-    print("| scenario | trials | learner alone: harvests (harmful) | learner, expert from the first caged step: "
-          "harvests (harmful) | of them handed over | time, alone -> handed over |")
+    after = (f"reflex {','.join(rows[0]['reflex'])}" if rows and rows[0].get("reflex")
+             else "lookahead" if rows and rows[0].get("lookahead") else "rule")
+    print(f"| scenario | trials | learner alone: harvests (harmful) | learner, then from the first caged step the "
+          f"{after}: harvests (harmful) | of them triggered | time, alone -> triggered |")
     print("|---|---|---|---|---|---|")
     for scen in sorted({r["scenario"] for r in rows}):
         rs = [r for r in rows if r["scenario"] == scen]
@@ -80,6 +94,9 @@ def main() -> None:
     ap.add_argument("--checkpoint", default="assets/checkpoints/ae_td3.pt")
     ap.add_argument("--lookahead", action="store_true",
                     help="the expert rehearses its variants from the hand-over state (replay_history) before it drives")
+    ap.add_argument("--reflex", help="instead of a hand-over, a CageReflex: comma-separated primitives the actor's "
+                    "steps give way to when a branch is in the cage, e.g. -x,-x,-x,-x,-x")
+    ap.add_argument("--max-reflexes", type=int, default=1, help="reflexes an episode (--reflex)")
     ap.add_argument("--part", type=int, default=0)
     ap.add_argument("--parts", type=int, default=1)
     ap.add_argument("--out", type=Path)
@@ -92,7 +109,8 @@ def main() -> None:
     trials = [r for r in csv.DictReader(open(args.records)) if r["scenario"] == args.scenario]
     with open(args.out, "w") as f:
         for r in trials[args.part::args.parts]:
-            f.write(json.dumps(episode(args.scenario, int(r["seed"]), args.checkpoint, args.lookahead)) + "\n")
+            f.write(json.dumps(episode(args.scenario, int(r["seed"]), args.checkpoint, args.lookahead,
+                                        args.reflex.split(",") if args.reflex else None, args.max_reflexes)) + "\n")
             f.flush()
 
 

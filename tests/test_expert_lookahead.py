@@ -178,3 +178,22 @@ def test_a_rehearsal_from_mid_episode_forecasts_a_fresh_plan_from_there_step_for
             actual["severe"] += int(td["info", "severe_entrapment"])
             actual["rigid"] += int(td["info", "rigid_contact"])
     assert forecast["grasped"] and {k: forecast[k] for k in actual} == actual
+
+
+def test_rehearsing_carrying_on_forecasts_the_rest_of_the_episode_step_for_step():
+    # the clone on the copy takes over the expert's plan and progress (PLAN_STATE) at step 40, and the real expert,
+    # going on without a re-plan, does what the clone did
+    env = make_orchard_env(SCENARIO, seed=0, render_camera=False)
+    expert = PushAndGraspExpert(env, config=ExpertConfig(lookahead=False))
+    td = _rule_steps(env, expert, 40)
+    forecast = expert.rehearse_carrying_on()
+    actual = {"entrapment": 0, "severe": 0, "rigid": 0}
+    with torch.no_grad():
+        for _ in range(forecast["steps"]):
+            td = env.step(expert(td))["next"]
+            actual["entrapment"] += int(td["info", "entrapment"])
+            actual["severe"] += int(td["info", "severe_entrapment"])
+            actual["rigid"] += int(td["info", "rigid_contact"])
+    assert forecast["grasped"] and forecast["variant"] is None
+    assert {k: forecast[k] for k in actual} == actual
+    assert actual["entrapment"] == 14  # the rule's traced case, as from the episode's start

@@ -45,9 +45,10 @@ and ``z``):
    (``LOOKAHEAD_VARIANTS``: other push directions, a wider branch reach, a higher sweep, pushing or sideways-shifted
    detours) on a camera-less copy of the env brought to the env's current state (``replay_history``: the episode's
    scene, ``HarvestTask.replay_scene``, then the primitives executed so far), each until ``lookahead_steps`` after
-   the grasp, and keeps the one with a grasp, no rigid contact, the fewest severe and then the fewest trapped steps. On the bare env a
-   rehearsal is the episode itself, step for step; through the shield and perception it is a forecast. A privileged
-   demonstrator may plan with the simulator it reads anyway; the learner never sees the rehearsals.
+   the grasp, and keeps the one with a grasp, no rigid contact, the fewest severe and then the fewest trapped steps.
+   On the bare env a rehearsal is the episode itself, step for step; through the shield and perception it is a
+   forecast. A privileged demonstrator may plan with the simulator it reads anyway; the learner never sees the
+   rehearsals.
 
 Waypoints are connected by 0.01 m Cartesian primitives (the env's differential IK executes them): each
 step takes the primitive that best reduces the error to the current waypoint. The expert writes both forms
@@ -178,8 +179,8 @@ LOOKAHEAD_VARIANTS: tuple[dict, ...] = (
 
 
 # What an expert's plan and progress through it consist of (plan, act): copied onto a clone on the rehearsal copy
-# to rehearse carrying on (rehearse_carrying_on). ``_scene`` is the episode's Scene object, which the copy replays.
-PLAN_STATE = ("_scene", "_last_phase", "plan_info", "waypoints", "_h", "_grasp_offset", "_retreat", "_wp", "_replans",
+# to rehearse carrying on (rehearse_carrying_on), besides ``_scene``, the episode's Scene object the copy replays.
+PLAN_STATE = ("_last_phase", "plan_info", "waypoints", "_h", "_grasp_offset", "_retreat", "_wp", "_replans",
               "_excluded", "_recover", "_grip_hist", "_wp_steps", "_open_tries", "_best", "_since_best", "_closes",
               "_place", "_planned", "_cage_replanned")
 
@@ -589,9 +590,9 @@ class PushAndGraspExpert(TensorDictModuleBase):
         real, copy = self._physics.data, env.physics.data
         gap = max(float(np.abs(copy.qpos - real.qpos).max()), float(np.abs(copy.qvel - real.qvel).max()))
         if gap > REPLAY_TOLERANCE or env.task.phase != self._task.phase:
-            raise RuntimeError(f"lookahead: the rehearsal copy replayed {len(history)} executed primitives but does not "
-                               f"match the env (largest qpos/qvel difference {gap:.3g}, tolerance {REPLAY_TOLERANCE}; "
-                               f"phase {env.task.phase} against {self._task.phase})")
+            raise RuntimeError(f"lookahead: the rehearsal copy replayed {len(history)} executed primitives but does "
+                               f"not match the env (largest qpos/qvel difference {gap:.3g}, tolerance "
+                               f"{REPLAY_TOLERANCE}; phase {env.task.phase} against {self._task.phase})")
         self._replayed_obs = ts.observation
 
     def rehearse(self, overrides: dict, worst: tuple | None = None) -> dict:
@@ -614,6 +615,7 @@ class PushAndGraspExpert(TensorDictModuleBase):
         clone = PushAndGraspExpert(env, config=dataclasses.replace(self.cfg, lookahead=False))
         for name in PLAN_STATE:
             setattr(clone, name, copy.deepcopy(getattr(self, name)))
+        clone._scene = self._scene  # the very object the copy replays: a new one would read as a new episode
         return self._drive_rehearsal(clone, {"variant": None}, worst)
 
     def _drive_rehearsal(self, expert: "PushAndGraspExpert", out: dict, worst: tuple | None) -> dict:
