@@ -16,7 +16,7 @@ import pytest
 import torch
 
 from pushavoid_trl.envs import make_orchard_env
-from pushavoid_trl.modules.expert import ExpertConfig, PushAndGraspExpert
+from pushavoid_trl.modules.expert import LOOKAHEAD_VARIANTS, ExpertConfig, PushAndGraspExpert
 
 SCENARIO, SEED = "multi_flexible", 3
 
@@ -140,6 +140,18 @@ def _rule_steps(env, expert, steps: int):
     return td
 
 
+def _counts_of_next_steps(env, expert, td, steps: int) -> dict:
+    """Entrapment, severe and rigid-contact steps of the next ``steps`` steps of ``expert`` from ``td``."""
+    out = {"entrapment": 0, "severe": 0, "rigid": 0}
+    with torch.no_grad():
+        for _ in range(steps):
+            td = env.step(expert(td))["next"]
+            out["entrapment"] += int(td["info", "entrapment"])
+            out["severe"] += int(td["info", "severe_entrapment"])
+            out["rigid"] += int(td["info", "rigid_contact"])
+    return out
+
+
 def test_replay_history_brings_the_copy_to_the_envs_mid_episode_state():
     env = make_orchard_env(SCENARIO, seed=0, render_camera=False)
     expert = PushAndGraspExpert(env, config=ExpertConfig(lookahead=False))
@@ -170,13 +182,7 @@ def test_a_rehearsal_from_mid_episode_forecasts_a_fresh_plan_from_there_step_for
     forecast = expert.rehearse({"push_angle_deg": 330.0})
     expert.start_over()
     expert.cfg = expert._base_cfg = ExpertConfig(lookahead=False, push_angle_deg=330.0)
-    actual = {"entrapment": 0, "severe": 0, "rigid": 0}
-    with torch.no_grad():
-        for _ in range(forecast["steps"]):
-            td = env.step(expert(td))["next"]
-            actual["entrapment"] += int(td["info", "entrapment"])
-            actual["severe"] += int(td["info", "severe_entrapment"])
-            actual["rigid"] += int(td["info", "rigid_contact"])
+    actual = _counts_of_next_steps(env, expert, td, forecast["steps"])
     assert forecast["grasped"] and {k: forecast[k] for k in actual} == actual
 
 
@@ -187,13 +193,29 @@ def test_rehearsing_carrying_on_forecasts_the_rest_of_the_episode_step_for_step(
     expert = PushAndGraspExpert(env, config=ExpertConfig(lookahead=False))
     td = _rule_steps(env, expert, 40)
     forecast = expert.rehearse_carrying_on()
-    actual = {"entrapment": 0, "severe": 0, "rigid": 0}
-    with torch.no_grad():
-        for _ in range(forecast["steps"]):
-            td = env.step(expert(td))["next"]
-            actual["entrapment"] += int(td["info", "entrapment"])
-            actual["severe"] += int(td["info", "severe_entrapment"])
-            actual["rigid"] += int(td["info", "rigid_contact"])
+    actual = _counts_of_next_steps(env, expert, td, forecast["steps"])
     assert forecast["grasped"] and forecast["variant"] is None
     assert {k: forecast[k] for k in actual} == actual
     assert actual["entrapment"] == 14  # the rule's traced case, as from the episode's start
+
+
+def test_a_cage_replan_keeps_carrying_on_unless_a_fresh_plan_rehearses_strictly_better(monkeypatch):
+    env = make_orchard_env(SCENARIO, seed=0, render_camera=False)
+    expert = PushAndGraspExpert(env, config=ExpertConfig(lookahead=False))
+    td = _rule_steps(env, expert, 40)
+    tcp, fruit = (td[k].reshape(3).double().numpy() for k in (("arm", "ee_pos"), ("info", "fruit_pos")))
+
+    def outcome(variant, trapped):
+        return {"variant": variant, "grasped": True, "entrapment": trapped, "severe": 0, "rigid": 0, "steps": 50,
+                "pruned": False}
+
+    monkeypatch.setattr(expert, "rehearse_carrying_on", lambda worst=None: outcome(None, 5))
+    monkeypatch.setattr(expert, "rehearse", lambda overrides, worst=None: outcome(overrides, 5))
+    assert expert.replan_in_cage(tcp, fruit) is None  # every variant ties: carry on
+    assert len(expert.cage_rehearsals) == 1 + len(LOOKAHEAD_VARIANTS)
+    better = {"finger_push": False}
+    monkeypatch.setattr(expert, "rehearse", lambda overrides, worst=None: outcome(overrides, 2 if overrides == better
+                                                                                 else 5))
+    assert expert.replan_in_cage(tcp, fruit) == better
+    assert expert.cfg.finger_push is False and expert.plan_info["cage_variant"] == better
+    assert len(expert.cage_rehearsals) == 1 + 3  # the search stops at a good enough one (lookahead_enough = 3)

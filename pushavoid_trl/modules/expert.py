@@ -683,9 +683,10 @@ class PushAndGraspExpert(TensorDictModuleBase):
                 break
         if best["variant"] is None:
             return None
-        rehearsals, first_variant = self.rehearsals, self.plan_info.get("variant")
+        rehearsals, cage_rehearsals = self.rehearsals, self.cage_rehearsals
+        first_variant = self.plan_info.get("variant")
         self._reset_episode()
-        self.rehearsals, self._cage_replanned = rehearsals, True
+        self.rehearsals, self.cage_rehearsals, self._cage_replanned = rehearsals, cage_rehearsals, True
         self.cfg = dataclasses.replace(self._base_cfg, lookahead=False, **best["variant"])
         self.plan(tcp, fruit)
         self._planned = True
