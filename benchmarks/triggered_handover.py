@@ -31,9 +31,10 @@ from pushavoid_trl.evaluation.runner import LOCALIZED_KEY, kept_step  # noqa: E4
 from pushavoid_trl.modules.dagger import TriggeredHandoverPolicy  # noqa: E402
 from pushavoid_trl.modules.expert import ExpertConfig, PushAndGraspExpert  # noqa: E402
 from pushavoid_trl.modules.reflex import CageReflex  # noqa: E402
+from pushavoid_trl.transforms.cage_sensor import ENTRAPMENT_KEY  # noqa: E402
 
 MAX_STEPS = 600
-TRIGGER = ("info", "entrapment")
+TRIGGER = ENTRAPMENT_KEY  # the task's cage detector
 
 
 def episode(scenario: str, seed: int, checkpoint: str, lookahead: bool = False, reflex: list[str] | None = None,

@@ -91,12 +91,11 @@ from pushavoid_trl.modules.expert import BatchedExpert, ExpertConfig, PushAndGra
 from pushavoid_trl.modules.exploration import EpisodeSeededSwitch
 from pushavoid_trl.modules.random_policy import RandomPolicy
 from pushavoid_trl.pipeline import REPLAY_EXCLUDED_KEYS
-from pushavoid_trl.transforms.cage_sensor import CAGE_SENSOR_KEY
+from pushavoid_trl.transforms.cage_sensor import CAGE_SENSOR_KEY, ENTRAPMENT_KEY
 
 CSV_FIELDS = ("episode", "seed", "scenario", "harvested", "steps", "entrapment_steps", "severe_entrapment_steps",
               "rigid_contact_steps")
 CAGED = "caged"  # handover=caged: the expert takes over at the first step a branch is in the finger cage
-CAGED_TRIGGER = ("info", "entrapment")  # the task's cage detector (what the oracle cage sensor reads)
 NEVER = REPLAY_EXCLUDED_KEYS  # camera/*, gaussians/*, info/*, ...: the one list replay buffers never store
 
 
@@ -281,7 +280,7 @@ def _single_env_episodes(cfg, expert_cfg, pending: list[tuple[int, str, int]]) -
                             expert = PushAndGraspExpert(envs[scenario], action_key="expert_index",
                                                         pref_key="expert_action", config=expert_cfg)
                             if cfg.handover == CAGED:
-                                experts[scenario] = TriggeredHandoverPolicy(expert, other, trigger_key=CAGED_TRIGGER)
+                                experts[scenario] = TriggeredHandoverPolicy(expert, other, trigger_key=ENTRAPMENT_KEY)
                             else:
                                 experts[scenario] = HandoverPolicy(expert, other, seed=int(cfg.seed),
                                                                    handover=check_handover(cfg.handover))
