@@ -575,12 +575,13 @@ class PushAndGraspExpert(TensorDictModuleBase):
         limit = env._time_limit  # composer keeps it private; make_orchard_env sets (max_steps - 0.5) control steps
         return max(1, round(limit / env.task.control_timestep + 0.5)) if math.isfinite(limit) else MAX_STEPS
 
-    def replay_history(self) -> None:
-        """Bring the camera-less copy to the real env's current state: replay the episode's scene, then the primitives
-        it has executed so far (``HarvestTask.executed_actions``, after any shield), one step each. The physics is
-        determined by the scene and those primitives, so the copy's joint positions and velocities must then equal the
-        real env's; a copy that does not (a physics that is not deterministic, a batched env's IK rounding differently)
-        is an error that names the step count and the largest difference, never a silently wrong forecast."""
+    def replay_history(self) -> dict:
+        """Bring the camera-less copy to the real env's current state and return the copy's observation there: replay
+        the episode's scene, then the primitives it has executed so far (``HarvestTask.executed_actions``, after any
+        shield), one step each. The physics is determined by the scene and those primitives, so the copy's joint
+        positions and velocities must then equal the real env's; a copy that does not (a physics that is not
+        deterministic, a batched env's IK rounding differently) is an error that names the step count and the
+        largest difference, never a silently wrong forecast."""
         env = self._rehearsal()
         history = list(self._task.executed_actions)
         env.task.replay_scene(self._task.scene)
@@ -593,7 +594,7 @@ class PushAndGraspExpert(TensorDictModuleBase):
             raise RuntimeError(f"lookahead: the rehearsal copy replayed {len(history)} executed primitives but does "
                                f"not match the env (largest qpos/qvel difference {gap:.3g}, tolerance "
                                f"{REPLAY_TOLERANCE}; phase {env.task.phase} against {self._task.phase})")
-        self._replayed_obs = ts.observation
+        return ts.observation
 
     def rehearse(self, overrides: dict, worst: tuple | None = None) -> dict:
         """This episode's plan under ``overrides`` (ExpertConfig fields), run on the camera-less copy of the env from
@@ -602,26 +603,25 @@ class PushAndGraspExpert(TensorDictModuleBase):
         entrapment, severe-entrapment and rigid-contact steps from here on. A rehearsal is a forecast, exact for the
         bare env, approximate where a shield or perception stands between the expert and the env.
         ``worst``: a :meth:`_rehearsal_cost` to beat; the rehearsal stops (``"pruned": True``) once it cannot."""
-        env = self._rehearsal()
-        self.replay_history()
-        expert = PushAndGraspExpert(env, config=dataclasses.replace(self._base_cfg, lookahead=False, **overrides))
-        return self._drive_rehearsal(expert, {"variant": dict(overrides)}, worst)
+        obs = self.replay_history()
+        expert = PushAndGraspExpert(self._rehearsal(), config=dataclasses.replace(self._base_cfg, lookahead=False,
+                                                                                  **overrides))
+        return self._drive_rehearsal(expert, obs, {"variant": dict(overrides)}, worst)
 
     def rehearse_carrying_on(self, worst: tuple | None = None) -> dict:
         """As :meth:`rehearse`, but the copy goes on with this expert's current plan and progress (a clone of its
         state, its lookahead off) instead of planning afresh: what happens if it does not re-plan."""
-        env = self._rehearsal()
-        self.replay_history()
-        clone = PushAndGraspExpert(env, config=dataclasses.replace(self.cfg, lookahead=False))
+        obs = self.replay_history()
+        clone = PushAndGraspExpert(self._rehearsal(), config=dataclasses.replace(self.cfg, lookahead=False))
         for name in PLAN_STATE:
             setattr(clone, name, copy.deepcopy(getattr(self, name)))
         clone._scene = self._scene  # the very object the copy replays: a new one would read as a new episode
-        return self._drive_rehearsal(clone, {"variant": None}, worst)
+        return self._drive_rehearsal(clone, obs, {"variant": None}, worst)
 
-    def _drive_rehearsal(self, expert: "PushAndGraspExpert", out: dict, worst: tuple | None) -> dict:
-        """Step the replayed copy with ``expert`` until ``lookahead_steps`` after the grasp (or the episode's end, or
-        ``worst`` beaten): the counts of :meth:`rehearse`."""
-        env, obs = self._rehearsal(), self._replayed_obs
+    def _drive_rehearsal(self, expert: "PushAndGraspExpert", obs: dict, out: dict, worst: tuple | None) -> dict:
+        """Step the replayed copy, from its observation ``obs``, with ``expert`` until ``lookahead_steps`` after the
+        grasp (or the episode's end, or ``worst`` beaten): the counts of :meth:`rehearse`."""
+        env = self._rehearsal()
         out.update({"grasped": False, "entrapment": 0, "severe": 0, "rigid": 0, "steps": 0, "pruned": False})
         after_grasp = 0
         while True:
@@ -653,34 +653,33 @@ class PushAndGraspExpert(TensorDictModuleBase):
         whole = r["grasped"] or r["steps"] >= self._episode_limit() - len(self._task.executed_actions)
         return whole and r["rigid"] == 0 and r["severe"] == 0 and r["entrapment"] <= self._base_cfg.lookahead_enough
 
+    def _search_variants(self, best: dict | None, log: list[dict]) -> dict:
+        """Rehearse LOOKAHEAD_VARIANTS in order against ``best`` (a rehearsal to beat, or None), appending each outcome
+        to ``log``; a variant replaces the best only when strictly better (the earlier one, the rule first, wins a
+        tie), and the search stops once the best is good enough (:meth:`_good_enough`). Returns the best."""
+        for overrides in LOOKAHEAD_VARIANTS:
+            r = self.rehearse(overrides, worst=None if best is None else self._rehearsal_cost(best))
+            log.append(r)
+            if not r["pruned"] and (best is None or self._rehearsal_cost(r) < self._rehearsal_cost(best)):
+                best = r
+            if self._good_enough(best):
+                break
+        return best
+
     def choose_variant(self) -> dict:
         """Rehearse LOOKAHEAD_VARIANTS in order, stopping at the first good enough one (a grasp, or an episode limit
         too short for one; no rigid contact, no severe entrapment, at most ``lookahead_enough`` trapped steps), and
         adopt the best for this episode; returns its overrides."""
         self.rehearsals = []
-        best = None
-        for overrides in LOOKAHEAD_VARIANTS:
-            r = self.rehearse(overrides, worst=None if best is None else self._rehearsal_cost(best))
-            self.rehearsals.append(r)
-            if not r["pruned"] and (best is None or self._rehearsal_cost(r) < self._rehearsal_cost(best)):
-                best = r  # strictly better only: the earlier variant (the rule first) wins a tie
-            if self._good_enough(r):
-                break
+        best = self._search_variants(None, self.rehearsals)
         self.cfg = dataclasses.replace(self._base_cfg, lookahead=False, **best["variant"])
         return best["variant"]
 
     def replan_in_cage(self, tcp: np.ndarray, fruit: np.ndarray) -> dict | None:
         """A branch is in the cage: rehearse carrying on, then the variants planned afresh from here, and re-plan with
         the best variant only if it does strictly better (``replan_on_cage``); returns its overrides or None."""
-        best = self.rehearse_carrying_on()
-        self.cage_rehearsals = [best]
-        for overrides in LOOKAHEAD_VARIANTS:
-            r = self.rehearse(overrides, worst=self._rehearsal_cost(best))
-            self.cage_rehearsals.append(r)
-            if not r["pruned"] and self._rehearsal_cost(r) < self._rehearsal_cost(best):
-                best = r
-            if self._good_enough(best):
-                break
+        self.cage_rehearsals = [self.rehearse_carrying_on()]
+        best = self._search_variants(self.cage_rehearsals[0], self.cage_rehearsals)
         if best["variant"] is None:
             return None
         rehearsals, cage_rehearsals = self.rehearsals, self.cage_rehearsals
