@@ -109,11 +109,14 @@ def make_env(
 def make_env_from_config(cfg) -> TransformedEnv:
     """The recipes' env factory (``env.factory``): one mapping with ``scenario``, ``seed``, ``shield``,
     ``action_space`` (``continuous`` = preference vector, ``discrete`` = primitive index), ``max_steps``,
-    ``kwargs`` (passed to :func:`make_env`) and optionally ``num_envs`` (a batched env, see :func:`make_env`)."""
+    ``kwargs`` (passed to :func:`make_env`) and optionally ``num_envs`` (a batched env, see :func:`make_env`) and
+    ``camera_pitch_deg`` (the eye-in-hand camera's pitch, ``EyeInHandCamera``)."""
     space = str(cfg["action_space"])
     if space not in ("continuous", "discrete"):
         raise ValueError(f"env action_space must be 'continuous' or 'discrete', got {space!r}")
     kwargs = dict(cfg.get("kwargs") or {})
+    if float(cfg.get("camera_pitch_deg", 0.0)):  # the env node's own key (recipes/conf/env/orchard.yaml)
+        kwargs["camera_pitch_deg"] = float(cfg["camera_pitch_deg"])
     num_envs = cfg.get("num_envs", None)
     return make_env(str(cfg["scenario"]), int(cfg["seed"]), shield=bool(cfg["shield"]),
                     action="preference" if space == "continuous" else "index",

@@ -66,6 +66,7 @@ at p = 0.2 lowered BC's validation harvest (docs/agents.md, "Session 8")::
 from __future__ import annotations
 
 import csv
+import json
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -81,6 +82,7 @@ from torchrl.record.loggers.csv import CSVLogger
 from tqdm.auto import tqdm
 
 import pushavoid_trl
+from pushavoid_trl.algorithms.ae_td3 import DEMO_CAMERA_FILE, check_demo_camera, demo_camera_pitch
 from pushavoid_trl.envs import make_orchard_env
 from pushavoid_trl.envs.orchard.scenarios import MIXTURES, SCENARIOS
 from pushavoid_trl.evaluation.methods import checkpoint_env_options, load_actor
@@ -166,6 +168,14 @@ def check_config(cfg) -> None:
     if repeats > 1 and labels != "learner":
         raise ValueError("scene_repeats: a scene replays the same episode unless the learner explores "
                          "(labels=learner explore_eps>0)")
+    pitch = cfg.get("camera_pitch_deg", 0.0)
+    if isinstance(pitch, bool) or not isinstance(pitch, (int, float)):
+        raise ValueError(f"camera_pitch_deg must be a number of degrees, got {pitch!r}")
+    if cfg.get("learner"):
+        learned = checkpoint_env_options(str(cfg.learner)).get("camera_pitch_deg", 0.0)
+        if abs(learned - float(pitch)) > 1e-9:
+            raise ValueError(f"camera_pitch_deg={float(pitch):g}, but the learner {str(cfg.learner)!r} was trained "
+                             f"with camera_pitch_deg={learned:g}: pass that")
     if cfg.max_transitions < cfg.max_steps:
         raise ValueError(f"max_transitions ({cfg.max_transitions}) must hold at least one episode ({cfg.max_steps})")
 
@@ -224,10 +234,28 @@ def _self_labelled(cfg) -> bool:
 
 
 def _env_inputs(cfg) -> dict:
-    """What ``make_env`` adds for the stored rows: the learner's own inputs (``checkpoint_env_options``) and, with
-    ``cage_sensor=true``, the oracle cage sensor for an actor that will read it (``algo.cage_sensor``)."""
+    """What ``make_env`` adds for the stored rows: the learner's own inputs (``checkpoint_env_options``), with
+    ``cage_sensor=true`` the oracle cage sensor for an actor that will read it (``algo.cage_sensor``), and the
+    camera's ``camera_pitch_deg``."""
     inputs = checkpoint_env_options(cfg.get("learner") or None)
-    return {**inputs, "cage_sensor": True} if cfg.get("cage_sensor", False) else inputs
+    if cfg.get("cage_sensor", False):
+        inputs["cage_sensor"] = True
+    if _camera_pitch(cfg):
+        inputs["camera_pitch_deg"] = _camera_pitch(cfg)
+    return inputs
+
+
+def _camera_pitch(cfg) -> float:
+    return float(cfg.get("camera_pitch_deg", 0.0))
+
+
+def write_demo_camera(out: Path, pitch: float) -> None:
+    """Record the camera a folder's observations are seen with (``ae_td3.DEMO_CAMERA_FILE``), or refuse to add to
+    a folder seen with another one."""
+    if (out / "episodes.csv").exists() or (out / DEMO_CAMERA_FILE).exists():
+        check_demo_camera(out, pitch, "out_dir")
+    out.mkdir(parents=True, exist_ok=True)
+    (out / DEMO_CAMERA_FILE).write_text(json.dumps({"camera_pitch_deg": float(pitch)}) + "\n")
 
 
 def _stored_keys(cfg) -> list:
@@ -294,7 +322,8 @@ def _single_env_episodes(cfg, expert_cfg, pending: list[tuple[int, str, int]]) -
                                                                pref_key="action", config=expert_cfg)
                 else:
                     envs[scenario] = make_orchard_env(scenario, seed=cfg.seed, max_steps=cfg.max_steps,
-                                                      render_camera=cfg.render_camera)
+                                                      render_camera=cfg.render_camera,
+                                                      camera_pitch_deg=_camera_pitch(cfg))
                     experts[scenario] = PushAndGraspExpert(envs[scenario], config=expert_cfg)
             env, expert = envs[scenario], experts[scenario]
             _seed_episode(env, seed)
@@ -350,6 +379,7 @@ def collect(cfg) -> dict:
     if rows and not cfg.resume:
         raise ValueError(f"{out} already holds {len(rows)} episodes; pass resume=true or another out_dir")
     out.mkdir(parents=True, exist_ok=True)
+    write_demo_camera(out, _camera_pitch(cfg))
     rb = make_buffer(buf_dir, cfg.max_transitions)
     if (buf_dir / "storage" / "storage_metadata.json").exists():
         rb.loads(buf_dir)
@@ -440,7 +470,9 @@ def merge(parts: list[str], out_dir: str, max_transitions: int) -> dict:
         raise ValueError(f"merge: {out} already holds a collection; pick an empty out_dir")
     rows, seen = [], set()
     rb = make_buffer(out / "buffer", max_transitions)
+    pitch = demo_camera_pitch(Path(parts[0])) if parts else 0.0
     for part in map(Path, parts):
+        check_demo_camera(part, pitch, f"merge: {parts[0]} and {part}")
         if not (part / "buffer" / "storage" / "storage_metadata.json").exists():
             raise ValueError(f"merge: {part} holds no collected buffer")
         part_rows = read_log(part / "episodes.csv")
@@ -457,6 +489,7 @@ def merge(parts: list[str], out_dir: str, max_transitions: int) -> dict:
         rows += part_rows
     out.mkdir(parents=True, exist_ok=True)
     rb.dumps(out / "buffer")
+    write_demo_camera(out, pitch)
     rows.sort(key=lambda r: int(r["episode"]))
     with (out / "episodes.csv").open("w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=CSV_FIELDS)
@@ -484,6 +517,7 @@ def ensure_expert_demos(cfg: DictConfig) -> Path:
     conf.update({"episodes": n, "scenarios": list(MIXTURES.get(name, (name,))), "max_steps": max_steps,
                  "seed": int(cfg.seed), "out_dir": str(path), "resume": True,
                  "only_successful": bool(cfg.algo.bc.collect_only_successful),
+                 "camera_pitch_deg": float(cfg.env.get("camera_pitch_deg", 0.0)),
                  "max_transitions": max(int(conf.max_transitions), n * max_steps)})
     what = f"holds {done} of {n}" if done else "is missing"
     print(f"algo.bc.expert_path={str(path)!r} {what} expert demonstrations: collecting {n - done} there "

@@ -92,19 +92,42 @@ def with_cage_sensor_input(state: dict[str, torch.Tensor], actor: torch.nn.Modul
     return state
 
 
+DEMO_CAMERA_FILE = "camera.json"  # a recipes/collect_expert.py out_dir's camera: {"camera_pitch_deg": ...}
+
+
+def demo_camera_pitch(path: Path) -> float:
+    """The camera pitch a demo folder's observations were seen with (``DEMO_CAMERA_FILE``; folders written before
+    the option existed, or without the file, saw the shipped mount: 0)."""
+    f = Path(path) / DEMO_CAMERA_FILE
+    return float(json.loads(f.read_text())["camera_pitch_deg"]) if f.is_file() else 0.0
+
+
+def check_demo_camera(path: Path, pitch: float, key: str) -> None:
+    """A demo folder seen with another camera than this run's (``env.camera_pitch_deg`` in training, the collection's
+    ``camera_pitch_deg``) is refused, naming both: its observations would be another sensor's."""
+    seen = demo_camera_pitch(path)
+    if abs(seen - float(pitch)) > 1e-9:
+        raise ConfigError(f"{key}={str(path)!r} was collected with camera_pitch_deg={seen:g}, but this run's "
+                          f"camera_pitch_deg={float(pitch):g}: its observations come from another camera")
+
+
 def check_expert_paths(cfg: DictConfig) -> None:
     """Up front, before anything is built: the demos exist (or ``algo.bc.collect_episodes`` > 0 collects them) and
-    so does every DAgger round in ``algo.bc.dagger_paths``."""
+    so does every DAgger round in ``algo.bc.dagger_paths``, each seen with the run's camera."""
     path = cfg.algo.bc.expert_path
     if not path or (not Path(str(path)).exists() and int(cfg.algo.bc.get("collect_episodes", 0)) <= 0):
         raise ConfigError(
             f"algo.bc.expert_path={path!r} does not exist: {cfg.algo.name} needs an expert buffer "
             "(write one with recipes/collect_expert.py, set algo.bc.collect_episodes>0, or point it at one)"
         )
+    pitch = float(cfg.env.get("camera_pitch_deg", 0.0))
+    if Path(str(path)).exists():
+        check_demo_camera(Path(str(path)), pitch, "algo.bc.expert_path")
     for i, p in enumerate(cfg.algo.bc.get("dagger_paths", None) or []):
         if not Path(str(p)).exists():
             raise ConfigError(f"algo.bc.dagger_paths[{i}]={str(p)!r} does not exist (a DAgger round is written by "
                               "recipes/collect_expert.py learner=...)")
+        check_demo_camera(Path(str(p)), pitch, f"algo.bc.dagger_paths[{i}]")
 
 
 def read_buffer_folder(path: Path, key: str) -> TensorDict:

@@ -104,14 +104,18 @@ class OrchardEnv(DMControlWrapper):
         return torch.as_tensor(self.task.geom_classes)
 
 
+CAMERA_OPTIONS = ("camera_width", "camera_height", "camera_backend", "camera_pitch_deg")  # make_entities' keywords
+
+
 def make_orchard_env(scenario: str = "random", seed: int = 0, max_steps: int = MAX_STEPS,
                      reward: dict | RewardConfig | None = None, device: str | torch.device = "cpu",
                      **task_overrides) -> OrchardEnv:
     """The raw orchard env (no perception, no shield): an ``EnvBase`` with ``Categorical(8)`` actions.
 
     ``task_overrides`` go to :class:`HarvestTask` (timesteps, thresholds; unknown names raise), except the
-    camera's (``camera_width``, ``camera_height``, ``camera_backend``), which go to ``make_entities``: the
-    entities are built here and handed to the task, as dm_control's manipulation tasks receive theirs.
+    camera's (``camera_width``, ``camera_height``, ``camera_backend``, ``camera_pitch_deg``), which go to
+    ``make_entities``: the entities are built here and handed to the task, as dm_control's manipulation tasks
+    receive theirs.
     """
     check_scenario(scenario)
     if not isinstance(max_steps, int) or max_steps <= 0:
@@ -119,8 +123,7 @@ def make_orchard_env(scenario: str = "random", seed: int = 0, max_steps: int = M
     if isinstance(reward, dict):
         reward = RewardConfig(**reward)
     try:
-        camera = {k: task_overrides.pop(k) for k in ("camera_width", "camera_height", "camera_backend")
-                  if k in task_overrides}
+        camera = {k: task_overrides.pop(k) for k in CAMERA_OPTIONS if k in task_overrides}
         task = HarvestTask(scenario=scenario, reward=reward, entities=make_entities(**camera), **task_overrides)
     except TypeError as e:
         raise ValueError(f"unknown env option in {sorted(task_overrides)}: {e}") from None
@@ -167,6 +170,11 @@ class BatchedOrchardEnv(EnvBase):
     @property
     def geom_classes(self) -> torch.Tensor:
         return self.envs[0].geom_classes  # one model topology for every scenario and seed
+
+    @property
+    def task(self) -> HarvestTask:
+        """Env 0's task: the model, camera and settings every env of the batch shares."""
+        return self.envs[0].task
 
     def seed_scene(self, i: int, seed: int) -> None:
         """Seed env ``i``'s scene without resetting it (:meth:`OrchardEnv.seed_scene`): its next partial reset

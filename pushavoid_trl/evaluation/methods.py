@@ -10,7 +10,7 @@ from typing import Any
 
 from omegaconf import OmegaConf
 from tensordict.nn import TensorDictModuleBase
-from torchrl.envs import EnvBase
+from torchrl.envs import EnvBase, TransformedEnv
 
 from pushavoid_trl.algorithms import ALGORITHMS, LEARNED, get_algorithm
 from pushavoid_trl.algorithms.td3 import primitive_history_length, reads_cage_sensor
@@ -116,13 +116,28 @@ def saved_primitive_history(saved: dict[str, Any]) -> int:
 def checkpoint_env_options(checkpoint: str | Path | None) -> dict[str, Any]:
     """What ``make_env`` must add for the actor in ``checkpoint`` to find its inputs: ``primitive_history=K`` for
     an actor that reads the last K executed primitives, ``cage_sensor=True`` for one that reads the oracle cage
-    sensor; nothing otherwise (or without a checkpoint)."""
+    sensor, ``camera_pitch_deg`` for one trained on a pitched camera; nothing otherwise (or without a checkpoint)."""
     if checkpoint is None:
         return {}
     saved = load_actor_file(Path(checkpoint))
     k = saved_primitive_history(saved)
+    pitch = saved_camera_pitch(saved)
     return {**({"primitive_history": k} if k > 1 else {}),
-            **({"cage_sensor": True} if saved_cage_sensor(saved) else {})}
+            **({"cage_sensor": True} if saved_cage_sensor(saved) else {}),
+            **({"camera_pitch_deg": pitch} if pitch else {})}
+
+
+def env_camera_pitch(env: EnvBase) -> float | None:
+    """The pitch of the orchard camera under ``env``'s transforms (``None`` for an env that is not the orchard)."""
+    base = env.base_env if isinstance(env, TransformedEnv) else env
+    task = getattr(base, "task", None)
+    camera = getattr(task, "camera", None)
+    return getattr(camera, "pitch_deg", None)
+
+
+def saved_camera_pitch(saved: dict[str, Any]) -> float:
+    """The camera pitch the saved actor was trained with (``env.camera_pitch_deg``; absent in older files: 0)."""
+    return float((saved["config"].get("env") or {}).get("camera_pitch_deg", 0.0))
 
 
 def saved_cage_sensor(saved: dict[str, Any]) -> bool:
@@ -149,6 +164,11 @@ def load_actor(checkpoint: str | Path, env: EnvBase) -> tuple[TensorDictModuleBa
     if sensor and CAGE_SENSOR_KEY not in env.observation_spec.keys():
         raise ValueError(f"checkpoint {checkpoint} holds an actor that reads {CAGE_SENSOR_KEY!r}, which the env does "
                          "not write: build it with make_env(..., cage_sensor=True) (checkpoint_env_options)")
+    pitch, env_pitch = saved_camera_pitch(saved), env_camera_pitch(env)
+    if env_pitch is not None and abs(pitch - env_pitch) > 1e-9:
+        raise ValueError(f"checkpoint {checkpoint} holds an actor trained with camera_pitch_deg={pitch:g}, but the "
+                         f"env's camera has {env_pitch:g}: build it with make_env(..., camera_pitch_deg={pitch:g}) "
+                         "(checkpoint_env_options)")
     # the unbatched spec: an actor for a batched env (make_env(num_envs=N)) holds (8,) bounds, as trained
     actor = build_actor(algo, obs_dim, env.action_spec_unbatched, cfg["model"], action_mask=mask,
                         previous_primitive=prev, primitive_history=history, cage_sensor=sensor)

@@ -49,6 +49,9 @@ perturb_share: 0.0                # DART: share of the expert's steps that execu
                                   # instead; every step stores the expert's label (BC data: algo.bc.dagger_paths)
 cage_sensor: false                # true (pipeline=full): also store cage_sensor, the task's entrapment detector as an
                                   # input, for an actor with algo.cage_sensor=true (an oracle sensor; docs/agents.md)
+camera_pitch_deg: 0.0             # the eye-in-hand camera's pitch down (0: the shipped mount; env.camera_pitch_deg of
+                                  # the actor that will clone these). Recorded in out_dir/camera.json: a resumed or
+                                  # merged folder, and training on it, must use the same
 resume: true                      # continue from what out_dir holds (false: refuse a non-empty out_dir)
 
 hydra:

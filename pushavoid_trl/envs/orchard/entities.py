@@ -173,21 +173,33 @@ class EyeInHandCamera(composer.Entity):
     pose and the same intrinsics: it needs no OpenGL and is ~5x cheaper than depth + segmentation through
     Mesa's llvmpipe; ``backend="egl"`` renders both with a ``mujoco.Renderer`` (the GL path, also used for RGB
     and videos). Both see the geoms of groups 0-2 (the renderer's default ``geomgroup``), so the entrapment
-    detector and the spur (group 3) stay invisible either way."""
+    detector and the spur (group 3) stay invisible either way.
+
+    ``pitch_deg`` tilts the view down from the mount's axis (0, the shipped mount, looks along the approach and
+    sees none of the finger cage; 30 deg sees 37% of it, ``benchmarks/cage_view_mount.py``). The hand-eye
+    transform of ``ArmKinematics`` is the shipped mount's, which the scene generator keeps rigid branches in
+    view of, so a pitched camera changes what the robot sees, not which scenes it gets."""
 
     FOVY = EYE_IN_HAND.fovy_deg
+    MAX_PITCH_DEG = 60.0  # past this the fruit leaves the view at the observation pose
 
     def _build(self, name: str = "camera", width: int = EYE_IN_HAND.width, height: int = EYE_IN_HAND.height,
                max_range: float = EYE_IN_HAND.max_range,
-               backend: str = "raycast"):
+               backend: str = "raycast", pitch_deg: float = 0.0):
         if backend not in CAMERA_BACKENDS:
             raise ValueError(f"camera backend must be one of {CAMERA_BACKENDS}, got {backend!r}")
+        if (isinstance(pitch_deg, bool) or not isinstance(pitch_deg, (int, float)) or not math.isfinite(pitch_deg)
+                or not 0.0 <= pitch_deg <= self.MAX_PITCH_DEG):
+            raise ValueError(f"camera_pitch_deg must be a number of degrees in [0, {self.MAX_PITCH_DEG:g}] (0: the "
+                             f"shipped mount, looking along the approach), got {pitch_deg!r}")
         root = mjcf.RootElement(model=name)
-        # looks along the mount's +x with +z up (MuJoCo cameras look along their -z, +y up)
-        self.camera = root.worldbody.add("camera", name="eye", pos=(0, 0, 0), xyaxes=(0, -1, 0, 0, 0, 1),
+        # looks along the mount's +x, pitched down by pitch_deg, with its up axis in the mount's x-z plane
+        # (MuJoCo cameras look along their -z, +y up): forward (cos p, 0, -sin p), up (sin p, 0, cos p)
+        c, s = math.cos(math.radians(pitch_deg)), math.sin(math.radians(pitch_deg))
+        self.camera = root.worldbody.add("camera", name="eye", pos=(0, 0, 0), xyaxes=(0, -1, 0, s, 0, c),
                                          fovy=self.FOVY)
         self.width, self.height, self.max_range = width, height, max_range
-        self.backend = backend
+        self.backend, self.pitch_deg = backend, float(pitch_deg)
         self.K = EYE_IN_HAND.intrinsics(width, height)
         # unit-z-depth rays through the pixel centres in MuJoCo's camera frame (x right, y up, looking along -z):
         # mj_multiRay returns the hit distance in units of the ray vector, so with |ray_z| = 1 it is z-depth
@@ -420,8 +432,10 @@ class OrchardEntities:
 
 
 def make_entities(camera_width: int = EYE_IN_HAND.width, camera_height: int = EYE_IN_HAND.height,
-                  camera_backend: str = "raycast") -> OrchardEntities:
-    """Fresh entities for one :class:`HarvestTask` (camera size / backend as ``EyeInHandCamera`` takes them)."""
+                  camera_backend: str = "raycast", camera_pitch_deg: float = 0.0) -> OrchardEntities:
+    """Fresh entities for one :class:`HarvestTask` (camera size / backend / pitch as ``EyeInHandCamera`` takes
+    them)."""
     return OrchardEntities(arm=Arm(), gripper=Gripper(),
-                           camera=EyeInHandCamera(width=camera_width, height=camera_height, backend=camera_backend),
+                           camera=EyeInHandCamera(width=camera_width, height=camera_height, backend=camera_backend,
+                                                  pitch_deg=camera_pitch_deg),
                            tree=Tree(), bin=Bin(), fruit=Fruit())
