@@ -115,8 +115,8 @@ def make_env_from_config(cfg) -> TransformedEnv:
     if space not in ("continuous", "discrete"):
         raise ValueError(f"env action_space must be 'continuous' or 'discrete', got {space!r}")
     kwargs = dict(cfg.get("kwargs") or {})
-    if float(cfg.get("camera_pitch_deg", 0.0)):  # the env node's own key (recipes/conf/env/orchard.yaml)
-        kwargs["camera_pitch_deg"] = float(cfg["camera_pitch_deg"])
+    if cfg.get("camera_pitch_deg", 0.0):  # the env node's own key (recipes/conf/env/orchard.yaml); checked there
+        kwargs["camera_pitch_deg"] = cfg["camera_pitch_deg"]
     num_envs = cfg.get("num_envs", None)
     return make_env(str(cfg["scenario"]), int(cfg["seed"]), shield=bool(cfg["shield"]),
                     action="preference" if space == "continuous" else "index",
