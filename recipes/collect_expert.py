@@ -84,6 +84,7 @@ from tqdm.auto import tqdm
 import pushavoid_trl
 from pushavoid_trl.algorithms.ae_td3 import DEMO_CAMERA_FILE, check_demo_camera, demo_camera_pitch
 from pushavoid_trl.envs import make_orchard_env
+from pushavoid_trl.envs.orchard.entities import check_camera_pitch
 from pushavoid_trl.envs.orchard.scenarios import MIXTURES, SCENARIOS
 from pushavoid_trl.evaluation.methods import checkpoint_env_options, load_actor
 from pushavoid_trl.evaluation.runner import episode_queue
@@ -168,9 +169,8 @@ def check_config(cfg) -> None:
     if repeats > 1 and labels != "learner":
         raise ValueError("scene_repeats: a scene replays the same episode unless the learner explores "
                          "(labels=learner explore_eps>0)")
-    pitch = cfg.get("camera_pitch_deg", 0.0)
-    if isinstance(pitch, bool) or not isinstance(pitch, (int, float)):
-        raise ValueError(f"camera_pitch_deg must be a number of degrees, got {pitch!r}")
+    # before collect() records the camera in out_dir: a bad pitch must not leave a camera.json behind
+    pitch = check_camera_pitch(cfg.get("camera_pitch_deg", 0.0))
     if cfg.get("learner"):
         learned = checkpoint_env_options(str(cfg.learner)).get("camera_pitch_deg", 0.0)
         if abs(learned - float(pitch)) > 1e-9:
@@ -240,8 +240,7 @@ def _env_inputs(cfg) -> dict:
     inputs = checkpoint_env_options(cfg.get("learner") or None)
     if cfg.get("cage_sensor", False):
         inputs["cage_sensor"] = True
-    if _camera_pitch(cfg):
-        inputs["camera_pitch_deg"] = _camera_pitch(cfg)
+    inputs["camera_pitch_deg"] = _camera_pitch(cfg)  # the camera out_dir/camera.json records
     return inputs
 
 

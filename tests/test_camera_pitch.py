@@ -82,3 +82,16 @@ def test_demos_seen_with_another_camera_are_refused_naming_both_pitches(tmp_path
     with pytest.raises(ConfigError, match=r"dagger_paths\[0\].*camera_pitch_deg=0.*this run's camera_pitch_deg=30"):
         check_expert_paths(compose(toy_overrides("bc", tmp_path / "run", demos)
                                    + ["env.camera_pitch_deg=30.0", f"algo.bc.dagger_paths=[{legacy}]"]))
+
+
+def test_a_collection_with_a_bad_camera_pitch_is_refused_before_it_records_a_camera(tmp_path):
+    from omegaconf import OmegaConf
+
+    from recipes.collect_expert import collect
+
+    cfg = OmegaConf.load("recipes/conf/collect_expert.yaml")
+    cfg.pop("hydra")
+    cfg.update({"out_dir": str(tmp_path / "demos"), "camera_pitch_deg": 90.0})
+    with pytest.raises(ValueError, match=r"camera_pitch_deg must be .* got 90"):
+        collect(cfg)
+    assert not (tmp_path / "demos" / DEMO_CAMERA_FILE).exists()

@@ -165,6 +165,19 @@ class GripperObservables(composer.Observables):
 CAMERA_BACKENDS = ("raycast", "egl")
 
 
+MAX_CAMERA_PITCH_DEG = 60.0  # past this the fruit leaves the view at the observation pose
+
+
+def check_camera_pitch(pitch_deg: float) -> float:
+    """``camera_pitch_deg`` as a float, or an error naming it: a number of degrees in [0, MAX_CAMERA_PITCH_DEG]
+    (what ``EyeInHandCamera`` accepts; a recipe checks it up front with this)."""
+    if (isinstance(pitch_deg, bool) or not isinstance(pitch_deg, (int, float)) or not math.isfinite(pitch_deg)
+            or not 0.0 <= pitch_deg <= MAX_CAMERA_PITCH_DEG):
+        raise ValueError(f"camera_pitch_deg must be a number of degrees in [0, {MAX_CAMERA_PITCH_DEG:g}] (0: the "
+                         f"shipped mount, looking along the approach), got {pitch_deg!r}")
+    return float(pitch_deg)
+
+
 class EyeInHandCamera(composer.Entity):
     """ToF RGB-D camera, FOV 81 x 56 deg (64 x 40 px keeps square pixels: 2 atan(1.6 tan 28 deg) = 80.8 deg).
     Depth is z-depth in metres with 0 where there is no return (beyond ``max_range``).
@@ -181,17 +194,13 @@ class EyeInHandCamera(composer.Entity):
     view of, so a pitched camera changes what the robot sees, not which scenes it gets."""
 
     FOVY = EYE_IN_HAND.fovy_deg
-    MAX_PITCH_DEG = 60.0  # past this the fruit leaves the view at the observation pose
 
     def _build(self, name: str = "camera", width: int = EYE_IN_HAND.width, height: int = EYE_IN_HAND.height,
                max_range: float = EYE_IN_HAND.max_range,
                backend: str = "raycast", pitch_deg: float = 0.0):
         if backend not in CAMERA_BACKENDS:
             raise ValueError(f"camera backend must be one of {CAMERA_BACKENDS}, got {backend!r}")
-        if (isinstance(pitch_deg, bool) or not isinstance(pitch_deg, (int, float)) or not math.isfinite(pitch_deg)
-                or not 0.0 <= pitch_deg <= self.MAX_PITCH_DEG):
-            raise ValueError(f"camera_pitch_deg must be a number of degrees in [0, {self.MAX_PITCH_DEG:g}] (0: the "
-                             f"shipped mount, looking along the approach), got {pitch_deg!r}")
+        pitch_deg = check_camera_pitch(pitch_deg)
         root = mjcf.RootElement(model=name)
         # looks along the mount's +x, pitched down by pitch_deg, with its up axis in the mount's x-z plane
         # (MuJoCo cameras look along their -z, +y up): forward (cos p, 0, -sin p), up (sin p, 0, cos p)
@@ -199,7 +208,7 @@ class EyeInHandCamera(composer.Entity):
         self.camera = root.worldbody.add("camera", name="eye", pos=(0, 0, 0), xyaxes=(0, -1, 0, s, 0, c),
                                          fovy=self.FOVY)
         self.width, self.height, self.max_range = width, height, max_range
-        self.backend, self.pitch_deg = backend, float(pitch_deg)
+        self.backend, self.pitch_deg = backend, pitch_deg
         self.K = EYE_IN_HAND.intrinsics(width, height)
         # unit-z-depth rays through the pixel centres in MuJoCo's camera frame (x right, y up, looking along -z):
         # mj_multiRay returns the hit distance in units of the ray vector, so with |ray_z| = 1 it is z-depth
