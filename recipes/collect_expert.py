@@ -84,7 +84,7 @@ from tqdm.auto import tqdm
 import pushavoid_trl
 from pushavoid_trl.algorithms.ae_td3 import DEMO_CAMERA_FILE, check_demo_camera, demo_camera_pitch
 from pushavoid_trl.envs import make_orchard_env
-from pushavoid_trl.envs.orchard.entities import check_camera_pitch
+from pushavoid_trl.envs.orchard.entities import check_camera_pitch, same_camera_pitch
 from pushavoid_trl.envs.orchard.scenarios import MIXTURES, SCENARIOS
 from pushavoid_trl.evaluation.methods import checkpoint_env_options, load_actor
 from pushavoid_trl.evaluation.runner import episode_queue
@@ -173,7 +173,7 @@ def check_config(cfg) -> None:
     pitch = check_camera_pitch(cfg.get("camera_pitch_deg", 0.0))
     if cfg.get("learner"):
         learned = checkpoint_env_options(str(cfg.learner)).get("camera_pitch_deg", 0.0)
-        if abs(learned - float(pitch)) > 1e-9:
+        if not same_camera_pitch(learned, pitch):
             raise ValueError(f"camera_pitch_deg={float(pitch):g}, but the learner {str(cfg.learner)!r} was trained "
                              f"with camera_pitch_deg={learned:g}: pass that")
     if cfg.max_transitions < cfg.max_steps:

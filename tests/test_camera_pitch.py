@@ -95,3 +95,13 @@ def test_a_collection_with_a_bad_camera_pitch_is_refused_before_it_records_a_cam
     with pytest.raises(ValueError, match=r"camera_pitch_deg must be .* got 90"):
         collect(cfg)
     assert not (tmp_path / "demos" / DEMO_CAMERA_FILE).exists()
+
+
+@pytest.mark.parametrize("bad", ["'thirty'", "90.0"])
+def test_a_training_run_with_a_bad_camera_pitch_is_refused_naming_the_env_key(tmp_path, bad):
+    from tests.test_agents_demo_mix import _demo_folder
+    from tests.toy_env import compose, toy_overrides
+
+    demos = _demo_folder(tmp_path / "demos")
+    with pytest.raises(ConfigError, match=r"env\.camera_pitch_deg must be a number of degrees"):
+        check_expert_paths(compose(toy_overrides("bc", tmp_path / "run", demos) + [f"env.camera_pitch_deg={bad}"]))

@@ -18,6 +18,7 @@ from torchrl.objectives import LossModule, SoftUpdate
 
 from pushavoid_trl.algorithms import td3
 from pushavoid_trl.algorithms.base import Agent, Algorithm, ConfigError, check_positive
+from pushavoid_trl.envs.orchard.entities import check_camera_pitch, same_camera_pitch
 from pushavoid_trl.objectives import AETD3Loss
 from pushavoid_trl.objectives.bc import CRITERIA as BC_CRITERIA
 from pushavoid_trl.transforms.cage_sensor import CAGE_SENSOR_KEY
@@ -106,7 +107,7 @@ def check_demo_camera(path: Path, pitch: float, key: str) -> None:
     """A demo folder seen with another camera than this run's (``env.camera_pitch_deg`` in training, the collection's
     ``camera_pitch_deg``) is refused, naming both: its observations would be another sensor's."""
     seen = demo_camera_pitch(path)
-    if abs(seen - float(pitch)) > 1e-9:
+    if not same_camera_pitch(seen, pitch):
         raise ConfigError(f"{key}={str(path)!r} was collected with camera_pitch_deg={seen:g}, but this run's "
                           f"camera_pitch_deg={float(pitch):g}: its observations come from another camera")
 
@@ -120,7 +121,10 @@ def check_expert_paths(cfg: DictConfig) -> None:
             f"algo.bc.expert_path={path!r} does not exist: {cfg.algo.name} needs an expert buffer "
             "(write one with recipes/collect_expert.py, set algo.bc.collect_episodes>0, or point it at one)"
         )
-    pitch = float(cfg.env.get("camera_pitch_deg", 0.0))
+    try:
+        pitch = check_camera_pitch(cfg.env.get("camera_pitch_deg", 0.0))
+    except ValueError as e:
+        raise ConfigError(f"env.{e}") from None
     if Path(str(path)).exists():
         check_demo_camera(Path(str(path)), pitch, "algo.bc.expert_path")
     for i, p in enumerate(cfg.algo.bc.get("dagger_paths", None) or []):

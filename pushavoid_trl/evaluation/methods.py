@@ -15,6 +15,7 @@ from torchrl.envs import EnvBase, TransformedEnv
 from pushavoid_trl.algorithms import ALGORITHMS, LEARNED, get_algorithm
 from pushavoid_trl.algorithms.td3 import primitive_history_length, reads_cage_sensor
 from pushavoid_trl.checkpoint import load_actor_file
+from pushavoid_trl.envs.orchard.entities import same_camera_pitch
 from pushavoid_trl.transforms.cage_sensor import CAGE_SENSOR_KEY
 from pushavoid_trl.transforms.previous_primitive import PRIMITIVE_HISTORY_KEY
 
@@ -165,7 +166,7 @@ def load_actor(checkpoint: str | Path, env: EnvBase) -> tuple[TensorDictModuleBa
         raise ValueError(f"checkpoint {checkpoint} holds an actor that reads {CAGE_SENSOR_KEY!r}, which the env does "
                          "not write: build it with make_env(..., cage_sensor=True) (checkpoint_env_options)")
     pitch, env_pitch = saved_camera_pitch(saved), env_camera_pitch(env)
-    if env_pitch is not None and abs(pitch - env_pitch) > 1e-9:
+    if env_pitch is not None and not same_camera_pitch(pitch, env_pitch):
         raise ValueError(f"checkpoint {checkpoint} holds an actor trained with camera_pitch_deg={pitch:g}, but the "
                          f"env's camera has {env_pitch:g}: build it with make_env(..., camera_pitch_deg={pitch:g}) "
                          "(checkpoint_env_options)")

@@ -178,6 +178,15 @@ def check_camera_pitch(pitch_deg: float) -> float:
     return float(pitch_deg)
 
 
+CAMERA_PITCH_TOL_DEG = 1e-9  # two recorded pitches closer than this are the same camera (they round-trip as floats)
+
+
+def same_camera_pitch(a: float, b: float) -> bool:
+    """Whether two recorded camera pitches (a demo folder's, an actor file's, an env's) are the same camera: the one
+    comparison every pitch check uses."""
+    return abs(float(a) - float(b)) <= CAMERA_PITCH_TOL_DEG
+
+
 class EyeInHandCamera(composer.Entity):
     """ToF RGB-D camera, FOV 81 x 56 deg (64 x 40 px keeps square pixels: 2 atan(1.6 tan 28 deg) = 80.8 deg).
     Depth is z-depth in metres with 0 where there is no return (beyond ``max_range``).
