@@ -53,9 +53,11 @@ def test_a_demo_buffer_without_td_keys_is_named():
 FOUR_EPISODES = [(0, 10, 0, 0), (1, 10, 3, 0), (2, 10, 0, 1), (3, 10, 0, 0)]  # (seed, steps, severe, rigid)
 
 
-def _demo_folder(path, severe_column: bool = True, episodes=FOUR_EPISODES, extra: dict | None = None):
+def _demo_folder(path, severe_column: bool = True, episodes=FOUR_EPISODES, extra: dict | None = None,
+                 dropped: tuple[str, ...] = ()):
     """A collect_expert.py out_dir of 10-transition harvests, one row of ``episodes`` each (by default four: 1 has
-    a severe entrapment, 2 a rigid contact); ``extra`` adds stored keys (one row per transition)."""
+    a severe entrapment, 2 a rigid contact); ``extra`` adds stored keys (one row per transition), ``dropped``
+    leaves stored keys out."""
     import csv
 
     from torchrl.data import LazyMemmapStorage
@@ -64,6 +66,7 @@ def _demo_folder(path, severe_column: bool = True, episodes=FOUR_EPISODES, extra
     td = TensorDict({"observation": torch.randn(n, 425), "action": torch.rand(n, 8) * 2 - 1,
                      "action_mask": torch.ones(n, 8, dtype=torch.bool), "episode": torch.arange(n) // 10,
                      "seed": torch.tensor([e[0] for e in episodes]).repeat_interleave(10), **(extra or {})}, [n])
+    td = td.exclude(*dropped)
     rb = TensorDictReplayBuffer(storage=LazyMemmapStorage(n, scratch_dir=path / "buffer" / "storage"))
     rb.extend(td)
     rb.dumps(path / "buffer")
@@ -95,6 +98,11 @@ def test_clean_demos_only_drops_the_episodes_with_a_harmful_collision(tmp_path):
     old = _demo_folder(tmp_path / "old", severe_column=False)
     with pytest.raises(ConfigError, match="severe_entrapment_steps"):
         load_expert_buffer(compose(toy_overrides("bc", tmp_path / "run", old) + ["algo.bc.clean_demos_only=true"]))
+    unindexed = _demo_folder(tmp_path / "unindexed", dropped=("episode",))
+    clean = ["algo.bc.clean_demos_only=true"]
+    for option in (clean, clean + ["algo.bc.shortest_per_scene=1"]):
+        with pytest.raises(ConfigError, match=rf"{option[-1].split('=')[0]}: .*unindexed.* stores no 'episode' index"):
+            load_expert_buffer(compose(toy_overrides("bc", tmp_path / "run", unindexed) + option))
 
 
 def test_clean_dagger_paths_drops_each_rounds_episodes_with_a_harmful_collision(tmp_path):

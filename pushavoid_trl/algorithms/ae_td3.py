@@ -192,11 +192,17 @@ def harmful_episodes(path: Path, key: str = "algo.bc.clean_demos_only") -> set[i
     return {int(r["episode"]) for r in _episode_rows(path, key) if _is_harmful(r)}
 
 
-def drop_harmful_episodes(data: TensorDict, path: Path, key: str) -> TensorDict:
-    """``data``'s rows less those of the episodes ``harmful_episodes(path)`` names (``key``: the option, for errors)."""
+def episode_index(data: TensorDict, path: Path, key: str) -> torch.Tensor:
+    """Each row's ``episode`` (the index ``episodes.csv`` rows carry), or an error naming the option ``key`` that
+    needs it and the folder that lacks it."""
     if "episode" not in data.keys():
         raise ConfigError(f"{key}: {str(path)!r} stores no 'episode' index to match episodes.csv against")
-    episodes = data["episode"].reshape(-1)
+    return data["episode"].reshape(-1)
+
+
+def drop_harmful_episodes(data: TensorDict, path: Path, key: str) -> TensorDict:
+    """``data``'s rows less those of the episodes ``harmful_episodes(path)`` names (``key``: the option, for errors)."""
+    episodes = episode_index(data, path, key)
     harmful = torch.tensor(sorted(harmful_episodes(path, key)), dtype=episodes.dtype)
     return data[~torch.isin(episodes, harmful)]
 
@@ -225,11 +231,8 @@ def load_expert_buffer(cfg: DictConfig) -> TensorDictReplayBuffer:
         raise ConfigError(f"algo.bc.shortest_per_scene={shortest} keeps each scene's k >= 1 shortest clean "
                           "harvests: it needs algo.bc.clean_demos_only=true (0: off)")
     if cfg.algo.bc.get("clean_demos_only", False):
-        if "episode" not in data.keys():
-            raise ConfigError(f"algo.bc.clean_demos_only: algo.bc.expert_path={str(path)!r} stores no 'episode' "
-                              "index to match episodes.csv against")
-        episodes = data["episode"].reshape(-1)
         if shortest:
+            episodes = episode_index(data, path, "algo.bc.shortest_per_scene")
             kept = torch.tensor(sorted(shortest_clean_harvests(path, shortest)), dtype=episodes.dtype)
             data = data[torch.isin(episodes, kept)]
         else:
