@@ -40,8 +40,8 @@ def row(label: str, name: str, records: list[EpisodeRecord]) -> str:
     c = aggregate(records)
     clean = c.n_harvested - c.n_harmful
     share = f"{c.n_harmful}/{c.n_harvested} = {100 * c.n_harmful / c.n_harvested:.1f}%" if c.n_harvested else "0/0"
-    scenarios = " / ".join(f"{s} {aggregate(rs).n_harvested} ({aggregate(rs).n_harmful})"
-                           for (s,), rs in sorted(group_records(records, by=("scenario",)).items()))
+    per_scenario = {s: aggregate(rs) for (s,), rs in group_records(records, by=("scenario",)).items()}
+    scenarios = " / ".join(f"{s} {k.n_harvested} ({k.n_harmful})" for s, k in sorted(per_scenario.items()))
     time = sum(c.times) / len(c.times) if c.times else float("nan")
     return (f"| {label} | {name} | {c.n_harvested}/{c.n_localized} | {share} | {clean} | {scenarios} | "
             f"{time:.2f} s |")
