@@ -37,7 +37,7 @@ def make_env(
     max_steps: int = 600,
     num_envs: int | None = None,
     primitive_history: int = 1,
-    cage_sensor: bool = False,
+    cage_sensor: bool | str = False,
     **overrides: Any,
 ) -> TransformedEnv:
     """Raw orchard env (``make_orchard_env(scenario, seed, **overrides)``) + SemanticProbabilities,
@@ -65,10 +65,11 @@ def make_env(
     (:func:`~pushavoid_trl.transforms.previous_primitive.make_primitive_history`), for an actor that reads them
     (``algo.primitive_history``). ``cage_sensor=True`` also writes ``cage_sensor``, the task's entrapment detector
     as a float (:func:`~pushavoid_trl.transforms.cage_sensor.make_cage_sensor`: an oracle in-hand sensor, not in
-    the paper), for an actor that reads it (``algo.cage_sensor``).
+    the paper), for an actor that reads it (``algo.cage_sensor``); ``cage_sensor="geometry"`` writes the nearest
+    tree points around the cage instead (the task's ``info/cage_geometry``, built with ``cage_geometry=True``).
     """
     from pushavoid_trl.envs.torchrl_env import make_batched_orchard_env, make_orchard_env  # heavy; import late
-    from pushavoid_trl.transforms.cage_sensor import make_cage_sensor
+    from pushavoid_trl.transforms.cage_sensor import cage_sensor_kind, make_cage_sensor
     from pushavoid_trl.transforms.gripper_mask import GripperNoOpMask
     from pushavoid_trl.transforms.orchard_shield import make_orchard_shield
     from pushavoid_trl.transforms.previous_primitive import PreviousPrimitive, make_primitive_history
@@ -78,8 +79,9 @@ def make_env(
     if isinstance(primitive_history, bool) or not isinstance(primitive_history, int) or primitive_history < 1:
         raise ValueError(f"primitive_history must be a positive int (1: previous_primitive only), "
                          f"got {primitive_history!r}")
-    if not isinstance(cage_sensor, bool):
-        raise ValueError(f"cage_sensor must be a bool, got {cage_sensor!r}")
+    sensor = cage_sensor_kind(cage_sensor)
+    if sensor == "geometry":
+        overrides["cage_geometry"] = True
     if num_envs is None:
         base = make_orchard_env(scenario=scenario, seed=seed, max_steps=max_steps, **overrides)
     else:
@@ -98,8 +100,8 @@ def make_env(
     env.append_transform(PreviousPrimitive())  # the step's executed primitive, one-hot (read by actors that want it)
     if primitive_history > 1:
         env.append_transform(make_primitive_history(primitive_history))
-    if cage_sensor:
-        env.append_transform(make_cage_sensor())
+    if sensor is not None:
+        env.append_transform(make_cage_sensor(sensor))
     env.append_transform(StepCounter(max_steps))
     env.append_transform(RewardSum())
     env.append_transform(InitTracker())

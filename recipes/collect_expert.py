@@ -94,7 +94,7 @@ from pushavoid_trl.modules.expert import BatchedExpert, ExpertConfig, PushAndGra
 from pushavoid_trl.modules.exploration import EpisodeSeededSwitch
 from pushavoid_trl.modules.random_policy import RandomPolicy
 from pushavoid_trl.pipeline import REPLAY_EXCLUDED_KEYS
-from pushavoid_trl.transforms.cage_sensor import CAGE_SENSOR_KEY, ENTRAPMENT_KEY
+from pushavoid_trl.transforms.cage_sensor import CAGE_SENSOR_KEY, ENTRAPMENT_KEY, cage_sensor_kind
 
 CSV_FIELDS = ("episode", "seed", "scenario", "harvested", "steps", "entrapment_steps", "severe_entrapment_steps",
               "rigid_contact_steps")
@@ -118,7 +118,7 @@ def check_config(cfg) -> None:
         raise ValueError(f"store_keys: {bad} must not be stored ({', '.join(NEVER)} stay out of replay buffers)")
     if cfg.pipeline not in ("full", "raw"):
         raise ValueError(f"pipeline must be 'full' (perception + shield) or 'raw' (the bare env), got {cfg.pipeline!r}")
-    if cfg.get("cage_sensor", False) and cfg.pipeline != "full":
+    if cage_sensor_kind(cfg.get("cage_sensor", False)) is not None and cfg.pipeline != "full":
         raise ValueError("cage_sensor: the sensor is a key of the full pipeline (pipeline=full)")
     if not isinstance(cfg.first_episode, int) or not 0 <= cfg.first_episode < cfg.episodes:
         raise ValueError(f"first_episode must be an int in [0, episodes={cfg.episodes}), got {cfg.first_episode!r}")
@@ -235,11 +235,12 @@ def _self_labelled(cfg) -> bool:
 
 def _env_inputs(cfg) -> dict:
     """What ``make_env`` adds for the stored rows: the learner's own inputs (``checkpoint_env_options``), with
-    ``cage_sensor=true`` the oracle cage sensor for an actor that will read it (``algo.cage_sensor``), and the
+    ``cage_sensor=true`` (or ``geometry``) the oracle cage sensor for an actor that will read it
+    (``algo.cage_sensor``), and the
     camera's ``camera_pitch_deg``."""
     inputs = checkpoint_env_options(cfg.get("learner") or None)
-    if cfg.get("cage_sensor", False):
-        inputs["cage_sensor"] = True
+    if cage_sensor_kind(cfg.get("cage_sensor", False)) is not None:
+        inputs["cage_sensor"] = cfg.cage_sensor
     inputs["camera_pitch_deg"] = _camera_pitch(cfg)  # the camera out_dir/camera.json records
     return inputs
 
@@ -260,7 +261,8 @@ def write_demo_camera(out: Path, pitch: float) -> None:
 def _stored_keys(cfg) -> list:
     """What the buffer stores of a step: ``store_keys``, and the cage sensor with ``cage_sensor=true``."""
     keys = [_key(k) for k in cfg.store_keys]
-    return keys + [CAGE_SENSOR_KEY, ("next", CAGE_SENSOR_KEY)] if cfg.get("cage_sensor", False) else keys
+    sensor = cage_sensor_kind(cfg.get("cage_sensor", False)) is not None
+    return keys + [CAGE_SENSOR_KEY, ("next", CAGE_SENSOR_KEY)] if sensor else keys
 
 
 def _episode_keys(cfg) -> list:

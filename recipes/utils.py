@@ -34,7 +34,7 @@ from torchrl.weight_update import SharedMemWeightSyncScheme
 from pushavoid_trl.algorithms import LEARNED, ConfigError, get_algorithm
 from pushavoid_trl.algorithms.ae_td3 import check_bc_config
 from pushavoid_trl.algorithms.base import check_positive
-from pushavoid_trl.algorithms.td3 import primitive_history_length, reads_cage_sensor
+from pushavoid_trl.algorithms.td3 import cage_sensor, primitive_history_length, reads_cage_sensor
 from pushavoid_trl.distributed import ray_init_config
 from pushavoid_trl.evaluation.metrics import episode_any
 from pushavoid_trl.evaluation.seeding import seed_pipeline
@@ -122,7 +122,8 @@ def env_config(cfg: DictConfig, seed: int) -> dict[str, Any]:
     if history > 1:  # the actor reads the last K executed primitives: the pipeline writes them
         env_cfg["kwargs"] = {**(env_cfg.get("kwargs") or {}), "primitive_history": history}
     if reads_cage_sensor(cfg):  # the actor reads the oracle cage sensor: the pipeline writes it
-        env_cfg["kwargs"] = {**(env_cfg.get("kwargs") or {}), "cage_sensor": True}
+        kind = cage_sensor(cfg)
+        env_cfg["kwargs"] = {**(env_cfg.get("kwargs") or {}), "cage_sensor": True if kind == "flag" else kind}
     return env_cfg
 
 

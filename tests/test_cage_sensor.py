@@ -78,3 +78,53 @@ def test_an_actor_that_reads_the_sensor_names_what_its_demos_and_env_lack(tmp_pa
     assert checkpoint_env_options(path) == {"cage_sensor": True}
     with pytest.raises(ValueError, match=r"'cage_sensor'.*make_env\(\.\.\., cage_sensor=True\)"):
         load_actor(path, ToyHarvestEnv())
+
+
+def test_the_geometry_sensor_reports_a_branch_across_the_cage_as_the_nearest_slot_inside_it():
+    from pushavoid_trl.conventions.gripper import CAGE_GEOMETRY_RANGE, CAGE_GEOMETRY_SLOTS
+
+    env = pushavoid_trl.make_env("single_flexible", seed=0, cage_sensor="geometry")
+    check_env_specs(env)
+    td = env.reset()
+    assert td[CAGE_SENSOR_KEY].shape == (5 * CAGE_GEOMETRY_SLOTS,)
+    p, R = _palm_frame(env.base_env)
+    _place_branch(env.base_env, p + R @ np.array([0.08, 0.0, 0.0]), R[:, 1])  # across the cage, between the fingers
+    td["action"] = torch.nn.functional.one_hot(torch.tensor(OPEN), 8).float() * 2 - 1
+    nxt = env.step(td)["next"]
+    slots = nxt[CAGE_SENSOR_KEY].view(CAGE_GEOMETRY_SLOTS, 5)
+    assert bool(nxt["info", "entrapment"]) and slots[0, 3] < 0  # inside the cage: a negative distance
+    assert slots[0, 4] == 0.0  # a flexible branch
+    assert torch.all(slots[1:, 3] >= slots[:-1, 3])  # nearest first
+    assert torch.all(slots[:, :3].abs() <= 1.0 + 1e-6)  # offsets within the range (in units of it)
+    # the point reported is the branch's: within a finger's reach of the cage's centre, in the cage's frame
+    assert float(slots[0, :3].norm()) * CAGE_GEOMETRY_RANGE < 0.06
+    env.close()
+
+
+def test_the_geometry_sensor_leaves_the_trajectory_unchanged():
+    def observations(sensor):
+        env = pushavoid_trl.make_env("multi_flexible", seed=3, cage_sensor=sensor)
+        td, out = env.reset(), []
+        for t in range(12):
+            td["action"] = torch.nn.functional.one_hot(torch.tensor(t % 3), 8).float() * 2 - 1
+            td = env.step(td)
+            out.append(td["next", "observation"].clone())
+            td = env.step_mdp(td)
+        env.close()
+        return torch.stack(out)
+
+    assert torch.equal(observations(False), observations("geometry"))
+
+
+def test_an_actor_that_reads_the_geometry_names_demos_of_the_other_sensor(tmp_path):
+    from pushavoid_trl.algorithms.ae_td3 import load_expert_buffer
+    from tests.test_agents_demo_mix import _demo_folder
+    from tests.toy_env import compose, toy_overrides
+
+    actor = td3.make_actor(_actor_cfg("geometry"), 425, Bounded(-1.0, 1.0, (8,)))
+    assert actor.module[0].module[0].in_features == 425 + 8 + td3.cage_sensor_width(_actor_cfg("geometry"))
+    demos = _demo_folder(tmp_path / "demos", extra={CAGE_SENSOR_KEY: torch.zeros(40, 1)})
+    with pytest.raises(ConfigError, match=r"algo.cage_sensor=geometry.*'cage_sensor' 1 wide, not 30"):
+        load_expert_buffer(compose(toy_overrides("bc", tmp_path / "run", demos) + ["algo.cage_sensor=geometry"]))
+    with pytest.raises(ConfigError, match="algo.cage_sensor must be false, true .* or 'geometry'"):
+        td3.make_actor(_actor_cfg("sonar"), 425, Bounded(-1.0, 1.0, (8,)))

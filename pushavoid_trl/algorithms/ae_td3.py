@@ -11,7 +11,7 @@ from pathlib import Path
 
 import torch
 from omegaconf import DictConfig
-from tensordict import TensorDict
+from tensordict import TensorDict, TensorDictBase
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.envs import EnvBase
 from torchrl.objectives import LossModule, SoftUpdate
@@ -72,8 +72,8 @@ def load_init_actor(cfg: DictConfig, actor: torch.nn.Module) -> bool:
 
     saved = load_actor_file(Path(str(init)))
     state = dict(saved["actor"])
-    if td3.reads_cage_sensor(cfg):  # a file saved without the sensor is one input short: widened
-        state = with_cage_sensor_input(state, actor)
+    if td3.reads_cage_sensor(cfg):  # a file saved without the sensor is its width short: widened
+        state = with_cage_sensor_input(state, actor, td3.cage_sensor_width(cfg))
     try:
         actor.load_state_dict(state)
     except RuntimeError as e:
@@ -82,15 +82,31 @@ def load_init_actor(cfg: DictConfig, actor: torch.nn.Module) -> bool:
     return True
 
 
-def with_cage_sensor_input(state: dict[str, torch.Tensor], actor: torch.nn.Module) -> dict[str, torch.Tensor]:
+def with_cage_sensor_input(state: dict[str, torch.Tensor], actor: torch.nn.Module,
+                           width: int = 1) -> dict[str, torch.Tensor]:
     """An actor file saved without ``algo.cage_sensor``, made to fit an actor that reads it: the first layer gets
-    a zero weight column for the sensor (its last input), so the widened actor acts exactly as the saved one until
-    training moves that column. A state that is not one input short is returned unchanged (and refused on load)."""
+    ``width`` zero weight columns for the sensor (its last inputs), so the widened actor acts exactly as the saved
+    one until training moves them. A state that is not ``width`` inputs short is returned unchanged (and refused
+    on load)."""
     first = next(k for k, v in state.items() if k.endswith("weight") and v.dim() == 2)
     target = actor.state_dict()[first]
-    if target.shape[0] == state[first].shape[0] and target.shape[1] == state[first].shape[1] + 1:
-        state[first] = torch.cat([state[first], state[first].new_zeros(state[first].shape[0], 1)], dim=1)
+    if target.shape[0] == state[first].shape[0] and target.shape[1] == state[first].shape[1] + width:
+        state[first] = torch.cat([state[first], state[first].new_zeros(state[first].shape[0], width)], dim=1)
     return state
+
+
+def check_cage_sensor_rows(cfg: DictConfig, data: TensorDictBase, key: str, path) -> None:
+    """Demo rows for an actor that reads the cage sensor hold it, as wide as ``algo.cage_sensor`` says; else a
+    ``ConfigError`` naming ``key`` (the folder's option) and how to collect it."""
+    kind = td3.cage_sensor(cfg)
+    option = "true" if kind == "flag" else kind
+    if CAGE_SENSOR_KEY not in data.keys():
+        raise ConfigError(f"algo.cage_sensor={option}: {key}={str(path)!r} has no {CAGE_SENSOR_KEY!r} entry "
+                          f"(collect it with recipes/collect_expert.py cage_sensor={option})")
+    width, want = data[CAGE_SENSOR_KEY].shape[-1], td3.cage_sensor_width(cfg)
+    if width != want:
+        raise ConfigError(f"algo.cage_sensor={option}: {key}={str(path)!r} holds a {CAGE_SENSOR_KEY!r} {width} wide, "
+                          f"not {want} (another kind of sensor; collect it with cage_sensor={option})")
 
 
 DEMO_CAMERA_FILE = "camera.json"  # a recipes/collect_expert.py out_dir's camera: {"camera_pitch_deg": ...}
@@ -248,10 +264,8 @@ def load_expert_buffer(cfg: DictConfig) -> TensorDictReplayBuffer:
     history = td3.primitive_history_length(cfg)
     if history > 1:  # what make_env(primitive_history=K) writes, rebuilt per episode
         primitive_history_from_transitions(data, history)
-    if td3.reads_cage_sensor(cfg) and CAGE_SENSOR_KEY not in data.keys():
-        raise ConfigError(f"algo.cage_sensor=true: algo.bc.expert_path={str(cfg.algo.bc.expert_path)!r} has no "
-                          f"{CAGE_SENSOR_KEY!r} entry (collect the demos with recipes/collect_expert.py "
-                          "cage_sensor=true)")
+    if td3.reads_cage_sensor(cfg):
+        check_cage_sensor_rows(cfg, data, "algo.bc.expert_path", cfg.algo.bc.expert_path)
     return _in_ram_buffer(data, int(cfg.algo.bc.batch_size), int(cfg.seed) + 1)
 
 
@@ -281,9 +295,8 @@ def load_bc_buffer(cfg: DictConfig, expert_buffer: TensorDictReplayBuffer) -> Te
                               "which algo.previous_primitive=true needs (collect the round again)")
         if memory is not None and memory != PREVIOUS_PRIMITIVE_KEY and memory not in data.keys():
             primitive_history_from_transitions(data, td3.primitive_history_length(cfg))
-        if td3.reads_cage_sensor(cfg) and CAGE_SENSOR_KEY not in data.keys():
-            raise ConfigError(f"algo.bc.dagger_paths[{i}]={str(p)!r} has no {CAGE_SENSOR_KEY!r} entry, which "
-                              "algo.cage_sensor=true needs (collect the round with cage_sensor=true)")
+        if td3.reads_cage_sensor(cfg):
+            check_cage_sensor_rows(cfg, data, f"algo.bc.dagger_paths[{i}]", p)
         if cfg.algo.bc.get("clean_dagger_paths", False):
             data = drop_harmful_episodes(data, Path(str(p)), f"algo.bc.clean_dagger_paths (dagger_paths[{i}])")
         if data["observation"].shape[-1] != parts[0]["observation"].shape[-1]:

@@ -13,7 +13,8 @@ from pushavoid_trl.algorithms.base import (Agent, Algorithm, ConfigError, Update
                                            optimizer_step)
 from pushavoid_trl.modules.exploration import PrimitiveSwitch
 from pushavoid_trl.modules.models import make_exploration, make_qvalue, make_td3_actor
-from pushavoid_trl.transforms.cage_sensor import CAGE_SENSOR_KEY
+from pushavoid_trl.transforms.cage_sensor import CAGE_SENSOR_KEY, cage_sensor_kind
+from pushavoid_trl.transforms.cage_sensor import cage_sensor_width as sensor_width
 from pushavoid_trl.transforms.previous_primitive import PREVIOUS_PRIMITIVE_KEY, PRIMITIVE_HISTORY_KEY
 
 
@@ -24,13 +25,27 @@ def make_actor(cfg: DictConfig, obs_dim: int, action_spec: TensorSpec) -> nn.Mod
     cells, act = mlp_sizes(cfg)
     return make_td3_actor(obs_dim, action_spec, cells, act, previous_primitive_key=memory_key(cfg),
                           history_length=primitive_history_length(cfg),
-                          cage_sensor_key=CAGE_SENSOR_KEY if reads_cage_sensor(cfg) else None)
+                          cage_sensor_key=CAGE_SENSOR_KEY if reads_cage_sensor(cfg) else None,
+                          cage_sensor_width=cage_sensor_width(cfg))
+
+
+def cage_sensor(cfg: DictConfig) -> str | None:
+    """The kind of cage sensor the actor reads (``algo.cage_sensor``: false -> None, true -> ``"flag"``,
+    ``geometry``; absent, as in the algos that do not declare it: None); a bad value is a ``ConfigError``."""
+    try:
+        return cage_sensor_kind(cfg.algo.get("cage_sensor", False), "algo.cage_sensor")
+    except ValueError as e:
+        raise ConfigError(str(e)) from None
 
 
 def reads_cage_sensor(cfg: DictConfig) -> bool:
-    """Whether the actor reads ``cage_sensor`` (``algo.cage_sensor``; absent, as in the algos that do not
-    declare it: no)."""
-    return bool(cfg.algo.get("cage_sensor", False))
+    """Whether the actor reads ``cage_sensor`` (either kind)."""
+    return cage_sensor(cfg) is not None
+
+
+def cage_sensor_width(cfg: DictConfig) -> int:
+    """How many inputs the actor's cage sensor adds (0 without one)."""
+    return sensor_width(cage_sensor(cfg))
 
 
 def reads_previous_primitive(cfg: DictConfig) -> bool:

@@ -18,5 +18,9 @@ PALM_RADIUS = 0.065  # m, the gripper's widest part
 PALM_LENGTH = 0.02  # m
 OPEN_CLOSURE = 0.1  # `gripper/state` at or below this counts as open (fingers held by a branch rest near 0.08)
 CLOSED_CLOSURE = 0.85  # at or above this counts as closed (the expert's closed bundle; a fruit is grasped below it)
+# the oracle geometry cage sensor (transforms/cage_sensor.py, HarvestTask.cage_geometry): the nearest point of each
+# of the CAGE_GEOMETRY_SLOTS nearest tree geoms within CAGE_GEOMETRY_RANGE of the cage's detector cylinder
+CAGE_GEOMETRY_SLOTS = 6
+CAGE_GEOMETRY_RANGE = 0.2  # m
 
 assert math.isclose(R_OPEN - R_CLOSED, TRAVEL), "gripper travel must be R_OPEN - R_CLOSED"

@@ -13,7 +13,8 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl.envs import EnvBase, TransformedEnv
 
 from pushavoid_trl.algorithms import ALGORITHMS, LEARNED, get_algorithm
-from pushavoid_trl.algorithms.td3 import primitive_history_length, reads_cage_sensor
+from pushavoid_trl.algorithms.td3 import cage_sensor as cage_sensor_kind
+from pushavoid_trl.algorithms.td3 import primitive_history_length
 from pushavoid_trl.checkpoint import load_actor_file
 from pushavoid_trl.envs.orchard.entities import same_camera_pitch
 from pushavoid_trl.transforms.cage_sensor import CAGE_SENSOR_KEY
@@ -96,14 +97,14 @@ def _rrt_connect_policy(env: EnvBase, seed: int, method: str = "rrt_connect",
 
 
 def build_actor(algo: str, obs_dim: int, action_spec, model_cfg: dict[str, Any], *, action_mask: bool = False,
-                previous_primitive: bool = False, primitive_history: int = 1, cage_sensor: bool = False):
+                previous_primitive: bool = False, primitive_history: int = 1, cage_sensor: bool | str = False):
     """The same network the registry's ``make_agent`` builds for ``algo`` (no exploration module)."""
     model = {"num_cells": list(model_cfg.get("num_cells", (512, 512))),
              "activation": str(model_cfg.get("activation", "relu"))}
     cfg = OmegaConf.create({"model": model, "algo": {"use_action_mask": bool(action_mask),
                                                      "previous_primitive": bool(previous_primitive),
                                                      "primitive_history": int(primitive_history),
-                                                     "cage_sensor": bool(cage_sensor)}})
+                                                     "cage_sensor": cage_sensor}})
     return get_algorithm(algo).make_actor(cfg, obs_dim, action_spec)
 
 
@@ -116,15 +117,15 @@ def saved_primitive_history(saved: dict[str, Any]) -> int:
 
 def checkpoint_env_options(checkpoint: str | Path | None) -> dict[str, Any]:
     """What ``make_env`` must add for the actor in ``checkpoint`` to find its inputs: ``primitive_history=K`` for
-    an actor that reads the last K executed primitives, ``cage_sensor=True`` for one that reads the oracle cage
-    sensor, ``camera_pitch_deg`` for one trained on a pitched camera; nothing otherwise (or without a checkpoint)."""
+    an actor that reads the last K executed primitives, ``cage_sensor=True`` (or ``"geometry"``) for one that reads
+    the oracle cage sensor, ``camera_pitch_deg`` for one trained on a pitched camera; nothing otherwise (or without a checkpoint)."""
     if checkpoint is None:
         return {}
     saved = load_actor_file(Path(checkpoint))
     k = saved_primitive_history(saved)
     pitch = saved_camera_pitch(saved)
     return {**({"primitive_history": k} if k > 1 else {}),
-            **({"cage_sensor": True} if saved_cage_sensor(saved) else {}),
+            **({"cage_sensor": saved_cage_sensor(saved)} if saved_cage_sensor(saved) else {}),
             **({"camera_pitch_deg": pitch} if pitch else {})}
 
 
@@ -141,9 +142,11 @@ def saved_camera_pitch(saved: dict[str, Any]) -> float:
     return float((saved["config"].get("env") or {}).get("camera_pitch_deg", 0.0))
 
 
-def saved_cage_sensor(saved: dict[str, Any]) -> bool:
-    """Whether the saved actor reads ``cage_sensor`` (``algo.cage_sensor``; absent in older files: no)."""
-    return reads_cage_sensor(OmegaConf.create({"algo": dict(saved["config"]["algo"])}))
+def saved_cage_sensor(saved: dict[str, Any]) -> bool | str:
+    """The saved actor's ``algo.cage_sensor`` as ``make_env`` takes it: ``False`` (absent in older files), ``True``
+    (the flag) or ``"geometry"``."""
+    kind = cage_sensor_kind(OmegaConf.create({"algo": dict(saved["config"]["algo"])}))
+    return {None: False, "flag": True}.get(kind, kind)
 
 
 def load_actor(checkpoint: str | Path, env: EnvBase) -> tuple[TensorDictModuleBase, dict[str, Any]]:
@@ -164,7 +167,7 @@ def load_actor(checkpoint: str | Path, env: EnvBase) -> tuple[TensorDictModuleBa
     sensor = saved_cage_sensor(saved)
     if sensor and CAGE_SENSOR_KEY not in env.observation_spec.keys():
         raise ValueError(f"checkpoint {checkpoint} holds an actor that reads {CAGE_SENSOR_KEY!r}, which the env does "
-                         "not write: build it with make_env(..., cage_sensor=True) (checkpoint_env_options)")
+                         f"not write: build it with make_env(..., cage_sensor={sensor!r}) (checkpoint_env_options)")
     pitch, env_pitch = saved_camera_pitch(saved), env_camera_pitch(env)
     if env_pitch is not None and not same_camera_pitch(pitch, env_pitch):
         raise ValueError(f"checkpoint {checkpoint} holds an actor trained with camera_pitch_deg={pitch:g}, but the "

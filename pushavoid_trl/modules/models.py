@@ -66,6 +66,7 @@ def make_td3_actor(
     previous_primitive_key: NestedKey | None = None,
     history_length: int = 1,
     cage_sensor_key: NestedKey | None = None,
+    cage_sensor_width: int = 1,
 ) -> TensorDictSequential:
     """Deterministic actor: MLP -> tanh squashed into the action bounds (TD3, AE-TD3, DDPG).
 
@@ -74,7 +75,7 @@ def make_td3_actor(
     ``previous_primitive_key`` (e.g. ``"previous_primitive"``) adds the last executed primitive, one-hot over
     the action's dims, as a second input (torchrl's ``MLP`` concatenates its inputs); ``history_length`` K says
     the key holds the last K of them (``primitive_history``, ``K * act_dim`` wide). ``cage_sensor_key`` adds the
-    one-wide cage sensor (``transforms.cage_sensor``) as the last input.
+    ``cage_sensor_width``-wide cage sensor (``transforms.cage_sensor``) as the last input.
     """
     spec = _bounded(action_spec)
     act_dim = spec.shape[-1]
@@ -83,7 +84,7 @@ def make_td3_actor(
         in_keys.append(cage_sensor_key)
     mlp = MLP(
         in_features=obs_dim + (0 if previous_primitive_key is None else act_dim * int(history_length))
-        + (0 if cage_sensor_key is None else 1),
+        + (0 if cage_sensor_key is None else int(cage_sensor_width)),
         out_features=act_dim,
         num_cells=list(num_cells),
         activation_class=_activation(activation),

@@ -48,7 +48,8 @@ expert_share: 1.0                 # DAgger's beta: share of steps that execute t
 perturb_share: 0.0                # DART: share of the expert's steps that execute a random Cartesian primitive
                                   # instead; every step stores the expert's label (BC data: algo.bc.dagger_paths)
 cage_sensor: false                # true (pipeline=full): also store cage_sensor, the task's entrapment detector as an
-                                  # input, for an actor with algo.cage_sensor=true (an oracle sensor; docs/agents.md)
+                                  # input, for an actor with algo.cage_sensor=true (an oracle sensor; docs/agents.md);
+                                  # geometry: the nearest tree points around the cage, for algo.cage_sensor=geometry
 camera_pitch_deg: 0.0             # the eye-in-hand camera's pitch down (0: the shipped mount; env.camera_pitch_deg of
                                   # the actor that will clone these). Recorded in out_dir/camera.json: a resumed or
                                   # merged folder, and training on it, must use the same

@@ -18,6 +18,7 @@ from dm_env import specs
 from dm_control.composer.observation import observable
 
 from pushavoid_trl.conventions import classes
+from pushavoid_trl.conventions.gripper import CAGE_GEOMETRY_RANGE, CAGE_GEOMETRY_SLOTS
 from pushavoid_trl.envs.orchard import scenarios as sc
 from pushavoid_trl.envs.orchard.entities import (
     HIDDEN_Z, RIGID_BITS, OrchardEntities, make_entities,
@@ -116,13 +117,18 @@ class HarvestTask(composer.Task):
                  grasp_radius: float | None = None, stem_break_force: float = 15.0, stem_break_distance: float = 0.015,
                  pregrasp_standoff: float = 0.12, render_camera: bool = True,
                  camera_backend: str | None = None, severe_entrapment_s: float = 1.0,
-                 closed_severity: str = "at_close", entities: OrchardEntities | None = None):
+                 closed_severity: str = "at_close", entities: OrchardEntities | None = None,
+                 cage_geometry: bool = False):
         """``entities`` are the task's arm, gripper, camera, tree, bin and fruit (``make_orchard_env`` builds them
         with :func:`make_entities`); without them the task builds its own from ``camera_*`` (defaults
-        ``EYE_IN_HAND``, ray-cast backend). Camera options go to the factory, so they are refused with entities."""
+        ``EYE_IN_HAND``, ray-cast backend). Camera options go to the factory, so they are refused with entities.
+        ``cage_geometry=True`` adds the observable ``info/cage_geometry`` (:meth:`cage_geometry`, a privileged
+        sensor for ``make_env(cage_sensor="geometry")``); off, nothing computes it."""
         sc.check_scenario(scenario)
         if not _is_number(severe_entrapment_s) or not math.isfinite(severe_entrapment_s) or severe_entrapment_s <= 0:
             raise ValueError(f"severe_entrapment_s must be a finite number of seconds > 0, got {severe_entrapment_s!r}")
+        if not isinstance(cage_geometry, bool):
+            raise ValueError(f"cage_geometry must be a bool, got {cage_geometry!r}")
         if not isinstance(control_timestep, (int, float)) or not control_timestep > 0:
             raise ValueError(f"control_timestep must be > 0, got {control_timestep!r}")
         # severe entrapment (the metric's "entanglement that impedes operation", the paper's "a flexible branch got
@@ -227,6 +233,8 @@ class HarvestTask(composer.Task):
             "info/fruit_pos": observable.Generic(
                 lambda p: np.asarray(p.bind(self.fruit.body).xpos, dtype=np.float32).copy()),
         }
+        if cage_geometry:
+            self._task_observables["info/cage_geometry"] = observable.Generic(self.cage_geometry)
         for o in self._task_observables.values():
             o.enabled = True
         self.set_timesteps(control_timestep=control_timestep, physics_timestep=physics_timestep)
@@ -588,23 +596,54 @@ class HarvestTask(composer.Task):
         rows = (d.efc_type == int(mujoco.mjtConstraint.mjCNSTR_EQUALITY)) & (d.efc_id == self._stem_id)
         return float(np.linalg.norm(d.efc_force[rows][:3])) if rows.any() else 0.0
 
-    def _check_entrapment(self, physics, closure: float) -> bool:
-        """A branch (flexible or rigid) inside the finger cage. The detector cylinder follows the fingers: its
-        radius is the cage's inner radius at the current closure, so closed fingers enclose nothing."""
-        m, d = physics.model, physics.data
+    def _size_detector(self, physics, closure: float) -> None:
+        """The detector cylinder follows the fingers: its radius is the cage's inner radius at ``closure``, so
+        closed fingers enclose nothing."""
+        m = physics.model
         r_cage = self.gripper.r_open - self.gripper.TRAVEL * closure
         r_det = max(r_cage - self.gripper.FINGER_RADIUS - 0.003, 1e-4)
         half = m.geom_size[self._detector_id, 1]
         m.geom_size[self._detector_id, 0] = r_det
         m.geom_rbound[self._detector_id] = math.hypot(r_det, half)
         m.geom_aabb[self._detector_id, 3:] = (r_det, r_det, half)
+
+    def _tree_geoms_near_detector(self, physics, margin: float) -> np.ndarray:
+        """Ids of the tree's geoms whose bounding spheres come within ``margin`` of the detector's centre."""
+        m, d = physics.model, physics.data
         det = d.geom_xpos[self._detector_id]
-        near = self._tree_ids[np.linalg.norm(d.geom_xpos[self._tree_ids] - det, axis=1)
-                              < m.geom_rbound[self._tree_ids] + 0.1]
-        for gid in near:
+        return self._tree_ids[np.linalg.norm(d.geom_xpos[self._tree_ids] - det, axis=1)
+                              < m.geom_rbound[self._tree_ids] + margin]
+
+    def _check_entrapment(self, physics, closure: float) -> bool:
+        """A branch (flexible or rigid) inside the finger cage (the detector cylinder, ``_size_detector``)."""
+        m, d = physics.model, physics.data
+        self._size_detector(physics, closure)
+        for gid in self._tree_geoms_near_detector(physics, 0.1):
             if mujoco.mj_geomDistance(m.ptr, d.ptr, self._detector_id, int(gid), 0.05, None) < 0.0:
                 return True
         return False
+
+    def cage_geometry(self, physics) -> np.ndarray:
+        """``(5 * CAGE_GEOMETRY_SLOTS,)`` float32, privileged: the nearest point of each of the nearest tree geoms
+        within ``CAGE_GEOMETRY_RANGE`` of the detector cylinder (sized for the fingers' current closure, as the
+        entrapment detector sizes it), nearest first, each (offset from the cylinder's centre in its frame / range
+        (3), signed distance / range (1; < 0 inside the cage), rigid (1)); empty slots (0, 0, 0, 1, 0). What an
+        in-hand range sensor could report at best (``transforms/cage_sensor.py``)."""
+        m, d = physics.model, physics.data
+        self._size_detector(physics, self.gripper.closure(physics))
+        centre = d.geom_xpos[self._detector_id]
+        frame = d.geom_xmat[self._detector_id].reshape(3, 3)
+        fromto = np.zeros(6)
+        hits = []
+        for gid in self._tree_geoms_near_detector(physics, CAGE_GEOMETRY_RANGE):
+            dist = mujoco.mj_geomDistance(m.ptr, d.ptr, self._detector_id, int(gid), CAGE_GEOMETRY_RANGE, fromto)
+            if dist < CAGE_GEOMETRY_RANGE:
+                hits.append((dist, int(gid), frame.T @ (fromto[3:] - centre)))
+        out = np.zeros((CAGE_GEOMETRY_SLOTS, 5), np.float32)
+        out[:, 3] = 1.0
+        for slot, (dist, gid, offset) in enumerate(sorted(hits, key=lambda h: (h[0], h[1]))[:CAGE_GEOMETRY_SLOTS]):
+            out[slot] = (*(offset / CAGE_GEOMETRY_RANGE), dist / CAGE_GEOMETRY_RANGE, float(self._rigid_mask[gid]))
+        return out.reshape(-1)
 
     # ----------------------------------------------------------------------------------- rewards
     def get_reward(self, physics):

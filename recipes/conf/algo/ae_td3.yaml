@@ -20,7 +20,8 @@ exploration:
 previous_primitive: true  # the actor also reads the last executed primitive, one-hot (paper: false; docs/agents.md)
 primitive_history: 1     # K > 1: it reads the last K executed primitives instead (not in the paper; docs/agents.md)
 cage_sensor: false       # true: it also reads cage_sensor, the task's entrapment detector (an oracle in-hand sensor;
-                         # not in the paper; the camera cannot see the cage: docs/agents.md, "Session 23")
+                         # not in the paper; the camera cannot see the cage: docs/agents.md, "Session 23");
+                         # geometry: the nearest tree points around the cage instead (30 wide; "Session 27")
 q_normalize: true       # L_RL / mean|Q| (TD3+BC's scale), so lambda_t * L_BC is not swamped by Q ~ 100
 demo_share: 0.25        # share of every online batch drawn from the demos (DDPGfD-style)
 critic_warmup_steps: 500  # critic-only updates on the demos after BC pre-training
