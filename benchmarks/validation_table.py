@@ -5,7 +5,9 @@ file per replicate (a training seed, a run). A row gives harvests, harmful colli
 (harvested with no harmful collision), each scenario's harvests (harmful ones in brackets) and the mean time, all
 as ``pushavoid_trl.evaluation.metrics.aggregate`` counts them for the evaluator's tables. With two arms or more,
 the pooled harmful share of each later arm is compared with the first's by a two-proportion z-test
-(``evaluation.stats.two_proportion_ztest``, the evaluator's own).
+(``evaluation.stats.two_proportion_ztest``, the evaluator's own). For an arm with two replicates or more, a
+chi-square test of homogeneity (``evaluation.stats.homogeneity_chisquare``) says whether its replicates differ in
+harmful share, and in clean harvests per trial, by more than sampling noise.
 
 Run: ``.venv/bin/python benchmarks/validation_table.py
 lab320=docs/figures/records_validation_bc_lab320_seed0_s26.csv,docs/figures/records_validation_bc_lab320_seed1_s26.csv
@@ -18,7 +20,7 @@ from pathlib import Path
 
 from pushavoid_trl.evaluation.metrics import EpisodeRecord, aggregate, group_records
 from pushavoid_trl.evaluation.runner import read_records
-from pushavoid_trl.evaluation.stats import two_proportion_ztest
+from pushavoid_trl.evaluation.stats import homogeneity_chisquare, two_proportion_ztest
 
 HEADER = ("| arm | records | harvests | harmful / harvests | clean | per scenario: harvests (harmful) | time |\n"
           "|---|---|---|---|---|---|---|")
@@ -47,16 +49,31 @@ def row(label: str, name: str, records: list[EpisodeRecord]) -> str:
             f"{time:.2f} s |")
 
 
+def replicate_spread(label: str, per_file: list[list[EpisodeRecord]]) -> str:
+    """One line: the chi-square homogeneity tests across an arm's replicates (harmful / harvests, clean / trials)."""
+    counts = [aggregate(recs) for recs in per_file]
+    parts = []
+    for what, ks, ns in (("harmful share", [c.n_harmful for c in counts], [c.n_harvested for c in counts]),
+                         ("clean harvests per trial", [c.n_harvested - c.n_harmful for c in counts],
+                          [c.n_localized for c in counts])):
+        if all(n > 0 for n in ns):
+            chi2, dof, p = homogeneity_chisquare(ks, ns)
+            parts.append(f"{what} {', '.join(f'{k}/{n}' for k, n in zip(ks, ns))}: chi2 = {chi2:.2f}, "
+                         f"dof = {dof}, p = {p:.3f}")
+    return f"replicates of {label}, homogeneity: " + "; ".join(parts)
+
+
 def table(arms: list[tuple[str, list[Path]]]) -> str:
-    lines, pooled = [HEADER], []
+    lines, pooled, spread = [HEADER], [], []
     for label, paths in arms:
         per_file = [read_records(p) for p in paths]
         lines += [row(label, p.name, recs) for p, recs in zip(paths, per_file)]
         everything = [r for recs in per_file for r in recs]
         if len(paths) > 1:
             lines.append(row(label, f"pooled ({len(paths)})", everything))
+            spread.append(replicate_spread(label, per_file))
         pooled.append((label, aggregate(everything)))
-    (first, a), tests = pooled[0], []
+    (first, a), tests = pooled[0], list(spread)
     for label, b in pooled[1:]:
         if a.n_harvested and b.n_harvested:
             z, p = two_proportion_ztest(b.n_harmful, b.n_harvested, a.n_harmful, a.n_harvested)

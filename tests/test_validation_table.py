@@ -33,3 +33,23 @@ def test_a_bad_arm_argument_is_named(bad, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     with pytest.raises(SystemExit, match=bad.replace(".", r"\.")):
         parse_arm(bad)
+
+
+def test_replicates_are_tested_for_a_spread_beyond_sampling_noise(tmp_path):
+    same = [_records(tmp_path / f"s{i}.csv", [("hybrid", True, j < 2, 10.0) for j in range(10)]) for i in range(2)]
+    apart = [_records(tmp_path / "d0.csv", [("hybrid", True, False, 10.0)] * 40),
+             _records(tmp_path / "d1.csv", [("hybrid", True, True, 10.0)] * 40)]
+    text = table([parse_arm(f"same={same[0]},{same[1]}"), parse_arm(f"apart={apart[0]},{apart[1]}")])
+    assert ("replicates of same, homogeneity: harmful share 2/10, 2/10: chi2 = 0.00, dof = 1, p = 1.000; "
+            "clean harvests per trial 8/10, 8/10: chi2 = 0.00, dof = 1, p = 1.000") in text
+    assert "replicates of apart, homogeneity: harmful share 0/40, 40/40: chi2 = 80.00, dof = 1, p = 0.000" in text
+
+
+def test_homogeneity_of_two_groups_is_the_two_proportion_test_squared():
+    from pushavoid_trl.evaluation.stats import homogeneity_chisquare, two_proportion_ztest
+
+    chi2, dof, p = homogeneity_chisquare([11, 5], [68, 65])
+    z, p_z = two_proportion_ztest(11, 68, 5, 65)
+    assert dof == 1 and chi2 == pytest.approx(z * z) and p == pytest.approx(p_z)
+    with pytest.raises(ValueError, match="two groups"):
+        homogeneity_chisquare([3], [10])

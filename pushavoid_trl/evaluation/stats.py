@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.stats import norm
 from statsmodels.stats.multitest import multipletests
-from statsmodels.stats.proportion import proportion_confint, proportions_ztest
+from statsmodels.stats.proportion import proportion_confint, proportions_chisquare, proportions_ztest
 from statsmodels.stats.weightstats import DescrStatsW
 
 Z_PAPER = 1.96
@@ -95,6 +95,21 @@ def two_proportion_ztest(k1: int, n1: int, k2: int, n2: int) -> tuple[float, flo
         return 0.0, 1.0
     z, p = proportions_ztest([k1, k2], [n1, n2], alternative="two-sided")
     return float(z), float(p)
+
+
+def homogeneity_chisquare(ks: Sequence[int], ns: Sequence[int]) -> tuple[float, int, float]:
+    """Whether k_i/n_i differ more than chance across groups (replicate runs of one arm): Pearson's chi-square
+    test of equal proportions, no continuity correction (``proportions_chisquare``): (chi2, dof, p). A large p
+    says the replicates are consistent with one rate, and their spread with sampling noise alone."""
+    if len(ks) != len(ns) or len(ks) < 2:
+        raise ValueError(f"need two groups or more, with as many k as n; got k={list(ks)}, n={list(ns)}")
+    for k, n in zip(ks, ns):
+        if n <= 0 or not 0 <= k <= n:
+            raise ValueError(f"need 0 <= k <= n and n > 0, got k={k}, n={n}")
+    if sum(ks) in (0, sum(ns)):  # every group all-fail or all-succeed: no evidence of a difference
+        return 0.0, len(ks) - 1, 1.0
+    chi2, p, _ = proportions_chisquare(np.asarray(ks), np.asarray(ns))
+    return float(chi2), len(ks) - 1, float(p)
 
 
 @dataclass(frozen=True)
