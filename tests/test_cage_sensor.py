@@ -128,3 +128,10 @@ def test_an_actor_that_reads_the_geometry_names_demos_of_the_other_sensor(tmp_pa
         load_expert_buffer(compose(toy_overrides("bc", tmp_path / "run", demos) + ["algo.cage_sensor=geometry"]))
     with pytest.raises(ConfigError, match="algo.cage_sensor must be false, true .* or 'geometry'"):
         td3.make_actor(_actor_cfg("sonar"), 425, Bounded(-1.0, 1.0, (8,)))
+    from pushavoid_trl.checkpoint import save_actor
+    from pushavoid_trl.evaluation.methods import checkpoint_env_options
+
+    path = save_actor(tmp_path / "actor.pt", actor.state_dict(), algo="bc",
+                      config={"algo": {"name": "bc", "previous_primitive": True, "cage_sensor": "geometry"},
+                              "model": {"num_cells": [32, 32], "activation": "relu"}})
+    assert checkpoint_env_options(path) == {"cage_sensor": "geometry"}  # what the evaluator builds the env with
