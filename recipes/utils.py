@@ -40,6 +40,7 @@ from pushavoid_trl.evaluation.metrics import episode_any
 from pushavoid_trl.evaluation.seeding import seed_pipeline
 from pushavoid_trl.pipeline import REPLAY_EXCLUDED_KEYS, ROLLOUT_EXCLUDED_KEYS
 from pushavoid_trl.transforms import ExcludeSubtrees
+from pushavoid_trl.transforms.cage_sensor import cage_sensor_option
 
 ALGOS = LEARNED
 COLLECTORS = ("single", "multi", "ray")
@@ -122,8 +123,7 @@ def env_config(cfg: DictConfig, seed: int) -> dict[str, Any]:
     if history > 1:  # the actor reads the last K executed primitives: the pipeline writes them
         env_cfg["kwargs"] = {**(env_cfg.get("kwargs") or {}), "primitive_history": history}
     if reads_cage_sensor(cfg):  # the actor reads the oracle cage sensor: the pipeline writes it
-        kind = cage_sensor(cfg)
-        env_cfg["kwargs"] = {**(env_cfg.get("kwargs") or {}), "cage_sensor": True if kind == "flag" else kind}
+        env_cfg["kwargs"] = {**(env_cfg.get("kwargs") or {}), "cage_sensor": cage_sensor_option(cage_sensor(cfg))}
     return env_cfg
 
 

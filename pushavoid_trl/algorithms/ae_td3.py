@@ -21,7 +21,7 @@ from pushavoid_trl.algorithms.base import Agent, Algorithm, ConfigError, check_p
 from pushavoid_trl.envs.orchard.entities import check_camera_pitch, same_camera_pitch
 from pushavoid_trl.objectives import AETD3Loss
 from pushavoid_trl.objectives.bc import CRITERIA as BC_CRITERIA
-from pushavoid_trl.transforms.cage_sensor import CAGE_SENSOR_KEY
+from pushavoid_trl.transforms.cage_sensor import CAGE_SENSOR_KEY, cage_sensor_option
 from pushavoid_trl.transforms.previous_primitive import (
     PREVIOUS_PRIMITIVE_KEY,
     previous_primitive_from_transitions,
@@ -95,11 +95,10 @@ def with_cage_sensor_input(state: dict[str, torch.Tensor], actor: torch.nn.Modul
     return state
 
 
-def check_cage_sensor_rows(cfg: DictConfig, data: TensorDictBase, key: str, path) -> None:
+def check_cage_sensor_rows(cfg: DictConfig, data: TensorDictBase, key: str, path: str | Path) -> None:
     """Demo rows for an actor that reads the cage sensor hold it, as wide as ``algo.cage_sensor`` says; else a
     ``ConfigError`` naming ``key`` (the folder's option) and how to collect it."""
-    kind = td3.cage_sensor(cfg)
-    option = "true" if kind == "flag" else kind
+    option = str(cage_sensor_option(td3.cage_sensor(cfg))).lower()  # as written on the command line
     if CAGE_SENSOR_KEY not in data.keys():
         raise ConfigError(f"algo.cage_sensor={option}: {key}={str(path)!r} has no {CAGE_SENSOR_KEY!r} entry "
                           f"(collect it with recipes/collect_expert.py cage_sensor={option})")

@@ -17,7 +17,7 @@ from pushavoid_trl.algorithms.td3 import cage_sensor as cage_sensor_kind
 from pushavoid_trl.algorithms.td3 import primitive_history_length
 from pushavoid_trl.checkpoint import load_actor_file
 from pushavoid_trl.envs.orchard.entities import same_camera_pitch
-from pushavoid_trl.transforms.cage_sensor import CAGE_SENSOR_KEY
+from pushavoid_trl.transforms.cage_sensor import CAGE_SENSOR_KEY, cage_sensor_option
 from pushavoid_trl.transforms.previous_primitive import PRIMITIVE_HISTORY_KEY
 
 # How each method meets the env (paper section 3.3): the learned ones as the algorithm registry says (AE-TD3
@@ -145,8 +145,7 @@ def saved_camera_pitch(saved: dict[str, Any]) -> float:
 def saved_cage_sensor(saved: dict[str, Any]) -> bool | str:
     """The saved actor's ``algo.cage_sensor`` as ``make_env`` takes it: ``False`` (absent in older files), ``True``
     (the flag) or ``"geometry"``."""
-    kind = cage_sensor_kind(OmegaConf.create({"algo": dict(saved["config"]["algo"])}))
-    return {None: False, "flag": True}.get(kind, kind)
+    return cage_sensor_option(cage_sensor_kind(OmegaConf.create({"algo": dict(saved["config"]["algo"])})))
 
 
 def load_actor(checkpoint: str | Path, env: EnvBase) -> tuple[TensorDictModuleBase, dict[str, Any]]:

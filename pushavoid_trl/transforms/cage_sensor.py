@@ -23,7 +23,7 @@ from torchrl.envs.transforms import Compose, DTypeCastTransform, RenameTransform
 from pushavoid_trl.conventions.gripper import CAGE_GEOMETRY_RANGE, CAGE_GEOMETRY_SLOTS
 
 __all__ = ["CAGE_GEOMETRY_KEY", "CAGE_GEOMETRY_RANGE", "CAGE_GEOMETRY_SLOTS", "CAGE_SENSOR_KEY", "ENTRAPMENT_KEY",
-           "cage_sensor_kind", "cage_sensor_width", "make_cage_sensor"]
+           "cage_sensor_kind", "cage_sensor_option", "cage_sensor_width", "make_cage_sensor"]
 
 CAGE_SENSOR_KEY = "cage_sensor"
 ENTRAPMENT_KEY = ("info", "entrapment")
@@ -44,6 +44,12 @@ def cage_sensor_kind(value, key: str = "cage_sensor") -> str | None:
         return value
     raise ValueError(f"{key} must be false, true (the one-bit flag) or 'geometry' (the nearest tree points), "
                      f"got {value!r}")
+
+
+def cage_sensor_option(kind: str | None) -> bool | str:
+    """The option value (``make_env(cage_sensor=...)``, ``algo.cage_sensor``, ``collect_expert.py cage_sensor=``)
+    that asks for the sensor of ``kind``: ``False``, ``True`` (the flag) or ``"geometry"``."""
+    return {None: False, "flag": True}.get(kind, kind)
 
 
 def cage_sensor_width(kind: str | None) -> int:
