@@ -118,7 +118,7 @@ def check_config(cfg) -> None:
         raise ValueError(f"store_keys: {bad} must not be stored ({', '.join(NEVER)} stay out of replay buffers)")
     if cfg.pipeline not in ("full", "raw"):
         raise ValueError(f"pipeline must be 'full' (perception + shield) or 'raw' (the bare env), got {cfg.pipeline!r}")
-    if cage_sensor_kind(cfg.get("cage_sensor", False)) is not None and cfg.pipeline != "full":
+    if _stores_cage_sensor(cfg) and cfg.pipeline != "full":
         raise ValueError("cage_sensor: the sensor is a key of the full pipeline (pipeline=full)")
     if not isinstance(cfg.first_episode, int) or not 0 <= cfg.first_episode < cfg.episodes:
         raise ValueError(f"first_episode must be an int in [0, episodes={cfg.episodes}), got {cfg.first_episode!r}")
@@ -239,7 +239,7 @@ def _env_inputs(cfg) -> dict:
     (``algo.cage_sensor``), and the
     camera's ``camera_pitch_deg``."""
     inputs = checkpoint_env_options(cfg.get("learner") or None)
-    if cage_sensor_kind(cfg.get("cage_sensor", False)) is not None:
+    if _stores_cage_sensor(cfg):
         inputs["cage_sensor"] = cfg.cage_sensor
     inputs["camera_pitch_deg"] = _camera_pitch(cfg)  # the camera out_dir/camera.json records
     return inputs
@@ -261,8 +261,12 @@ def write_demo_camera(out: Path, pitch: float) -> None:
 def _stored_keys(cfg) -> list:
     """What the buffer stores of a step: ``store_keys``, and the cage sensor with ``cage_sensor=true``."""
     keys = [_key(k) for k in cfg.store_keys]
-    sensor = cage_sensor_kind(cfg.get("cage_sensor", False)) is not None
-    return keys + [CAGE_SENSOR_KEY, ("next", CAGE_SENSOR_KEY)] if sensor else keys
+    return keys + [CAGE_SENSOR_KEY, ("next", CAGE_SENSOR_KEY)] if _stores_cage_sensor(cfg) else keys
+
+
+def _stores_cage_sensor(cfg) -> bool:
+    """``cage_sensor`` asks for either kind of sensor (a bad value is a ``ValueError`` naming the key)."""
+    return cage_sensor_kind(cfg.get("cage_sensor", False)) is not None
 
 
 def _episode_keys(cfg) -> list:

@@ -13,7 +13,7 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl.envs import EnvBase, TransformedEnv
 
 from pushavoid_trl.algorithms import ALGORITHMS, LEARNED, get_algorithm
-from pushavoid_trl.algorithms.td3 import cage_sensor as cage_sensor_kind
+from pushavoid_trl.algorithms.td3 import cage_sensor as actor_cage_sensor
 from pushavoid_trl.algorithms.td3 import primitive_history_length
 from pushavoid_trl.checkpoint import load_actor_file
 from pushavoid_trl.envs.orchard.entities import same_camera_pitch
@@ -123,9 +123,9 @@ def checkpoint_env_options(checkpoint: str | Path | None) -> dict[str, Any]:
         return {}
     saved = load_actor_file(Path(checkpoint))
     k = saved_primitive_history(saved)
-    pitch = saved_camera_pitch(saved)
+    pitch, sensor = saved_camera_pitch(saved), saved_cage_sensor(saved)
     return {**({"primitive_history": k} if k > 1 else {}),
-            **({"cage_sensor": saved_cage_sensor(saved)} if saved_cage_sensor(saved) else {}),
+            **({"cage_sensor": sensor} if sensor else {}),
             **({"camera_pitch_deg": pitch} if pitch else {})}
 
 
@@ -145,7 +145,7 @@ def saved_camera_pitch(saved: dict[str, Any]) -> float:
 def saved_cage_sensor(saved: dict[str, Any]) -> bool | str:
     """The saved actor's ``algo.cage_sensor`` as ``make_env`` takes it: ``False`` (absent in older files), ``True``
     (the flag) or ``"geometry"``."""
-    return cage_sensor_option(cage_sensor_kind(OmegaConf.create({"algo": dict(saved["config"]["algo"])})))
+    return cage_sensor_option(actor_cage_sensor(OmegaConf.create({"algo": dict(saved["config"]["algo"])})))
 
 
 def load_actor(checkpoint: str | Path, env: EnvBase) -> tuple[TensorDictModuleBase, dict[str, Any]]:

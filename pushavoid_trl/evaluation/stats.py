@@ -85,11 +85,15 @@ def mean_t_ci(x: Sequence[float], confidence: float = 0.95) -> MeanCI:
     return MeanCI(n, float(arr.mean()), float(lo), float(hi))
 
 
-def two_proportion_ztest(k1: int, n1: int, k2: int, n2: int) -> tuple[float, float]:
-    """Two-sided pooled two-proportion z-test (= chi-square without continuity correction): (z, p)."""
-    for k, n in ((k1, n1), (k2, n2)):
+def _check_counts(ks: Sequence[int], ns: Sequence[int]) -> None:
+    for k, n in zip(ks, ns):
         if n <= 0 or not 0 <= k <= n:
             raise ValueError(f"need 0 <= k <= n and n > 0, got k={k}, n={n}")
+
+
+def two_proportion_ztest(k1: int, n1: int, k2: int, n2: int) -> tuple[float, float]:
+    """Two-sided pooled two-proportion z-test (= chi-square without continuity correction): (z, p)."""
+    _check_counts((k1, k2), (n1, n2))
     pooled = (k1 + k2) / (n1 + n2)
     if pooled in (0.0, 1.0):  # both groups all-fail or all-succeed: no evidence of a difference
         return 0.0, 1.0
@@ -103,9 +107,7 @@ def homogeneity_chisquare(ks: Sequence[int], ns: Sequence[int]) -> tuple[float, 
     says the replicates are consistent with one rate, and their spread with sampling noise alone."""
     if len(ks) != len(ns) or len(ks) < 2:
         raise ValueError(f"need two groups or more, with as many k as n; got k={list(ks)}, n={list(ns)}")
-    for k, n in zip(ks, ns):
-        if n <= 0 or not 0 <= k <= n:
-            raise ValueError(f"need 0 <= k <= n and n > 0, got k={k}, n={n}")
+    _check_counts(ks, ns)
     if sum(ks) in (0, sum(ns)):  # every group all-fail or all-succeed: no evidence of a difference
         return 0.0, len(ks) - 1, 1.0
     chi2, p, _ = proportions_chisquare(np.asarray(ks), np.asarray(ns))
