@@ -43,3 +43,23 @@ def test_an_extra_substep_hook_gets_composers_own_loop():
     td["action"] = torch.tensor(0)
     env.step(td)
     assert len(calls) == env._env._n_sub_steps
+
+
+def test_the_orchards_observables_are_read_directly_and_a_buffered_one_gets_composers_updater(monkeypatch):
+    env = make_orchard_env("single_flexible", seed=0)
+    env.reset()
+    assert env._env._observables_are_plain(), "every orchard observable is plain: the direct read must be taken"
+    updates = []
+    monkeypatch.setattr(type(env._env._observation_updater), "update",
+                        lambda self, _orig=type(env._env._observation_updater).update: updates.append(1) or _orig(self))
+    td = env.reset()
+    td["action"] = torch.tensor(0)
+    env.step(td)
+    assert not updates, "the direct read must not run composer's updater"
+
+    buffered = make_orchard_env("single_flexible", seed=0)._env  # the composer env: its spec may change
+    buffered.task.observables["arm/joint_pos"].buffer_size = 2  # composer's updater keeps two entries
+    buffered.reset()
+    assert not buffered._observables_are_plain()
+    obs = buffered.step(0).observation
+    assert obs["arm/joint_pos"].shape == (2, 4) and updates, "a buffered observable is composer's to update"
