@@ -8,7 +8,9 @@ its graded preference vector as the action). ``--out FILE`` appends one JSON lin
 ``--table FILE`` prints the table of such a file (chunked runs), with the issue-10 targets: at most 3
 entrapment steps per episode on average on every scenario, severe entrapment in at most 2% of episodes,
 harvest >= 98% (bare) / >= 95% (full), and where the expert's entrapment happens: its steps by the stage of
-the expert's plan they served (``PushAndGraspExpert.stage``: approach waypoints, ``grasp``, ``place``).
+the expert's plan they served (``PushAndGraspExpert.stage``: approach waypoints, ``grasp``, ``place``). For the
+expert it also counts the steps its robot touches the fruit before the final approach (``grasp``) begins, and
+how far the fruit, still on its stem, was pushed from where it hung by then (``fruit_contact``, ``fruit_shift_mm``).
 Run: ``MUJOCO_GL=egl .venv/bin/python benchmarks/expert_success.py [--episodes 20] [--pipeline full] [--no-camera]``
 """
 from __future__ import annotations
@@ -29,10 +31,19 @@ from pushavoid_trl.modules.expert import ExpertConfig, PushAndGraspExpert
 from pushavoid_trl.modules.pilot import ScriptedPilot
 
 
+def _orchard(env):
+    """The raw ``OrchardEnv`` under a pipeline (or the env itself)."""
+    return getattr(env, "base_env", env)
+
+
 def run_episode(env, policy, seed: int, max_steps: int = 600) -> dict:
     seed_pipeline(env, seed)
     td = env.reset()
     steps = ent = sev = rig = 0
+    orchard = _orchard(env)
+    fruit_body = orchard.physics.bind(orchard.task.fruit.body)
+    hung_at = np.array(fruit_body.xpos)
+    touch, shift = 0, 0.0
     by_stage = {"entrapment": collections.Counter(), "severe": collections.Counter()}
     t0 = time.perf_counter()
     with torch.no_grad():
@@ -47,6 +58,9 @@ def run_episode(env, policy, seed: int, max_steps: int = 600) -> dict:
             if isinstance(policy, PushAndGraspExpert):  # which part of the expert's plan the step served
                 by_stage["entrapment"][policy.stage] += e
                 by_stage["severe"][policy.stage] += s
+                if policy.stage not in ("grasp", "place"):  # before the final approach: the fruit is not its to touch
+                    touch += orchard.task.robot_fruit_contact(orchard.physics)
+                    shift = max(shift, float(np.linalg.norm(np.array(fruit_body.xpos) - hung_at)))
             if bool(nxt["done"]) or steps >= max_steps:
                 break
             td = nxt
@@ -56,6 +70,7 @@ def run_episode(env, policy, seed: int, max_steps: int = 600) -> dict:
         out["clearance"] = float(policy.plan_info.get("clearance", float("nan")))
         out["grasp_height"] = float(policy.plan_info.get("candidate", {}).get("e_final", float("nan")))
         out.update({f"{k}_by_stage": {st: n for st, n in c.items() if n} for k, c in by_stage.items()})
+        out.update(fruit_contact=touch, fruit_shift_mm=1e3 * shift)
         if "variant" in policy.plan_info:  # lookahead: the plan it rehearsed and kept, and how many it rehearsed
             out["variant"] = policy.plan_info["variant"]
             out["rehearsals"] = len(policy.rehearsals)
@@ -93,17 +108,22 @@ def summarise(rows: list[dict]) -> dict:
         "steps": np.mean([r["steps"] for r in rows]),
         "sim_time": st[h].mean() if h.any() else float("nan"),
         "wall": np.mean([r["wall"] for r in rows]),
+        # the expert's, before its final approach (older --out files and the pilot lack them: n/a)
+        "fruit_contact": np.mean([r.get("fruit_contact", np.nan) for r in rows]),
+        "fruit_shift": np.max([r.get("fruit_shift_mm", np.nan) for r in rows]),
     }
 
 
 def print_table(table: list[tuple[str, str, dict]], header: str) -> None:
     print(f"\n{header}; per episode means; sim time over harvested episodes\n")
     print("| scenario | policy | harvest | entrapment steps | severe-entrapment steps | episodes with severe "
-          "| rigid-contact steps | episodes with rigid contact | steps | sim time (s) | wall (s) |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|")
+          "| rigid-contact steps | episodes with rigid contact | steps | sim time (s) | wall (s) "
+          "| fruit-contact steps before the final approach | largest fruit shift by then (mm) |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for name, label, s in table:
         print(f"| {name} | {label} | {s['harvest']} | {s['entrap']:.1f} | {s['severe']:.1f} | {s['severe_eps']} "
-              f"| {s['rigid']:.1f} | {s['rigid_eps']} | {s['steps']:.0f} | {s['sim_time']:.2f} | {s['wall']:.1f} |")
+              f"| {s['rigid']:.1f} | {s['rigid_eps']} | {s['steps']:.0f} | {s['sim_time']:.2f} | {s['wall']:.1f} "
+              f"| {s['fruit_contact']:.1f} | {s['fruit_shift']:.1f} |".replace("nan", "n/a"))
 
 
 def check_targets(rows: list[dict], pipeline: str) -> list[str]:

@@ -16,7 +16,7 @@ import pytest
 import torch
 
 from pushavoid_trl.envs import make_orchard_env
-from pushavoid_trl.modules.expert import LOOKAHEAD_VARIANTS, ExpertConfig, PushAndGraspExpert
+from pushavoid_trl.modules.expert import LOOKAHEAD_VARIANTS, NEAR_FRUIT_VARIANTS, ExpertConfig, PushAndGraspExpert
 
 SCENARIO, SEED = "multi_flexible", 3
 
@@ -212,10 +212,51 @@ def test_a_cage_replan_keeps_carrying_on_unless_a_fresh_plan_rehearses_strictly_
     monkeypatch.setattr(expert, "rehearse_carrying_on", lambda worst=None: outcome(None, 5))
     monkeypatch.setattr(expert, "rehearse", lambda overrides, worst=None: outcome(overrides, 5))
     assert expert.replan_in_cage(tcp, fruit) is None  # every variant ties: carry on
-    assert len(expert.cage_rehearsals) == 1 + len(LOOKAHEAD_VARIANTS)
+    assert len(expert.cage_rehearsals) == 1 + len(expert.variants())
     better = {"finger_push": False}
     monkeypatch.setattr(expert, "rehearse", lambda overrides, worst=None: outcome(overrides, 2 if overrides == better
                                                                                  else 5))
     assert expert.replan_in_cage(tcp, fruit) == better
     assert expert.cfg.finger_push is False and expert.plan_info["cage_variant"] == better
     assert len(expert.cage_rehearsals) == 1 + 3  # the search stops at a good enough one (lookahead_enough = 3)
+
+
+def test_a_sweep_nearer_the_fruit_frees_the_branch_the_rule_closes_in_with_it():
+    # hybrid seed 17, session 18's one severe episode: the rule (and every plan of session 18) closes a branch into the
+    # fingers with the fruit; the sweep 4 cm nearer the fruit (session 28) opens there and traps nothing
+    env = make_orchard_env("hybrid", seed=0, render_camera=False)
+    expert = PushAndGraspExpert(env, config=ExpertConfig(lookahead=False))
+    env.set_seed(17)
+    env.reset()
+    rule, nearer = expert.rehearse({}), expert.rehearse({"lift_back": 0.055})
+    assert {"lift_back": 0.055} in NEAR_FRUIT_VARIANTS and {"lift_back": 0.055} in expert.variants()
+    assert rule["grasped"] and rule["severe"] > 0
+    assert nearer["grasped"] and nearer["entrapment"] == 0 and nearer["severe"] == 0 and nearer["rigid"] == 0
+
+
+def _fruit_contact_before_the_final_approach(config: ExpertConfig, scenario: str, seed: int) -> int:
+    env = make_orchard_env(scenario, seed=0, render_camera=False)
+    expert = PushAndGraspExpert(env, config=config)
+    env.set_seed(seed)
+    td = env.reset()
+    touched = 0
+    with torch.no_grad():
+        for _ in range(300):
+            td = env.step(expert(td))["next"]
+            if expert.stage in ("grasp", "place"):
+                return touched
+            touched += env.task.robot_fruit_contact(env.physics)
+    raise AssertionError("the expert never reached its final approach")
+
+
+def test_the_nearer_sweep_presses_on_the_fruit_before_the_final_approach_and_the_rule_does_not():
+    rule = _fruit_contact_before_the_final_approach(ExpertConfig(lookahead=False), "hybrid", 19)
+    nearer = _fruit_contact_before_the_final_approach(ExpertConfig(lookahead=False, lift_back=0.055), "hybrid", 19)
+    assert rule == 0 and nearer > 0
+
+
+def test_near_fruit_sweeps_off_rehearses_session_18s_plans_only():
+    expert = PushAndGraspExpert(make_orchard_env(SCENARIO, seed=0, render_camera=False),
+                                config=ExpertConfig.from_mapping({"near_fruit_sweeps": False}))
+    assert expert.variants() == LOOKAHEAD_VARIANTS
+    assert PushAndGraspExpert(expert.env).variants() == LOOKAHEAD_VARIANTS + NEAR_FRUIT_VARIANTS

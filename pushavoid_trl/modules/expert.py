@@ -43,9 +43,9 @@ and ``z``):
 7. **Lookahead** (``lookahead=True``, the default since session 17; not in the paper). When it plans (the episode's
    start, or a hand-over from another policy, ``start_over``) the expert rehearses its plan and a few variants of it
    (``LOOKAHEAD_VARIANTS``: other push directions, a wider branch reach, a higher sweep, pushing or sideways-shifted
-   detours) on a camera-less copy of the env brought to the env's current state (``replay_history``: the episode's
-   scene, ``HarvestTask.replay_scene``, then the primitives executed so far), each until ``lookahead_steps`` after
-   the grasp, and keeps the one with a grasp, no rigid contact, the fewest severe and then the fewest trapped steps.
+   detours; then ``NEAR_FRUIT_VARIANTS``, the sweep nearer the fruit) on a camera-less copy of the env brought to
+   the env's current state (``replay_history``: the episode's scene, ``HarvestTask.replay_scene``, then the
+   primitives executed so far), each until ``lookahead_steps`` after the grasp, and keeps the one with a grasp, no rigid contact, the fewest severe and then the fewest trapped steps.
    On the bare env a rehearsal is the episode itself, step for step; through the shield and perception it is a
    forecast. A privileged demonstrator may plan with the simulator it reads anyway; the learner never sees the
    rehearsals.
@@ -127,6 +127,8 @@ class ExpertConfig:
     lookahead_steps: int = 60  # a rehearsal runs until this many steps after the grasp (the fruit carried off)
     lookahead_enough: int = 3  # a rehearsal with a grasp, no harmful collision and at most this many trapped steps
                                # ends the search (issue 10's target per episode)
+    near_fruit_sweeps: bool = True  # with lookahead: also rehearse NEAR_FRUIT_VARIANTS (session 28), after the others;
+                                    # they trap less and press the closed bundle on the fruit; False: session 18's 14
     replan_on_cage: bool = False  # with lookahead: the first time a branch is in the finger cage, rehearse carrying on
                                   # against every variant planned afresh from there (replay_history), keep the better
                                   # (carrying on wins a tie); not in the paper
@@ -160,6 +162,13 @@ class ExpertConfig:
 # Session 18 added pushes 30 deg to either side of each finger's crest (the fingers stand at 90, 210 and 330 deg),
 # tried last: the severe entrapments left in random seeds 7 and 15 went to none at 180 and 240 deg, and
 # multi_flexible seeds 4 and 6 trapped 17 -> 10 and 18 -> 14 steps at 0 and 300 deg.
+# Session 28's NEAR_FRUIT_VARIANTS (ExpertConfig.near_fruit_sweeps, on by default) are tried after those: the sweep
+# 2-4 cm nearer the fruit (lift_back 0.055-0.075 instead of 0.095), so the fingers open there and the straight-in
+# with them open is shorter, and a branch the sweep laid on the bundle has less of the approach to slip into a finger
+# gap (the entrapment left was the opening and the straight-in). The price: the closed bundle presses on the fruit,
+# still on its stem, as it rises there (up to ~16 mm; benchmarks/expert_success.py counts it; docs/expert.md "Session
+# 28"). Chosen greedily from a scan of 40 such plans on the 25 multi_flexible and hybrid scenes of seeds 0-19 that
+# trapped more than 3 steps (multi_flexible seeds 1 and 15: 10 and 9 -> 0; hybrid seed 17, the one severe: 32 -> 0).
 LOOKAHEAD_VARIANTS: tuple[dict, ...] = (
     {},
     {"finger_push_reach": 0.05},
@@ -175,6 +184,15 @@ LOOKAHEAD_VARIANTS: tuple[dict, ...] = (
     {"push_angle_deg": 60.0},
     {"push_angle_deg": 300.0},
     {"push_angle_deg": 120.0},
+)
+NEAR_FRUIT_VARIANTS: tuple[dict, ...] = (
+    {"lift_back": 0.055},
+    {"lift_back": 0.055, "push_angle_deg": 330.0},
+    {"lift_back": 0.075, "finger_push_reach": 0.05},
+    {"lift_back": 0.055, "push_detours": True},
+    {"lift_back": 0.055, "push_angle_deg": 120.0},
+    {"lift_back": 0.065, "push_angle_deg": 0.0},
+    {"lift_back": 0.055, "sweep_overshoot": 0.06},
 )
 
 
@@ -653,11 +671,15 @@ class PushAndGraspExpert(TensorDictModuleBase):
         whole = r["grasped"] or r["steps"] >= self._episode_limit() - len(self._task.executed_actions)
         return whole and r["rigid"] == 0 and r["severe"] == 0 and r["entrapment"] <= self._base_cfg.lookahead_enough
 
+    def variants(self) -> tuple[dict, ...]:
+        """The plans the lookahead rehearses, in order: LOOKAHEAD_VARIANTS, then NEAR_FRUIT_VARIANTS if asked for."""
+        return LOOKAHEAD_VARIANTS + (NEAR_FRUIT_VARIANTS if self._base_cfg.near_fruit_sweeps else ())
+
     def _search_variants(self, best: dict | None, log: list[dict]) -> dict:
-        """Rehearse LOOKAHEAD_VARIANTS in order against ``best`` (a rehearsal to beat, or None), appending each outcome
+        """Rehearse :meth:`variants` in order against ``best`` (a rehearsal to beat, or None), appending each outcome
         to ``log``; a variant replaces the best only when strictly better (the earlier one, the rule first, wins a
         tie), and the search stops once the best is good enough (:meth:`_good_enough`). Returns the best."""
-        for overrides in LOOKAHEAD_VARIANTS:
+        for overrides in self.variants():
             r = self.rehearse(overrides, worst=None if best is None else self._rehearsal_cost(best))
             log.append(r)
             if not r["pruned"] and (best is None or self._rehearsal_cost(r) < self._rehearsal_cost(best)):
@@ -667,7 +689,7 @@ class PushAndGraspExpert(TensorDictModuleBase):
         return best
 
     def choose_variant(self) -> dict:
-        """Rehearse LOOKAHEAD_VARIANTS in order, stopping at the first good enough one (a grasp, or an episode limit
+        """Rehearse :meth:`variants` in order, stopping at the first good enough one (a grasp, or an episode limit
         too short for one; no rigid contact, no severe entrapment, at most ``lookahead_enough`` trapped steps), and
         adopt the best for this episode; returns its overrides."""
         self.rehearsals = []

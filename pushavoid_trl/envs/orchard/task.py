@@ -591,6 +591,16 @@ class HarvestTask(composer.Task):
         other = np.where(g[:, 0] == self._fruit_id, g[:, 1], g[:, 0])[fr]
         return int(np.isin(self._finger_ids, other).sum())
 
+    def robot_fruit_contact(self, physics) -> bool:
+        """Any robot geom (arm link, finger, palm) touching the fruit now: a diagnostic of how a policy approaches
+        (``benchmarks/expert_success.py`` counts it before the final approach); no metric reads it."""
+        d = physics.data
+        if not d.ncon:
+            return False
+        g = d.contact.geom[: d.ncon]
+        return bool(((g[:, 0] == self._fruit_id) & self._robot_mask[g[:, 1]]
+                     | (g[:, 1] == self._fruit_id) & self._robot_mask[g[:, 0]]).any())
+
     def _stem_force(self, physics) -> float:
         d = physics.data
         rows = (d.efc_type == int(mujoco.mjtConstraint.mjCNSTR_EQUALITY)) & (d.efc_id == self._stem_id)
