@@ -16,7 +16,8 @@ import pytest
 import torch
 
 from pushavoid_trl.envs import make_orchard_env
-from pushavoid_trl.modules.expert import LOOKAHEAD_VARIANTS, NEAR_FRUIT_VARIANTS, ExpertConfig, PushAndGraspExpert
+from pushavoid_trl.modules.expert import (LOOKAHEAD_VARIANTS, NEAR_FRUIT_RIGID_DISTANCE, NEAR_FRUIT_VARIANTS,
+                                          ExpertConfig, PushAndGraspExpert)
 
 SCENARIO, SEED = "multi_flexible", 3
 
@@ -221,16 +222,17 @@ def test_a_cage_replan_keeps_carrying_on_unless_a_fresh_plan_rehearses_strictly_
     assert len(expert.cage_rehearsals) == 1 + 3  # the search stops at a good enough one (lookahead_enough = 3)
 
 
-def test_a_sweep_nearer_the_fruit_frees_the_branch_the_rule_closes_in_with_it():
-    # hybrid seed 17, session 18's one severe episode: the rule (and every plan of session 18) closes a branch into the
-    # fingers with the fruit; the sweep 4 cm nearer the fruit (session 28) opens there and traps nothing
-    env = make_orchard_env("hybrid", seed=0, render_camera=False)
+
+def test_a_sweep_nearer_the_fruit_frees_a_branch_every_far_plan_leaves_in_the_cage():
+    # multi_flexible seed 15: the rule traps 9 steps and session 18's best plan as many; the sweep 4 cm nearer the fruit
+    # (NEAR_FRUIT_VARIANTS, session 28) opens there and traps nothing
+    env = make_orchard_env(SCENARIO, seed=0, render_camera=False)
     expert = PushAndGraspExpert(env, config=ExpertConfig(lookahead=False))
-    env.set_seed(17)
+    env.set_seed(15)
     env.reset()
-    rule, nearer = expert.rehearse({}), expert.rehearse({"lift_back": 0.055})
-    assert {"lift_back": 0.055} in NEAR_FRUIT_VARIANTS and {"lift_back": 0.055} in expert.variants()
-    assert rule["grasped"] and rule["severe"] > 0
+    rule, nearer = expert.rehearse({}), expert.rehearse(NEAR_FRUIT_VARIANTS[0])
+    assert NEAR_FRUIT_VARIANTS[0] == {"lift_back": 0.055} and NEAR_FRUIT_VARIANTS[0] in expert.variants()
+    assert rule["grasped"] and rule["entrapment"] == 9
     assert nearer["grasped"] and nearer["entrapment"] == 0 and nearer["severe"] == 0 and nearer["rigid"] == 0
 
 
@@ -250,13 +252,19 @@ def _fruit_contact_before_the_final_approach(config: ExpertConfig, scenario: str
 
 
 def test_the_nearer_sweep_presses_on_the_fruit_before_the_final_approach_and_the_rule_does_not():
-    rule = _fruit_contact_before_the_final_approach(ExpertConfig(lookahead=False), "hybrid", 19)
-    nearer = _fruit_contact_before_the_final_approach(ExpertConfig(lookahead=False, lift_back=0.055), "hybrid", 19)
+    rule = _fruit_contact_before_the_final_approach(ExpertConfig(lookahead=False), SCENARIO, 15)
+    nearer = _fruit_contact_before_the_final_approach(ExpertConfig(lookahead=False, lift_back=0.055), SCENARIO, 15)
     assert rule == 0 and nearer > 0
 
 
-def test_near_fruit_sweeps_off_rehearses_session_18s_plans_only():
-    expert = PushAndGraspExpert(make_orchard_env(SCENARIO, seed=0, render_camera=False),
-                                config=ExpertConfig.from_mapping({"near_fruit_sweeps": False}))
+def test_near_fruit_sweeps_are_rehearsed_only_where_asked_and_no_rigid_branch_is_near_the_fruit():
+    env = make_orchard_env(SCENARIO, seed=0, render_camera=False)
+    off = PushAndGraspExpert(env, config=ExpertConfig.from_mapping({"near_fruit_sweeps": False}))
+    assert off.variants() == LOOKAHEAD_VARIANTS
+    assert PushAndGraspExpert(env).variants() == LOOKAHEAD_VARIANTS + NEAR_FRUIT_VARIANTS
+    hybrid = make_orchard_env("hybrid", seed=0, render_camera=False)
+    expert = PushAndGraspExpert(hybrid)
+    hybrid.set_seed(0)
+    hybrid.reset()
+    assert expert.rigid_distance_to_fruit() < NEAR_FRUIT_RIGID_DISTANCE  # hybrid's rigid branch beside the fruit
     assert expert.variants() == LOOKAHEAD_VARIANTS
-    assert PushAndGraspExpert(expert.env).variants() == LOOKAHEAD_VARIANTS + NEAR_FRUIT_VARIANTS

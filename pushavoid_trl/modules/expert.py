@@ -127,8 +127,9 @@ class ExpertConfig:
     lookahead_steps: int = 60  # a rehearsal runs until this many steps after the grasp (the fruit carried off)
     lookahead_enough: int = 3  # a rehearsal with a grasp, no harmful collision and at most this many trapped steps
                                # ends the search (issue 10's target per episode)
-    near_fruit_sweeps: bool = True  # with lookahead: also rehearse NEAR_FRUIT_VARIANTS (session 28), after the others;
-                                    # they trap less and press the closed bundle on the fruit; False: session 18's 14
+    near_fruit_sweeps: bool = True  # with lookahead: also rehearse NEAR_FRUIT_VARIANTS (session 28), after the others,
+                                    # where no rigid branch is near the fruit; they trap less and press the closed
+                                    # bundle on the fruit; False: session 18's 14 plans everywhere
     replan_on_cage: bool = False  # with lookahead: the first time a branch is in the finger cage, rehearse carrying on
                                   # against every variant planned afresh from there (replay_history), keep the better
                                   # (carrying on wins a tie); not in the paper
@@ -168,7 +169,10 @@ class ExpertConfig:
 # gap (the entrapment left was the opening and the straight-in). The price: the closed bundle presses on the fruit,
 # still on its stem, as it rises there (up to ~16 mm; benchmarks/expert_success.py counts it; docs/expert.md "Session
 # 28"). Chosen greedily from a scan of 40 such plans on the 25 multi_flexible and hybrid scenes of seeds 0-19 that
-# trapped more than 3 steps (multi_flexible seeds 1 and 15: 10 and 9 -> 0; hybrid seed 17, the one severe: 32 -> 0).
+# trapped more than 3 steps (multi_flexible seeds 1 and 15: 10 and 9 -> 0). They are not rehearsed where a rigid
+# branch passes within NEAR_FRUIT_RIGID_DISTANCE of the fruit (hybrid's, 8-14 cm from it): there the shield, which
+# a rehearsal on the bare copy does not have, blocked four of them through the full pipeline, and the re-plans
+# trapped 20-157 steps (hybrid seeds 4, 14, 15, 17; a 2.5 cm rigid margin instead made seed 0 trap 462).
 LOOKAHEAD_VARIANTS: tuple[dict, ...] = (
     {},
     {"finger_push_reach": 0.05},
@@ -194,6 +198,7 @@ NEAR_FRUIT_VARIANTS: tuple[dict, ...] = (
     {"lift_back": 0.065, "push_angle_deg": 0.0},
     {"lift_back": 0.055, "sweep_overshoot": 0.06},
 )
+NEAR_FRUIT_RIGID_DISTANCE = 0.15  # m: near-fruit plans only where no rigid branch's surface is this near the fruit centre
 
 
 # What an expert's plan and progress through it consist of (plan, act): copied onto a clone on the rehearsal copy
@@ -672,8 +677,23 @@ class PushAndGraspExpert(TensorDictModuleBase):
         return whole and r["rigid"] == 0 and r["severe"] == 0 and r["entrapment"] <= self._base_cfg.lookahead_enough
 
     def variants(self) -> tuple[dict, ...]:
-        """The plans the lookahead rehearses, in order: LOOKAHEAD_VARIANTS, then NEAR_FRUIT_VARIANTS if asked for."""
-        return LOOKAHEAD_VARIANTS + (NEAR_FRUIT_VARIANTS if self._base_cfg.near_fruit_sweeps else ())
+        """The plans the lookahead rehearses, in order: LOOKAHEAD_VARIANTS, then NEAR_FRUIT_VARIANTS if asked for and
+        no rigid branch of the scene passes within NEAR_FRUIT_RIGID_DISTANCE of the fruit."""
+        near = self._base_cfg.near_fruit_sweeps and self.rigid_distance_to_fruit() >= NEAR_FRUIT_RIGID_DISTANCE
+        return LOOKAHEAD_VARIANTS + (NEAR_FRUIT_VARIANTS if near else ())
+
+    def rigid_distance_to_fruit(self) -> float:
+        """Distance (m) from the fruit's centre to the nearest rigid branch's surface in this episode's scene (inf
+        without one or before the first reset); the trunks are not counted."""
+        scene = self._task.scene
+        if scene is None or not scene.rigid:
+            return math.inf
+        out = math.inf
+        for r in scene.rigid:
+            a, b = np.asarray(r.start, float), np.asarray(r.end, float)
+            t = float(np.clip((scene.fruit - a) @ (b - a) / max(float((b - a) @ (b - a)), 1e-12), 0.0, 1.0))
+            out = min(out, float(np.linalg.norm(a + t * (b - a) - scene.fruit)) - float(r.radius))
+        return out
 
     def _search_variants(self, best: dict | None, log: list[dict]) -> dict:
         """Rehearse :meth:`variants` in order against ``best`` (a rehearsal to beat, or None), appending each outcome
