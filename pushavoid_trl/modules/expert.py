@@ -45,10 +45,10 @@ and ``z``):
    (``LOOKAHEAD_VARIANTS``: other push directions, a wider branch reach, a higher sweep, pushing or sideways-shifted
    detours; then ``NEAR_FRUIT_VARIANTS``, the sweep nearer the fruit) on a camera-less copy of the env brought to
    the env's current state (``replay_history``: the episode's scene, ``HarvestTask.replay_scene``, then the
-   primitives executed so far), each until ``lookahead_steps`` after the grasp, and keeps the one with a grasp, no rigid contact, the fewest severe and then the fewest trapped steps.
-   On the bare env a rehearsal is the episode itself, step for step; through the shield and perception it is a
-   forecast. A privileged demonstrator may plan with the simulator it reads anyway; the learner never sees the
-   rehearsals.
+   primitives executed so far), each until ``lookahead_steps`` after the grasp, and keeps the one with a grasp, no
+   rigid contact, the fewest severe and then the fewest trapped steps. On the bare env a rehearsal is the episode
+   itself, step for step; through the shield and perception it is a forecast. A privileged demonstrator may plan
+   with the simulator it reads anyway; the learner never sees the rehearsals.
 
 Waypoints are connected by 0.01 m Cartesian primitives (the env's differential IK executes them): each
 step takes the primitive that best reduces the error to the current waypoint. The expert writes both forms
@@ -198,7 +198,7 @@ NEAR_FRUIT_VARIANTS: tuple[dict, ...] = (
     {"lift_back": 0.065, "push_angle_deg": 0.0},
     {"lift_back": 0.055, "sweep_overshoot": 0.06},
 )
-NEAR_FRUIT_RIGID_DISTANCE = 0.15  # m: near-fruit plans only where no rigid branch's surface is this near the fruit centre
+NEAR_FRUIT_RIGID_DISTANCE = 0.15  # m: no near-fruit plan where a rigid branch's surface is nearer the fruit's centre
 
 
 # What an expert's plan and progress through it consist of (plan, act): copied onto a clone on the rehearsal copy

@@ -11,7 +11,7 @@ bit-identical to composer's (``tests/test_fast_substep.py``).
 Where every enabled observable is plain (one-entry buffer, no delay, no aggregator, updated every substep, the
 singleton buffer dimension stripped), that read calls the observables directly (``_read_plain_observation``):
 composer's updater would keep exactly the last substep's value, ``np.array(value)``, and its schedule, deque and
-buffer bookkeeping cost ~0.25 ms a control step here, about a quarter of the physics itself (2-core AMD EPYC).
+buffer bookkeeping cost about 4% of a base env step (~0.1 ms; ``benchmarks/observation_read.py``, 2-core AMD EPYC).
 
 The shortcut holds only when nothing else needs the substeps: no ``before_substep`` hook anywhere, no entity or
 extra ``after_substep`` hook, a non-RK4 integrator, and no observable scheduled before the control step's last
