@@ -688,12 +688,10 @@ class PushAndGraspExpert(TensorDictModuleBase):
         scene = self._task.scene
         if scene is None or not scene.rigid:
             return math.inf
-        out = math.inf
-        for r in scene.rigid:
-            a, b = np.asarray(r.start, float), np.asarray(r.end, float)
-            t = float(np.clip((scene.fruit - a) @ (b - a) / max(float((b - a) @ (b - a)), 1e-12), 0.0, 1.0))
-            out = min(out, float(np.linalg.norm(a + t * (b - a) - scene.fruit)) - float(r.radius))
-        return out
+        starts, ends = (np.array([getattr(r, k) for r in scene.rigid], float) for k in ("start", "end"))
+        fruit = np.asarray(scene.fruit, float)[None]
+        _, _, axis_dist = closest_segment_points(fruit, fruit, starts, ends)  # a point is a zero-length segment
+        return float((axis_dist - np.array([r.radius for r in scene.rigid])).min())
 
     def _search_variants(self, best: dict | None, log: list[dict]) -> dict:
         """Rehearse :meth:`variants` in order against ``best`` (a rehearsal to beat, or None), appending each outcome

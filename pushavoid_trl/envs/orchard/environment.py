@@ -83,7 +83,7 @@ class FastSubstepEnvironment(composer.Environment):
             mujoco.mj_step1(model, data)
             after_substep(proxy, rs)
         if plain:
-            return self._finish_step(read=self._read_plain_observation)
+            return self._finish_step(direct_read=True)
         # the substeps composer's loop would have counted (each of its updater passes adds one)
         updater._step_counter += self._n_sub_steps - 1
         return self._finish_step()
@@ -109,14 +109,14 @@ class FastSubstepEnvironment(composer.Environment):
             return self._finish_step(divergent=True)
         return self._finish_step()
 
-    def _finish_step(self, divergent: bool = False, read=None) -> dm_env.TimeStep:
+    def _finish_step(self, divergent: bool = False, direct_read: bool = False) -> dm_env.TimeStep:
         """Composer's end of a control step: after_step, the observation, reward, discount and termination.
-        ``read``: the observation's direct read (plain observables); None: composer's updater."""
+        ``direct_read``: the observation from ``_read_plain_observation`` instead of composer's updater."""
         self._hooks.after_step(self._physics_proxy, self._random_state)
-        if read is None:
-            self._observation_updater.update()
+        if direct_read:
+            obs = self._read_plain_observation()  # where composer's updater pass takes it: before the reward
         else:
-            obs = read()  # where composer's updater pass would take it: before the reward and termination
+            self._observation_updater.update()
         if divergent:
             reward, discount, terminating = 0.0, 0.0, True
         else:
@@ -124,7 +124,7 @@ class FastSubstepEnvironment(composer.Environment):
             discount = self._task.get_discount(self._physics_proxy)
             terminating = (self._task.should_terminate_episode(self._physics_proxy)
                            or self._physics.time() >= self._time_limit)
-        if read is None:
+        if not direct_read:
             obs = self._observation_updater.get_observation()
         if not terminating:
             return dm_env.TimeStep(dm_env.StepType.MID, reward, discount, obs)

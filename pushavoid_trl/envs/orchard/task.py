@@ -582,24 +582,22 @@ class HarvestTask(composer.Task):
         rel = p - BIN_POS
         return bool(abs(rel[0]) < self.bin.half[0] and abs(rel[1]) < self.bin.half[1] and 0.0 < rel[2] < 0.8)
 
-    def _fingers_on_fruit(self, physics) -> int:
+    def _geoms_on_fruit(self, physics) -> np.ndarray:
+        """Ids of the geoms in contact with the fruit now."""
         d = physics.data
         if not d.ncon:
-            return 0
+            return np.zeros(0, dtype=int)
         g = d.contact.geom[: d.ncon]
         fr = (g[:, 0] == self._fruit_id) | (g[:, 1] == self._fruit_id)
-        other = np.where(g[:, 0] == self._fruit_id, g[:, 1], g[:, 0])[fr]
-        return int(np.isin(self._finger_ids, other).sum())
+        return np.where(g[:, 0] == self._fruit_id, g[:, 1], g[:, 0])[fr]
+
+    def _fingers_on_fruit(self, physics) -> int:
+        return int(np.isin(self._finger_ids, self._geoms_on_fruit(physics)).sum())
 
     def robot_fruit_contact(self, physics) -> bool:
         """Any robot geom (arm link, finger, palm) touching the fruit now: a diagnostic of how a policy approaches
         (``benchmarks/expert_success.py`` counts it before the final approach); no metric reads it."""
-        d = physics.data
-        if not d.ncon:
-            return False
-        g = d.contact.geom[: d.ncon]
-        return bool(((g[:, 0] == self._fruit_id) & self._robot_mask[g[:, 1]]
-                     | (g[:, 1] == self._fruit_id) & self._robot_mask[g[:, 0]]).any())
+        return bool(self._robot_mask[self._geoms_on_fruit(physics)].any())
 
     def _stem_force(self, physics) -> float:
         d = physics.data
