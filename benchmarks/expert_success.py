@@ -24,23 +24,18 @@ import numpy as np
 import torch
 
 import pushavoid_trl
-from pushavoid_trl.envs import make_orchard_env
+from pushavoid_trl.envs import make_orchard_env, orchard_base
 from pushavoid_trl.envs.orchard.scenarios import SCENARIOS
 from pushavoid_trl.evaluation.seeding import seed_pipeline
 from pushavoid_trl.modules.expert import ExpertConfig, PushAndGraspExpert
 from pushavoid_trl.modules.pilot import ScriptedPilot
 
 
-def _orchard(env):
-    """The raw ``OrchardEnv`` under a pipeline (or the env itself)."""
-    return getattr(env, "base_env", env)
-
-
 def run_episode(env, policy, seed: int, max_steps: int = 600) -> dict:
     seed_pipeline(env, seed)
     td = env.reset()
     steps = ent = sev = rig = 0
-    orchard = _orchard(env)
+    orchard = orchard_base(env)
     fruit_body = orchard.physics.bind(orchard.task.fruit.body)
     hung_at = np.array(fruit_body.xpos)
     touch, shift = 0, 0.0

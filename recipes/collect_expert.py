@@ -83,7 +83,7 @@ from tqdm.auto import tqdm
 
 import pushavoid_trl
 from pushavoid_trl.algorithms.ae_td3 import DEMO_CAMERA_FILE, check_demo_camera, demo_camera_pitch
-from pushavoid_trl.envs import make_orchard_env
+from pushavoid_trl.envs import make_orchard_env, orchard_base
 from pushavoid_trl.envs.orchard.entities import check_camera_pitch, same_camera_pitch
 from pushavoid_trl.envs.orchard.scenarios import MIXTURES, SCENARIOS
 from pushavoid_trl.evaluation.methods import checkpoint_env_options, load_actor
@@ -284,8 +284,7 @@ def _seed_episode(env, seed: int) -> None:
     """Seed one unbatched env for an episode as :func:`~pushavoid_trl.evaluation.seeding.seed_slot` seeds a
     batched slot: the next reset draws seed ``seed``'s scene, and the k-th seeded transform gets ``seed + k``
     (detector noise, map subsampling), so a collection does not depend on the episodes before it."""
-    base = env.base_env if isinstance(env, TransformedEnv) else env
-    base.seed_scene(seed)
+    orchard_base(env).seed_scene(seed)
     if isinstance(env, TransformedEnv):
         seed_pipeline(env, seed, scene=False)
 

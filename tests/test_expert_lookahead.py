@@ -14,10 +14,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from torchrl.envs import TransformedEnv
 
 from pushavoid_trl.envs import make_orchard_env
 from pushavoid_trl.modules.expert import (LOOKAHEAD_VARIANTS, NEAR_FRUIT_RIGID_DISTANCE, NEAR_FRUIT_VARIANTS,
                                           ExpertConfig, PushAndGraspExpert)
+from pushavoid_trl.transforms.orchard_shield import make_orchard_shield
 
 SCENARIO, SEED = "multi_flexible", 3
 
@@ -257,14 +259,17 @@ def test_the_nearer_sweep_presses_on_the_fruit_before_the_final_approach_and_the
     assert rule == 0 and nearer > 0
 
 
-def test_near_fruit_sweeps_are_rehearsed_only_where_asked_and_no_rigid_branch_is_near_the_fruit():
+def test_near_fruit_sweeps_are_rehearsed_where_asked_except_beside_a_rigid_branch_through_an_unforecast_shield():
     env = make_orchard_env(SCENARIO, seed=0, render_camera=False)
     off = PushAndGraspExpert(env, config=ExpertConfig.from_mapping({"near_fruit_sweeps": False}))
     assert off.variants() == LOOKAHEAD_VARIANTS
     assert PushAndGraspExpert(env).variants() == LOOKAHEAD_VARIANTS + NEAR_FRUIT_VARIANTS
     hybrid = make_orchard_env("hybrid", seed=0, render_camera=False)
-    expert = PushAndGraspExpert(hybrid)
     hybrid.set_seed(0)
     hybrid.reset()
-    assert expert.rigid_distance_to_fruit() < NEAR_FRUIT_RIGID_DISTANCE  # hybrid's rigid branch beside the fruit
-    assert expert.variants() == LOOKAHEAD_VARIANTS
+    bare = PushAndGraspExpert(hybrid)
+    assert bare.rigid_distance_to_fruit() < NEAR_FRUIT_RIGID_DISTANCE  # hybrid's rigid branch beside the fruit
+    assert bare.variants() == LOOKAHEAD_VARIANTS + NEAR_FRUIT_VARIANTS  # no shield: the rehearsal is exact
+    blind = PushAndGraspExpert(TransformedEnv(hybrid, make_orchard_shield()),
+                               config=ExpertConfig(shield_forecast=False))
+    assert blind.shielded and blind.variants() == LOOKAHEAD_VARIANTS  # session 28: the shield blocked them there

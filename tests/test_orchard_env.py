@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 import torch
 from tensordict import TensorDict
-from torchrl.envs import ParallelEnv
+from torchrl.envs import ParallelEnv, RewardSum, StepCounter, TransformedEnv
 from torchrl.envs.utils import check_env_specs
 
-from pushavoid_trl.envs import make_orchard_env
+from pushavoid_trl.envs import make_orchard_env, orchard_base
 from pushavoid_trl.envs.orchard import scenarios as sc
 from pushavoid_trl.envs.orchard.task import APPROACH, GRASPING, PLACING, RewardConfig
 from pushavoid_trl.kinematics import PRIMITIVE_DIRECTIONS, ArmKinematics
@@ -30,6 +30,12 @@ def _step(env, a: int):
 
 def test_check_env_specs_passes(env):
     check_env_specs(env)
+
+
+def test_orchard_base_finds_the_orchard_env_under_every_transform_layer(env):
+    wrapped = TransformedEnv(TransformedEnv(env, StepCounter()), RewardSum())
+    assert orchard_base(wrapped) is env
+    assert orchard_base(env) is env
 
 
 def test_parallel_env_of_two_passes_check_env_specs():

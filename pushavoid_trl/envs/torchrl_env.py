@@ -11,7 +11,7 @@ import torch
 from dm_control import composer
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Categorical, Composite, Unbounded
-from torchrl.envs import EnvBase
+from torchrl.envs import EnvBase, TransformedEnv
 from torchrl.envs.libs.dm_control import DMControlWrapper
 
 from pushavoid_trl.envs.orchard.entities import make_entities
@@ -102,6 +102,15 @@ class OrchardEnv(DMControlWrapper):
     @property
     def geom_classes(self) -> torch.Tensor:
         return torch.as_tensor(self.task.geom_classes)
+
+
+def orchard_base(env: EnvBase) -> EnvBase:
+    """The env under every ``TransformedEnv`` layer of ``env`` (``env`` itself when it has none): the
+    :class:`OrchardEnv` or :class:`BatchedOrchardEnv` whose task, physics and scene seeding privileged readers
+    (the expert, the shield, diagnostics, seeding) use."""
+    while isinstance(env, TransformedEnv):
+        env = env.base_env
+    return env
 
 
 CAMERA_OPTIONS = ("camera_width", "camera_height", "camera_backend", "camera_pitch_deg")  # make_entities' keywords

@@ -10,13 +10,14 @@ from typing import Any
 
 from omegaconf import OmegaConf
 from tensordict.nn import TensorDictModuleBase
-from torchrl.envs import EnvBase, TransformedEnv
+from torchrl.envs import EnvBase
 
 from pushavoid_trl.algorithms import ALGORITHMS, LEARNED, get_algorithm
 from pushavoid_trl.algorithms.td3 import cage_sensor as actor_cage_sensor
 from pushavoid_trl.algorithms.td3 import primitive_history_length
 from pushavoid_trl.checkpoint import load_actor_file
 from pushavoid_trl.envs.orchard.entities import same_camera_pitch
+from pushavoid_trl.envs.torchrl_env import orchard_base
 from pushavoid_trl.transforms.cage_sensor import CAGE_SENSOR_KEY, cage_sensor_option
 from pushavoid_trl.transforms.previous_primitive import PRIMITIVE_HISTORY_KEY
 
@@ -89,7 +90,7 @@ def _rrt_connect_policy(env: EnvBase, seed: int, method: str = "rrt_connect",
 
     true_fruit = None
     if cfg.goal_source == "simulator":
-        task = env.base_env.task if hasattr(env, "base_env") else env.task
+        task = orchard_base(env).task
         true_fruit = lambda: np.asarray(task.scene.fruit, float)  # noqa: E731  (diagnostic only)
     return GraspRRTPolicy(rrt, lambda q: kin.ee_pose(q)[..., :3, 3], ik, BIN_POS + np.array([0.0, 0.0, 0.6]),
                           config=cfg, seed=seed, output=METHOD_ENV[method]["action"], fruit_class=FRUIT,
@@ -131,8 +132,7 @@ def checkpoint_env_options(checkpoint: str | Path | None) -> dict[str, Any]:
 
 def env_camera_pitch(env: EnvBase) -> float | None:
     """The pitch of the orchard camera under ``env``'s transforms (``None`` for an env that is not the orchard)."""
-    base = env.base_env if isinstance(env, TransformedEnv) else env
-    task = getattr(base, "task", None)
+    task = getattr(orchard_base(env), "task", None)
     camera = getattr(task, "camera", None)
     return getattr(camera, "pitch_deg", None)
 

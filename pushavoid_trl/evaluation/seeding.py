@@ -15,6 +15,8 @@ from collections.abc import Iterator
 from torchrl.envs import EnvBase, Transform, TransformedEnv
 from torchrl.envs.transforms import Compose
 
+from pushavoid_trl.envs.torchrl_env import orchard_base
+
 
 def _transforms(t: Transform | None) -> Iterator[Transform]:
     if t is None:
@@ -63,7 +65,7 @@ def seed_slot(env, i: int, seed: int) -> None:
     away, so the partial reset that follows would draw a second scene, not the trial's."""
     if isinstance(seed, bool) or not isinstance(seed, int):
         raise TypeError(f"seed must be an int, got {seed!r}")
-    env.base_env.seed_scene(i, seed)
+    orchard_base(env).seed_scene(i, seed)
     for k, c in enumerate(seeded_components(env)):
         gens = getattr(c, "generators", None)
         if gens is None:

@@ -30,6 +30,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from pushavoid_trl.envs.torchrl_env import orchard_base
 from pushavoid_trl.evaluation.figures import colorize_depth, render_gaussian_obs, video_extension
 
 __all__ = [
@@ -190,9 +191,7 @@ class ThirdPersonCamera:
     _warned: set[str] = set()
 
     def __init__(self, env, width: int = 320, height: int = 240, warn: bool = True):
-        base = env
-        while hasattr(base, "base_env") and base.base_env is not base:
-            base = base.base_env
+        base = orchard_base(env)
         self.base = base  # physics is looked up per frame: composer hands out a weak proxy renewed at reset
         self.task = getattr(base, "task", None)
         self.width, self.height, self.warn = int(width), int(height), warn

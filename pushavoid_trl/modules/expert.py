@@ -74,7 +74,10 @@ from dm_control import composer
 from pushavoid_trl.conventions.gripper import CLOSED_CLOSURE, FINGER_ANGLES, OPEN_CLOSURE, PALM_RADIUS
 from pushavoid_trl.envs.orchard import scenarios as sc
 from pushavoid_trl.envs.orchard.task import BIN_POS, GRASPING, PLACING
+from pushavoid_trl.envs.torchrl_env import MAX_STEPS, BatchedOrchardEnv, make_orchard_env, orchard_base
+from pushavoid_trl.geometry import closest_segment_points
 from pushavoid_trl.kinematics import CLOSE, OPEN, PRIMITIVE_DIRECTIONS, STEP, ArmKinematics
+from pushavoid_trl.modules.shield_forecast import ShieldForecast
 
 PAPER_PREGRASP_OFFSET = (0.45, 0.4)  # (back along the approach axis, below), paper section 2.4, metres
 REPLAY_TOLERANCE = 1e-9  # the largest qpos/qvel difference a replayed rehearsal copy may show (replay_history)
@@ -130,6 +133,13 @@ class ExpertConfig:
     near_fruit_sweeps: bool = True  # with lookahead: also rehearse NEAR_FRUIT_VARIANTS (session 28), after the others,
                                     # where no rigid branch is near the fruit; they trap less and press the closed
                                     # bundle on the fruit; False: session 18's 14 plans everywhere
+    shield_forecast: bool = False  # with lookahead, driving a pipeline with its shield on, in a scene with a rigid
+                                   # branch within NEAR_FRUIT_RIGID_DISTANCE of the fruit: every rehearsal runs
+                                   # through a forecast of that shield (ShieldForecast: the rigid capsules and the
+                                   # perceived map's rigid obstacles), the near-fruit plans included; not in the
+                                   # paper (session 29: hybrid through the full pipeline 9.0 -> 4.05 trapped steps, but
+                                   # rigid contact in 2 of 60 episodes and ~3x the wall time; docs/expert.md); False:
+                                   # through a shield, no near-fruit plan beside a rigid branch (session 28)
     replan_on_cage: bool = False  # with lookahead: the first time a branch is in the finger cage, rehearse carrying on
                                   # against every variant planned afresh from there (replay_history), keep the better
                                   # (carrying on wins a tie); not in the paper
@@ -169,10 +179,13 @@ class ExpertConfig:
 # gap (the entrapment left was the opening and the straight-in). The price: the closed bundle presses on the fruit,
 # still on its stem, as it rises there (up to ~16 mm; benchmarks/expert_success.py counts it; docs/expert.md "Session
 # 28"). Chosen greedily from a scan of 40 such plans on the 25 multi_flexible and hybrid scenes of seeds 0-19 that
-# trapped more than 3 steps (multi_flexible seeds 1 and 15: 10 and 9 -> 0). They are not rehearsed where a rigid
-# branch passes within NEAR_FRUIT_RIGID_DISTANCE of the fruit (hybrid's, 8-14 cm from it): there the shield, which
-# a rehearsal on the bare copy does not have, blocked four of them through the full pipeline, and the re-plans
-# trapped 20-157 steps (hybrid seeds 4, 14, 15, 17; a 2.5 cm rigid margin instead made seed 0 trap 462).
+# trapped more than 3 steps (multi_flexible seeds 1 and 15: 10 and 9 -> 0). Through a shield they are not rehearsed
+# where a rigid branch passes within NEAR_FRUIT_RIGID_DISTANCE of the fruit (hybrid's, 8-14 cm from it): there the
+# shield, which a rehearsal on the bare copy does not have, blocked four of them through the full pipeline, and the
+# re-plans trapped 20-157 steps (hybrid seeds 4, 14, 15, 17; a 2.5 cm rigid margin instead made seed 0 trap 462).
+# The bare env has no shield, so since session 29 they are rehearsed beside rigid branches there; through a shield,
+# ExpertConfig.shield_forecast (session 29, off by default) rehearses them there, with every other plan, through a
+# forecast of that shield (pushavoid_trl.modules.shield_forecast).
 LOOKAHEAD_VARIANTS: tuple[dict, ...] = (
     {},
     {"finger_push_reach": 0.05},
@@ -198,7 +211,8 @@ NEAR_FRUIT_VARIANTS: tuple[dict, ...] = (
     {"lift_back": 0.065, "push_angle_deg": 0.0},
     {"lift_back": 0.055, "sweep_overshoot": 0.06},
 )
-NEAR_FRUIT_RIGID_DISTANCE = 0.15  # m: no near-fruit plan where a rigid branch's surface is nearer the fruit's centre
+NEAR_FRUIT_RIGID_DISTANCE = 0.15  # m: through an unforecast shield, no near-fruit plan where a rigid branch's surface is
+                                  # nearer the fruit's centre
 
 
 # What an expert's plan and progress through it consist of (plan, act): copied onto a clone on the rehearsal copy
@@ -275,26 +289,6 @@ def finger_push_direction(directions: np.ndarray, fruit: np.ndarray,
     return cross_section_direction(angle, lat, z), angle
 
 
-def closest_segment_points(p0, p1, q0, q1):
-    """Closest points between segments p0p1 and q0q1 (broadcast over leading dims): returns (s, t, dist)."""
-    d1, d2, r = p1 - p0, q1 - q0, p0 - q0
-    a = (d1 * d1).sum(-1)
-    e = (d2 * d2).sum(-1)
-    f = (d2 * r).sum(-1)
-    c = (d1 * r).sum(-1)
-    b = (d1 * d2).sum(-1)
-    denom = a * e - b * b
-    eps = 1e-12
-    s = np.where(denom > eps, np.clip((b * f - c * e) / np.maximum(denom, eps), 0.0, 1.0), 0.0)
-    t = (b * s + f) / np.maximum(e, eps)
-    s = np.where(t < 0.0, np.clip(-c / np.maximum(a, eps), 0.0, 1.0), s)
-    s = np.where(t > 1.0, np.clip((b - c) / np.maximum(a, eps), 0.0, 1.0), s)
-    t = np.clip(t, 0.0, 1.0)
-    cp = p0 + s[..., None] * d1
-    cq = q0 + t[..., None] * d2
-    return s, t, np.linalg.norm(cp - cq, axis=-1)
-
-
 def preference_vector(index: torch.Tensor, n: int = 8) -> torch.Tensor:
     """+1 for the chosen primitive, -1 elsewhere (shape (..., n), float32)."""
     return torch.nn.functional.one_hot(index.long(), n).float() * 2.0 - 1.0
@@ -349,21 +343,23 @@ class PushAndGraspExpert(TensorDictModuleBase):
         self._scene = None  # the episode's Scene object (held, so a new episode is a new object)
         self._last_phase: int | None = None  # the task phase the last action was chosen in (``stage``)
         self.plan_info: dict = {}
+        self._bind_shield(ShieldForecast.of(env))
+
+    def _bind_shield(self, forecast: ShieldForecast | None) -> None:
+        """The pipeline shield the expert drives through, as a forecast (None: the bare env, or the shield off)."""
+        #: whether a shield stands between this expert and the env
+        self.shielded = forecast is not None
+        #: the forecast the rehearsals beside rigid branches run through (None: unshielded, or shield_forecast off)
+        self.forecast = forecast if self._base_cfg.shield_forecast else None
 
     # ------------------------------------------------------------------------------ privileged geometry
     @property
     def _task(self):
-        env = self.env
-        while not hasattr(env, "task") and hasattr(env, "base_env"):
-            env = env.base_env
-        return env.task
+        return orchard_base(self.env).task
 
     @property
     def _physics(self):
-        env = self.env
-        while not hasattr(env, "physics") and hasattr(env, "base_env"):
-            env = env.base_env
-        return env.physics
+        return orchard_base(self.env).physics
 
     def branch_skeletons(self) -> list[np.ndarray]:
         """Live skeleton of each active flexible branch: (7, 3) polyline of its capsule axes."""
@@ -574,8 +570,6 @@ class PushAndGraspExpert(TensorDictModuleBase):
     def _rehearsal(self):
         """The camera-less composer env, with this env's task settings, that the lookahead rehearses on."""
         if self._rehearsal_env is None:
-            from pushavoid_trl.envs.torchrl_env import make_orchard_env  # the env module imports the task, not this
-
             task = self._task
             self._rehearsal_env = make_orchard_env(
                 task.scenario, max_steps=self._episode_limit(), render_camera=False,
@@ -588,13 +582,9 @@ class PushAndGraspExpert(TensorDictModuleBase):
 
     def _episode_limit(self) -> int:
         """The real episode's step limit (its composer env's time limit): no rehearsal need look further."""
-        from pushavoid_trl.envs.torchrl_env import MAX_STEPS
-
-        env = self.env
-        while not isinstance(env, composer.Environment):
-            env = getattr(env, "_env", None) or getattr(env, "base_env", None)
-            if env is None:  # not an orchard env underneath: the orchard's default
-                return MAX_STEPS
+        env = getattr(orchard_base(self.env), "_env", None)  # an OrchardEnv's composer env
+        if not isinstance(env, composer.Environment):  # not an orchard env underneath: the orchard's default
+            return MAX_STEPS
         limit = env._time_limit  # composer keeps it private; make_orchard_env sets (max_steps - 0.5) control steps
         return max(1, round(limit / env.task.control_timestep + 0.5)) if math.isfinite(limit) else MAX_STEPS
 
@@ -625,11 +615,13 @@ class PushAndGraspExpert(TensorDictModuleBase):
         learner left at a hand-over) until ``lookahead_steps`` after the grasp: whether it grasped, and its
         entrapment, severe-entrapment and rigid-contact steps from here on. A rehearsal is a forecast, exact for the
         bare env, approximate where a shield or perception stands between the expert and the env.
-        ``worst``: a :meth:`_rehearsal_cost` to beat; the rehearsal stops (``"pruned": True``) once it cannot."""
+        ``worst``: a :meth:`_rehearsal_cost` to beat; the rehearsal stops (``"pruned": True``) once it cannot.
+        Where :meth:`forecasts` says so, every step goes through :attr:`forecast`, the pipeline shield's choice."""
         obs = self.replay_history()
         expert = PushAndGraspExpert(self._rehearsal(), config=dataclasses.replace(self._base_cfg, lookahead=False,
                                                                                   **overrides))
-        return self._drive_rehearsal(expert, obs, {"variant": dict(overrides)}, worst)
+        return self._drive_rehearsal(expert, obs, {"variant": dict(overrides)}, worst,
+                                     self.forecast if self.forecasts(overrides) else None)
 
     def rehearse_carrying_on(self, worst: tuple | None = None) -> dict:
         """As :meth:`rehearse`, but the copy goes on with this expert's current plan and progress (a clone of its
@@ -641,15 +633,25 @@ class PushAndGraspExpert(TensorDictModuleBase):
         clone._scene = self._scene  # the very object the copy replays: a new one would read as a new episode
         return self._drive_rehearsal(clone, obs, {"variant": None}, worst)
 
-    def _drive_rehearsal(self, expert: "PushAndGraspExpert", obs: dict, out: dict, worst: tuple | None) -> dict:
-        """Step the replayed copy, from its observation ``obs``, with ``expert`` until ``lookahead_steps`` after the
-        grasp (or the episode's end, or ``worst`` beaten): the counts of :meth:`rehearse`."""
+    def _drive_rehearsal(self, expert: "PushAndGraspExpert", obs: dict, out: dict, worst: tuple | None,
+                         forecast: ShieldForecast | None = None) -> dict:
+        """Step the replayed copy, from its observation ``obs``, with ``expert`` (its choices through ``forecast``, if
+        given) until ``lookahead_steps`` after the grasp (or the episode's end, or ``worst`` beaten): the counts of
+        :meth:`rehearse`."""
         env = self._rehearsal()
         out.update({"grasped": False, "entrapment": 0, "severe": 0, "rigid": 0, "steps": 0, "pruned": False})
+        if forecast is not None:
+            forecast.begin(env.physics, env.task.geom_classes)
+            out["overridden"] = 0  # steps on which the forecast shield executed another primitive
         after_grasp = 0
         while True:
+            expert._last_err = None
             a = expert.act(obs["arm/ee_pos"].astype(np.float64), obs["info/fruit_pos"].astype(np.float64),
                            int(obs["task/phase"].reshape(())), float(obs["arm/gripper/state"].reshape(())))
+            if forecast is not None:
+                chosen = forecast(obs, a, graded_preference(a, expert._last_err if a < OPEN else None))
+                out["overridden"] += int(chosen != a)
+                a = chosen
             ts = env.step(np.array(a, dtype=np.int64))
             obs = ts.observation
             out["steps"] += 1
@@ -672,15 +674,28 @@ class PushAndGraspExpert(TensorDictModuleBase):
 
     def _good_enough(self, r: dict) -> bool:
         """A rehearsal that ends the search: a grasp, or the whole of an episode too short for one (no variant grasps
-        there either), with no rigid contact, no severe entrapment and at most ``lookahead_enough`` trapped steps."""
-        whole = r["grasped"] or r["steps"] >= self._episode_limit() - len(self._task.executed_actions)
+        there either), with no rigid contact, no severe entrapment and at most ``lookahead_enough`` trapped steps.
+        A rehearsal through the shield's forecast (``"overridden"``) needs its grasp: there the shield, not the
+        episode's length, can be what kept it from one (``rigid`` seed 14 ran 600 steps, 494 of them overridden)."""
+        whole = r["grasped"] or ("overridden" not in r
+                                 and r["steps"] >= self._episode_limit() - len(self._task.executed_actions))
         return whole and r["rigid"] == 0 and r["severe"] == 0 and r["entrapment"] <= self._base_cfg.lookahead_enough
 
     def variants(self) -> tuple[dict, ...]:
-        """The plans the lookahead rehearses, in order: LOOKAHEAD_VARIANTS, then NEAR_FRUIT_VARIANTS if asked for and
-        no rigid branch of the scene passes within NEAR_FRUIT_RIGID_DISTANCE of the fruit."""
-        near = self._base_cfg.near_fruit_sweeps and self.rigid_distance_to_fruit() >= NEAR_FRUIT_RIGID_DISTANCE
+        """The plans the lookahead rehearses, in order: LOOKAHEAD_VARIANTS, then NEAR_FRUIT_VARIANTS if asked for,
+        except through a shield that the rehearsals do not forecast (``shield_forecast`` off) in a scene with a
+        rigid branch within NEAR_FRUIT_RIGID_DISTANCE of the fruit: there the shield blocked them (session 28)."""
+        blind = self.shielded and self.forecast is None
+        near = self._base_cfg.near_fruit_sweeps and not (
+            blind and self.rigid_distance_to_fruit() < NEAR_FRUIT_RIGID_DISTANCE)
         return LOOKAHEAD_VARIANTS + (NEAR_FRUIT_VARIANTS if near else ())
+
+    def forecasts(self, overrides: dict) -> bool:
+        """Whether the rehearsal of ``overrides`` goes through the shield's forecast: in a scene with a rigid branch
+        beside the fruit, where the shield steers the expert off its bare plans (session 28: it blocked the
+        near-fruit ones). Every plan is forecast there, so that they compare on equal terms; elsewhere they rehearse
+        on the bare copy, as before, at a third of the cost."""
+        return self.forecast is not None and self.rigid_distance_to_fruit() < NEAR_FRUIT_RIGID_DISTANCE
 
     def rigid_distance_to_fruit(self) -> float:
         """Distance (m) from the fruit's centre to the nearest rigid branch's surface in this episode's scene (inf
@@ -908,6 +923,8 @@ class PushAndGraspExpert(TensorDictModuleBase):
         phase = int(td["task", "phase"].reshape(()))
         closure = float(td["gripper", "state"].reshape(()))
         self._last_err = None
+        if self.forecast is not None:
+            self.forecast.observe(td.reshape(()))  # the perceived map a rehearsal from here forecasts the shield on
         a = self.act(tcp, fruit, phase, closure)
         err = self._last_err if a < OPEN else None
         index = torch.tensor(a, dtype=torch.int64).reshape(td.batch_size)
@@ -918,11 +935,7 @@ class PushAndGraspExpert(TensorDictModuleBase):
 
 def _sub_envs(env) -> list | None:
     """The per-env orchard envs under a batched pipeline (``make_env(..., num_envs=N)``), or None."""
-    from pushavoid_trl.envs.torchrl_env import BatchedOrchardEnv
-
-    e = env
-    while not isinstance(e, BatchedOrchardEnv) and hasattr(e, "base_env"):
-        e = e.base_env
+    e = orchard_base(env)
     return list(e.envs) if isinstance(e, BatchedOrchardEnv) else None
 
 
@@ -945,6 +958,8 @@ class BatchedExpert(TensorDictModuleBase):
             raise ValueError(f"env batch size {tuple(env.batch_size)} does not match its {len(subs)} orchard envs")
         self.experts = [PushAndGraspExpert(e, action_key=action_key, pref_key=pref_key, config=config)
                         for e in subs]
+        for expert in self.experts:  # each sub-env is bare; the shield the rehearsals forecast is the batch's
+            expert._bind_shield(ShieldForecast.of(env))
         self.in_keys = list(self.experts[0].in_keys)
         self.action_key, self.pref_key = action_key, pref_key
         self.out_keys = [action_key, pref_key]
@@ -953,7 +968,9 @@ class BatchedExpert(TensorDictModuleBase):
         n = len(self.experts)
         if tuple(td.batch_size) != (n,):
             raise ValueError(f"BatchedExpert drives {n} envs; got batch size {tuple(td.batch_size)}")
-        rows = [expert(td[i].select(*self.in_keys)) for i, expert in enumerate(self.experts)]
+        rows = [expert(td[i].select(*self.in_keys, *(expert.forecast.map_keys if expert.forecast else ()),
+                                    strict=False))
+                for i, expert in enumerate(self.experts)]
         td.set(self.action_key, torch.stack([r[self.action_key] for r in rows]))
         td.set(self.pref_key, torch.stack([r[self.pref_key] for r in rows]))
         return td

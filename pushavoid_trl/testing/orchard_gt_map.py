@@ -1,22 +1,20 @@
 """A ground-truth Gaussian map of the orchard read from the physics: a stand-in for the perceived map in tests.
 
-Every rigid and flexible capsule geom of the tree is tiled along its axis by Gaussians whose k-sigma envelope is
-the capsule's own cross-section (radial sigma = R / k, axial sigma = spacing / k, so neighbours overlap).
-Written under the same keys and shapes as the project's GaussianMap (``gaussians/mean, cov, sem, opacity,
-hits, valid``), with one-hot semantics from ``env.geom_classes``: the shield can be tested on the orchard with
-perception noise off, before (or independently of) the perception stage.
+The map itself is :func:`pushavoid_trl.gaussians.ground_truth.capsule_gaussians` (every rigid and flexible
+capsule geom tiled by Gaussians whose k-sigma envelope is its cross-section), written under the project's
+GaussianMap keys (``gaussians/mean, cov, sem, opacity, hits, valid``) on every step: the shield can be tested on
+the orchard with perception noise off, before (or independently of) the perception stage.
 """
 
 from __future__ import annotations
 
-import mujoco
-import numpy as np
 import torch
 from tensordict import TensorDictBase
 from torchrl.data import Binary, Bounded, Composite, Unbounded
 from torchrl.envs.transforms import Transform
 
 from pushavoid_trl.conventions.classes import FLEXIBLE, NUM_CLASSES, RIGID
+from pushavoid_trl.gaussians.ground_truth import capsule_gaussians
 
 __all__ = ["GroundTruthGaussianMap"]
 
@@ -40,38 +38,8 @@ class GroundTruthGaussianMap(Transform):
 
     def _map(self) -> dict[str, torch.Tensor]:
         env = self.parent.base_env
-        physics, gc = env.physics, env.geom_classes.numpy()
-        model, data = physics.model, physics.data
-        means, covs, sems = [], [], []
-        for g in np.where(np.isin(gc, self.classes))[0]:  # a few dozen geoms, not Gaussians
-            if model.geom_type[g] != mujoco.mjtGeom.mjGEOM_CAPSULE:
-                continue
-            pos, rot = data.geom_xpos[g], data.geom_xmat[g].reshape(3, 3)
-            if pos[2] < -self.max_height:
-                continue
-            radius, half = model.geom_size[g][:2]
-            n = max(2, int(np.ceil(2 * (half + radius) / self.spacing)) + 1)
-            t = np.linspace(-(half + radius * 0.5), half + radius * 0.5, n)
-            means.append(pos + t[:, None] * rot[:, 2])
-            local = np.diag([(radius / self.k) ** 2, (radius / self.k) ** 2, (self.spacing / self.k) ** 2])
-            covs.append(np.broadcast_to(rot @ local @ rot.T, (n, 3, 3)))
-            sem = np.full((n, NUM_CLASSES), 0.0)
-            sem[:, gc[g]] = 1.0
-            sems.append(sem)
-        N = self.capacity
-        mean = np.zeros((N, 3))
-        cov = np.broadcast_to(np.eye(3) * 1e-6, (N, 3, 3)).copy()
-        sem = np.zeros((N, NUM_CLASSES))
-        valid = np.zeros(N, dtype=bool)
-        if means:
-            m, c, s = np.concatenate(means), np.concatenate(covs), np.concatenate(sems)
-            if len(m) > N:
-                raise ValueError(f"GroundTruthGaussianMap: {len(m)} Gaussians exceed capacity {N}")
-            mean[: len(m)], cov[: len(m)], sem[: len(m)], valid[: len(m)] = m, c, s, True
-        f = lambda x: torch.as_tensor(x, dtype=torch.float32)  # noqa: E731
-        hits = torch.as_tensor(valid.astype(np.int64) * 1000)  # ground truth: as if seen many times
-        return {"mean": f(mean), "cov": f(cov), "sem": f(sem), "opacity": f(valid), "hits": hits,
-                "valid": torch.as_tensor(valid)}
+        return capsule_gaussians(env.physics, env.geom_classes.numpy(), capacity=self.capacity, spacing=self.spacing,
+                                 k=self.k, classes=self.classes, max_height=self.max_height)
 
     def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
         for name, val in self._map().items():

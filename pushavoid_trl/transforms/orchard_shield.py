@@ -11,6 +11,7 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 
+from pushavoid_trl.envs.torchrl_env import orchard_base
 from pushavoid_trl.kinematics import CLOSE, OPEN, STEP, ArmKinematics
 from pushavoid_trl.transforms.shield import ActionShield
 
@@ -154,7 +155,7 @@ class PhysicsLookahead:
         import mujoco
 
         self._mujoco = mujoco
-        self.env = getattr(env, "base_env", env)
+        self.env = orchard_base(env)
         self.predictor = predictor
         task, physics = self.env.task, self.env.physics
         model = physics.model

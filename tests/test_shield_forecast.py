@@ -1,0 +1,120 @@
+"""The expert's forecast of the pipeline shield on its rehearsal copy (pushavoid_trl.modules.shield_forecast)."""
+from __future__ import annotations
+
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.envs import Compose, TransformedEnv
+from torchrl.envs.utils import step_mdp
+
+from pushavoid_trl.conventions.classes import RIGID
+from pushavoid_trl.envs import make_orchard_env
+from pushavoid_trl.modules.expert import NEAR_FRUIT_VARIANTS, ExpertConfig, PushAndGraspExpert
+from pushavoid_trl.modules.shield_forecast import ShieldForecast
+from pushavoid_trl.testing.orchard_gt_map import GroundTruthGaussianMap
+from pushavoid_trl.testing.policies import FruitSeekingRandomPreferences
+from pushavoid_trl.transforms.gripper_mask import GripperNoOpMask
+from pushavoid_trl.transforms.orchard_shield import make_orchard_shield
+
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
+
+
+def _composer_obs(td) -> dict:
+    """The rehearsal copy's composer observation names for the pipeline's keys."""
+    return {"arm/joint_pos": td["arm", "joint_pos"].numpy(), "arm/ee_pos": td["arm", "ee_pos"].numpy(),
+            "arm/ee_quat": td["arm", "ee_quat"].numpy(), "arm/gripper/state": td["gripper", "state"].numpy(),
+            "task/phase": td["task", "phase"].numpy()}
+
+
+def test_forecast_executes_what_the_pipeline_shield_executes_on_a_rigid_walk():
+    """The same shield in a pipeline over a ground-truth rigid map, cache off so that every mask is fresh: over a
+    seeded fruit-seeking walk beside the rigid branches, the forecast picks the executed primitive on every step."""
+    shield = make_orchard_shield(cache=False)
+    base = make_orchard_env("rigid", seed=4, render_camera=False)
+    env = TransformedEnv(base, Compose(GroundTruthGaussianMap(classes=(RIGID,)), shield))
+    forecast = ShieldForecast(shield, pad=0.0)  # the pipeline's map here is the unpadded ground truth
+    env.set_seed(4)
+    td = env.reset()
+    forecast.begin(base.physics, base.task.geom_classes)
+    policy = FruitSeekingRandomPreferences(5, bias=0.7)
+    agree = overridden = skipped_masking = 0
+    for _ in range(80):
+        td = policy(td)
+        pref = td["action"].clone()
+        obs = _composer_obs(td)
+        predicted = forecast(obs, int(pref.argmax()), pref)
+        full, _, _ = shield.compute_mask(td)
+        if not forecast._near_rigid(obs["arm/ee_pos"].astype(float), float(obs["arm/joint_pos"][0])):
+            skipped_masking += int((~full).sum())  # the envelope test skipped a state the shield masks in
+        td = env.step(td)
+        agree += predicted == int(td["next", "shield", "action_index"])
+        overridden += bool(td["next", "shield", "overridden"])
+        td = step_mdp(td)
+    assert overridden > 0, "the shield never overrode the walk: the comparison could not fail"
+    assert 0 < forecast.computed < forecast.steps == 80, "the envelope test skipped all steps or none"
+    assert skipped_masking == 0
+    assert agree == 80
+
+
+def test_forecast_is_found_only_where_the_pipeline_has_its_shield_on():
+    bare = make_orchard_env("hybrid", seed=0, render_camera=False)
+    assert ShieldForecast.of(bare) is None
+    assert PushAndGraspExpert(bare).forecast is None
+    off = TransformedEnv(bare, make_orchard_shield(enabled=False))
+    assert ShieldForecast.of(off) is None
+    shielded = TransformedEnv(bare, Compose(make_orchard_shield(), GripperNoOpMask()))
+    forecast = ShieldForecast.of(shielded)
+    assert forecast is not None and isinstance(forecast.gripper_mask, GripperNoOpMask)
+    assert PushAndGraspExpert(shielded, config=ExpertConfig(shield_forecast=True)).forecast is not None
+    assert PushAndGraspExpert(shielded).forecast is None and PushAndGraspExpert(shielded).shielded  # off by default
+
+
+def test_forecast_rehearses_every_plan_beside_a_rigid_branch_the_near_fruit_ones_included():
+    """hybrid's rigid branch lies 8-14 cm from its fruit: through the shield, the forecasting expert rehearses the
+    near-fruit plans, and every other plan, through its forecast. Without a rigid branch near the fruit, nothing is
+    forecast."""
+    bare = make_orchard_env("hybrid", seed=4, render_camera=False)
+    bare.set_seed(4)
+    bare.reset()
+    shielded = TransformedEnv(bare, make_orchard_shield())
+    assert PushAndGraspExpert(bare).rigid_distance_to_fruit() < 0.15
+    on = ExpertConfig(shield_forecast=True)
+    expert = PushAndGraspExpert(shielded, config=on)
+    assert expert.variants()[-len(NEAR_FRUIT_VARIANTS):] == NEAR_FRUIT_VARIANTS
+    assert all(expert.forecasts(v) for v in expert.variants())
+    flexible = make_orchard_env("multi_flexible", seed=4, render_camera=False)
+    flexible.set_seed(4)
+    flexible.reset()
+    far = PushAndGraspExpert(TransformedEnv(flexible, make_orchard_shield()), config=on)
+    assert far.forecast is not None and not any(far.forecasts(v) for v in far.variants())
+
+
+def test_a_rigid_obstacle_only_the_perceived_map_holds_masks_the_move_into_it():
+    """A flexible branch the noisy detector fused as rigid masks the pipeline's moves as a rigid one would
+    (hybrid seed 15, session 29): the forecast takes the perceived map's rigid obstacles in, beside the truth."""
+    from pushavoid_trl.conventions.classes import NUM_CLASSES
+    from pushavoid_trl.kinematics import ArmKinematics, PRIMITIVE_DIRECTIONS
+
+    bare = make_orchard_env("single_flexible", seed=0, render_camera=False)  # no rigid branch near the arm
+    bare.set_seed(0)
+    td = bare.reset()
+    kin = ArmKinematics()
+    q = td["arm", "joint_pos"]
+    a, b, _ = kin.capsules(q, td["gripper", "state"].reshape(()))
+    u = torch.stack([torch.cos(q[0]), torch.sin(q[0]), torch.zeros(())])  # the approach axis
+    into = int((PRIMITIVE_DIRECTIONS[:6] @ u).argmax())  # the Cartesian primitive along it
+    ahead = kin.PALM_RADIUS + 0.008 + 0.01  # clear of the palm, its pad and cache margin by 1 cm: one step hits it
+    phantom = TensorDict({"mean": (b[3] + ahead * u)[None], "cov": torch.eye(3)[None] * 1e-6,
+                          "sem": torch.nn.functional.one_hot(torch.tensor([RIGID]), NUM_CLASSES).float(),
+                          "valid": torch.tensor([True]), "hits": torch.tensor([5]), "opacity": torch.ones(1)}, [1])
+    obs = _composer_obs(td)
+    pref = torch.full((8,), -1.0)
+    pref[into] = 1.0
+    choices = {}
+    for perceived in (False, True):
+        forecast = ShieldForecast(make_orchard_shield(), perceived=perceived)
+        forecast.observe(td.clone().set("gaussians", phantom))
+        forecast.begin(bare.physics, bare.task.geom_classes)
+        choices[perceived] = forecast(obs, into, pref)
+    assert choices[False] == into  # the truth has nothing there
+    assert choices[True] != into
