@@ -17,6 +17,18 @@ from pushavoid_trl.conventions.classes import FLEXIBLE, NUM_CLASSES, RIGID
 GROUND_TRUTH_HITS = 1000  # as if seen many times: above any shield's min_hits
 
 
+def _capsules(physics, gc: np.ndarray, classes: tuple[int, ...], max_height: float):
+    """``(geom id, centre, rotation (3, 3), radius, half-length)`` of each capsule geom of ``classes`` in play (a few
+    dozen geoms; the scenarios park unused ones below ``-max_height``)."""
+    model, data = physics.model, physics.data
+    for g in np.where(np.isin(gc, classes))[0]:
+        pos = data.geom_xpos[g]
+        if model.geom_type[g] != mujoco.mjtGeom.mjGEOM_CAPSULE or pos[2] < -max_height:
+            continue
+        radius, half = model.geom_size[g][:2]
+        yield g, pos, data.geom_xmat[g].reshape(3, 3), float(radius), float(half)
+
+
 def capsule_gaussians(physics, geom_classes: np.ndarray, capacity: int = 1024, spacing: float = 0.03,
                       k: float = 2.0, classes: tuple[int, ...] = (RIGID, FLEXIBLE),
                       max_height: float = 5.0, pad: float = 0.0) -> dict[str, torch.Tensor]:
@@ -25,15 +37,8 @@ def capsule_gaussians(physics, geom_classes: np.ndarray, capacity: int = 1024, s
     Geoms below ``-max_height`` (the scenarios park unused ones at z = -20) are skipped. ``pad`` (m) grows every
     envelope beyond its capsule, as a perceived map's Gaussians (a pixel's footprint wide) stand out of a surface."""
     gc = np.asarray(geom_classes)
-    model, data = physics.model, physics.data
     means, covs, sems = [], [], []
-    for g in np.where(np.isin(gc, classes))[0]:  # a few dozen geoms, not Gaussians
-        if model.geom_type[g] != mujoco.mjtGeom.mjGEOM_CAPSULE:
-            continue
-        pos, rot = data.geom_xpos[g], data.geom_xmat[g].reshape(3, 3)
-        if pos[2] < -max_height:
-            continue
-        radius, half = model.geom_size[g][:2]
+    for g, pos, rot, radius, half in _capsules(physics, gc, classes, max_height):
         radius = radius + pad
         n = max(2, int(np.ceil(2 * (half + radius) / spacing)) + 1)
         t = np.linspace(-(half + radius * 0.5), half + radius * 0.5, n)
@@ -61,13 +66,8 @@ def capsule_segments(physics, geom_classes: np.ndarray, classes: tuple[int, ...]
                      max_height: float = 5.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The axis segments ``(start (M, 3), end (M, 3), radius (M,))`` of the capsule geoms that
     :func:`capsule_gaussians` maps for ``classes``, at their current poses."""
-    gc = np.asarray(geom_classes)
-    model, data = physics.model, physics.data
     starts, ends, radii = [], [], []
-    for g in np.where(np.isin(gc, classes))[0]:
-        if model.geom_type[g] != mujoco.mjtGeom.mjGEOM_CAPSULE or data.geom_xpos[g][2] < -max_height:
-            continue
-        axis = data.geom_xmat[g].reshape(3, 3)[:, 2] * model.geom_size[g][1]
-        starts.append(data.geom_xpos[g] - axis), ends.append(data.geom_xpos[g] + axis)
-        radii.append(model.geom_size[g][0])
+    for _, pos, rot, radius, half in _capsules(physics, np.asarray(geom_classes), classes, max_height):
+        starts.append(pos - half * rot[:, 2]), ends.append(pos + half * rot[:, 2])
+        radii.append(radius)
     return np.array(starts).reshape(-1, 3), np.array(ends).reshape(-1, 3), np.array(radii, dtype=float)

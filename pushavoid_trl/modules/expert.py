@@ -77,7 +77,7 @@ from pushavoid_trl.envs.orchard.task import BIN_POS, GRASPING, PLACING
 from pushavoid_trl.envs.torchrl_env import MAX_STEPS, BatchedOrchardEnv, make_orchard_env, orchard_base
 from pushavoid_trl.geometry import closest_segment_points
 from pushavoid_trl.kinematics import CLOSE, OPEN, PRIMITIVE_DIRECTIONS, STEP, ArmKinematics
-from pushavoid_trl.modules.shield_forecast import ShieldForecast
+from pushavoid_trl.modules.shield_forecast import ShieldForecast, pipeline_shield
 
 PAPER_PREGRASP_OFFSET = (0.45, 0.4)  # (back along the approach axis, below), paper section 2.4, metres
 REPLAY_TOLERANCE = 1e-9  # the largest qpos/qvel difference a replayed rehearsal copy may show (replay_history)
@@ -343,14 +343,15 @@ class PushAndGraspExpert(TensorDictModuleBase):
         self._scene = None  # the episode's Scene object (held, so a new episode is a new object)
         self._last_phase: int | None = None  # the task phase the last action was chosen in (``stage``)
         self.plan_info: dict = {}
-        self._bind_shield(ShieldForecast.of(env))
+        self._bind_shield(pipeline_shield(env))
 
-    def _bind_shield(self, forecast: ShieldForecast | None) -> None:
-        """The pipeline shield the expert drives through, as a forecast (None: the bare env, or the shield off)."""
+    def _bind_shield(self, found: tuple | None) -> None:
+        """The pipeline shield the expert drives through (:func:`pipeline_shield`; None: the bare env, or the shield
+        off), built into a forecast only when ``shield_forecast`` asks for one."""
         #: whether a shield stands between this expert and the env
-        self.shielded = forecast is not None
+        self.shielded = found is not None
         #: the forecast the rehearsals beside rigid branches run through (None: unshielded, or shield_forecast off)
-        self.forecast = forecast if self._base_cfg.shield_forecast else None
+        self.forecast = ShieldForecast(*found) if found is not None and self._base_cfg.shield_forecast else None
 
     # ------------------------------------------------------------------------------ privileged geometry
     @property
@@ -958,8 +959,9 @@ class BatchedExpert(TensorDictModuleBase):
             raise ValueError(f"env batch size {tuple(env.batch_size)} does not match its {len(subs)} orchard envs")
         self.experts = [PushAndGraspExpert(e, action_key=action_key, pref_key=pref_key, config=config)
                         for e in subs]
-        for expert in self.experts:  # each sub-env is bare; the shield the rehearsals forecast is the batch's
-            expert._bind_shield(ShieldForecast.of(env))
+        found = pipeline_shield(env)  # each sub-env is bare; the shield the experts drive through is the batch's
+        for expert in self.experts:
+            expert._bind_shield(found)  # a forecast each: it holds its rehearsal's state
         self.in_keys = list(self.experts[0].in_keys)
         self.action_key, self.pref_key = action_key, pref_key
         self.out_keys = [action_key, pref_key]

@@ -35,7 +35,7 @@ from pushavoid_trl.kinematics import STEP
 from pushavoid_trl.transforms.gripper_mask import GripperNoOpMask
 from pushavoid_trl.transforms.shield import ActionShield, MaskedArgmax
 
-__all__ = ["ShieldForecast", "arm_envelope"]
+__all__ = ["ShieldForecast", "arm_envelope", "pipeline_shield"]
 
 ENVELOPE_SAMPLES = 64  # random arm configurations (x 2 closures) the envelope is measured on
 ENVELOPE_SLACK = 0.01  # m added to the envelope test: configurations between the samples, the IK's lag
@@ -60,6 +60,18 @@ def _pipeline_transforms(env: EnvBase):
     while isinstance(env, TransformedEnv):
         yield from _flat(env.transform)
         env = env.base_env
+
+
+def pipeline_shield(env: EnvBase) -> tuple[ActionShield, GripperNoOpMask | None] | None:
+    """The enabled shield in ``env``'s transforms and the gripper no-op mask beside it (or None), or None: the
+    bare env, or a pipeline with the shield off."""
+    shield = gripper = None
+    for t in _pipeline_transforms(env):
+        if isinstance(t, ActionShield) and t.enabled and shield is None:
+            shield = t
+        elif isinstance(t, GripperNoOpMask) and gripper is None:
+            gripper = t
+    return (shield, gripper) if shield is not None else None
 
 
 def arm_envelope(kin, capsule_model, seed: int = 0) -> tuple[float, float, float]:
@@ -133,15 +145,9 @@ class ShieldForecast:
 
     @classmethod
     def of(cls, env: EnvBase) -> "ShieldForecast | None":
-        """The forecast of the enabled shield in ``env``'s transforms (with its gripper no-op mask), or None: the
-        bare env, or a pipeline with the shield off."""
-        shield = gripper = None
-        for t in _pipeline_transforms(env):
-            if isinstance(t, ActionShield) and t.enabled and shield is None:
-                shield = t
-            elif isinstance(t, GripperNoOpMask) and gripper is None:
-                gripper = t
-        return cls(shield, gripper) if shield is not None else None
+        """The forecast of :func:`pipeline_shield`'s shield and gripper no-op mask, or None where it finds none."""
+        found = pipeline_shield(env)
+        return cls(*found) if found is not None else None
 
     def begin(self, physics, geom_classes: np.ndarray) -> None:
         """A rehearsal starts on ``physics`` (the copy): map its rigid geoms (they do not move), their envelopes
@@ -183,11 +189,12 @@ class ShieldForecast:
         td = TensorDict({"arm": {"joint_pos": f("arm/joint_pos"), "ee_pos": f("arm/ee_pos"),
                                  "ee_quat": f("arm/ee_quat")},
                          "gripper": {"state": f("arm/gripper/state").reshape(1)},
-                         "task": {"phase": torch.as_tensor(obs["task/phase"], dtype=torch.int64).reshape(1)},
-                         "gaussians": dict(self._map)}, batch_size=[])
+                         "task": {"phase": torch.as_tensor(obs["task/phase"], dtype=torch.int64).reshape(1)}},
+                        batch_size=[])
         self.steps += 1
         if self._near_rigid(np.asarray(obs["arm/ee_pos"], float).reshape(3),
                             float(np.asarray(obs["arm/joint_pos"]).reshape(-1)[0])):
+            td.set("gaussians", dict(self._map))  # only the mask reads the map
             mask, margin, _ = self.shield.compute_mask(td)
             self.computed += 1
         else:  # out of the look-ahead's reach of every rigid capsule: the shield would mask nothing
