@@ -118,3 +118,89 @@ def test_a_rigid_obstacle_only_the_perceived_map_holds_masks_the_move_into_it():
         choices[perceived] = forecast(obs, into, pref)
     assert choices[False] == into  # the truth has nothing there
     assert choices[True] != into
+
+
+def test_a_forecast_that_sees_only_what_the_map_has_seen_masks_nothing_unseen():
+    """With ``seen_only`` the forecast's truth is limited to where the perceived map holds a rigid obstacle: over
+    a walk beside ``rigid``'s branches it masks as the whole truth does when the map has seen all of it, and it
+    overrides nothing when the map has seen none of it (the pipeline's shield is blind there too)."""
+    shield = make_orchard_shield(cache=False)
+    base = make_orchard_env("rigid", seed=4, render_camera=False)
+    env = TransformedEnv(base, Compose(GroundTruthGaussianMap(classes=(RIGID,)), shield))
+    env.set_seed(4)
+    td = env.reset()
+    truth, all_seen, none_seen = (ShieldForecast(shield, pad=0.0, perceived=False),
+                                  ShieldForecast(shield, pad=0.0, seen_only=True),
+                                  ShieldForecast(shield, pad=0.0, seen_only=True))
+    all_seen.observe(td)  # the pipeline's map is the ground truth: every rigid capsule is seen
+    for forecast in (truth, all_seen, none_seen):
+        forecast.begin(base.physics, base.task.geom_classes)
+    policy = FruitSeekingRandomPreferences(5, bias=0.7)
+    overridden = {"truth": 0, "all": 0, "none": 0}
+    for _ in range(40):
+        td = policy(td)
+        pref = td["action"].clone()
+        obs, greedy = _composer_obs(td), int(pref.argmax())
+        chosen = {"truth": truth(obs, greedy, pref), "all": all_seen(obs, greedy, pref),
+                  "none": none_seen(obs, greedy, pref)}
+        assert chosen["all"] == chosen["truth"]
+        for name, c in chosen.items():
+            overridden[name] += int(c != greedy)
+        td = step_mdp(env.step(td))
+    assert overridden["truth"] > 0, "the walk was never masked: the comparison could not fail"
+    assert overridden["none"] == 0
+
+
+def test_a_forecast_search_that_never_grasps_falls_back_to_the_unforecast_search(monkeypatch):
+    """Where no plan grasps through the forecast (``rigid`` seed 14, session 29, 494 of 600 steps overridden), the
+    forecast cannot rank the plans: the expert searches again unforecast, without the near-fruit plans beside the
+    rigid branch, as session 28's expert did, and adopts that search's best."""
+    from pushavoid_trl.modules.expert import LOOKAHEAD_VARIANTS
+
+    bare = make_orchard_env("hybrid", seed=4, render_camera=False)
+    bare.set_seed(4)
+    bare.reset()
+    expert = PushAndGraspExpert(TransformedEnv(bare, make_orchard_shield()),
+                                config=ExpertConfig(shield_forecast=True))
+    forecast_plans = expert.variants()
+
+    def rehearse(overrides, worst=None):  # through the forecast nothing grasps; unforecast, the second plan does
+        out = {"variant": dict(overrides), "entrapment": 0, "severe": 0, "rigid": 0, "pruned": False}
+        if expert.forecasts(overrides):
+            return {**out, "grasped": False, "steps": 600, "overridden": 500}
+        return {**out, "grasped": overrides == LOOKAHEAD_VARIANTS[1], "steps": 100}
+
+    monkeypatch.setattr(expert, "rehearse", rehearse)
+    assert expert.choose_variant() == LOOKAHEAD_VARIANTS[1]
+    assert expert.variants() == LOOKAHEAD_VARIANTS  # unforecast beside a rigid branch: no near-fruit plan
+    assert [r["variant"] for r in expert.rehearsals] == [dict(v) for v in forecast_plans + LOOKAHEAD_VARIANTS[:2]]
+
+
+
+
+def test_a_forecast_grasp_that_strikes_a_rigid_branch_blind_is_not_adopted(monkeypatch):
+    """A plan clean through the forecast whose blind check (the truth only where the map has seen it) strikes the
+    rigid branch loses to the next plan whose check is clean (hybrid seed 1, session 29: a clean forecast, then 4
+    rigid contacts). Only a plan that would become the best is checked."""
+    from pushavoid_trl.modules.expert import LOOKAHEAD_VARIANTS
+
+    bare = make_orchard_env("hybrid", seed=4, render_camera=False)
+    bare.set_seed(4)
+    bare.reset()
+    expert = PushAndGraspExpert(TransformedEnv(bare, make_orchard_shield()),
+                                config=ExpertConfig(shield_forecast=True))
+    assert expert.blind_forecast is not None and expert.blind_forecast.seen_only
+
+    def rehearse(overrides, worst=None, blind=False):  # every plan grasps cleanly; blind, the rule strikes
+        assert expert.forecasts(overrides)
+        rigid = 3 if blind and overrides == LOOKAHEAD_VARIANTS[0] else 0
+        return {"variant": dict(overrides), "blind": blind, "grasped": True, "entrapment": 0, "severe": 0,
+                "rigid": rigid, "steps": 100, "pruned": False, "overridden": 10}
+
+    monkeypatch.setattr(expert, "rehearse", rehearse)
+    assert expert.choose_variant() == LOOKAHEAD_VARIANTS[1]
+    assert [(r["variant"], r["blind"]) for r in expert.rehearsals] == [
+        ({}, False), ({}, True), (dict(LOOKAHEAD_VARIANTS[1]), False), (dict(LOOKAHEAD_VARIANTS[1]), True)]
+    unchecked = PushAndGraspExpert(TransformedEnv(bare, make_orchard_shield()),
+                                   config=ExpertConfig(shield_forecast=True, forecast_blind_check=False))
+    assert unchecked.blind_forecast is None

@@ -140,6 +140,10 @@ class ExpertConfig:
                                    # paper (session 29: hybrid through the full pipeline 9.0 -> 4.05 trapped steps, but
                                    # rigid contact in 2 of 60 episodes and ~3x the wall time; docs/expert.md); False:
                                    # through a shield, no near-fruit plan beside a rigid branch (session 28)
+    forecast_blind_check: bool = True  # with shield_forecast: a plan that would become the best is rehearsed again
+                                       # through a blind forecast (ShieldForecast seen_only: the truth only where
+                                       # the perceived map has seen it), and rigid contact there counts as its own
+                                       # (session 30; False: session 29's forecast alone)
     replan_on_cage: bool = False  # with lookahead: the first time a branch is in the finger cage, rehearse carrying on
                                   # against every variant planned afresh from there (replay_history), keep the better
                                   # (carrying on wins a tie); not in the paper
@@ -337,6 +341,7 @@ class PushAndGraspExpert(TensorDictModuleBase):
         self.cfg = self._base_cfg = config or ExpertConfig()
         self._rehearsal_env = None  # the camera-less copy of the env that lookahead rehearses on (built on first use)
         self.rehearsals: list[dict] = []  # this episode's rehearsal outcomes, one per variant tried (lookahead)
+        self._unforecast = False  # this episode's forecast search found no clean grasp (choose_variant)
         self.kin = ArmKinematics()
         p0 = self.kin.ee_pose(torch.zeros(4))[:3, 3].double().numpy()
         self._tcp_radial0, self._tcp_z0 = float(p0[0]), float(p0[2])  # TCP at q = 0 (yaw 0, lift 0, reach 0)
@@ -351,7 +356,11 @@ class PushAndGraspExpert(TensorDictModuleBase):
         #: whether a shield stands between this expert and the env
         self.shielded = found is not None
         #: the forecast the rehearsals beside rigid branches run through (None: unshielded, or shield_forecast off)
-        self.forecast = ShieldForecast(*found) if found is not None and self._base_cfg.shield_forecast else None
+        on = found is not None and self._base_cfg.shield_forecast
+        self.forecast = ShieldForecast(*found) if on else None
+        #: the same shield as blind as the pipeline's at the rehearsal's start (forecast_blind_check), or None
+        self.blind_forecast = ShieldForecast(*found, seen_only=True) \
+            if on and self._base_cfg.forecast_blind_check else None
 
     # ------------------------------------------------------------------------------ privileged geometry
     @property
@@ -610,19 +619,20 @@ class PushAndGraspExpert(TensorDictModuleBase):
                                f"{REPLAY_TOLERANCE}; phase {env.task.phase} against {self._task.phase})")
         return ts.observation
 
-    def rehearse(self, overrides: dict, worst: tuple | None = None) -> dict:
+    def rehearse(self, overrides: dict, worst: tuple | None = None, blind: bool = False) -> dict:
         """This episode's plan under ``overrides`` (ExpertConfig fields), run on the camera-less copy of the env from
         the env's current state (:meth:`replay_history`: the episode's first state at its first step, the state a
         learner left at a hand-over) until ``lookahead_steps`` after the grasp: whether it grasped, and its
         entrapment, severe-entrapment and rigid-contact steps from here on. A rehearsal is a forecast, exact for the
         bare env, approximate where a shield or perception stands between the expert and the env.
         ``worst``: a :meth:`_rehearsal_cost` to beat; the rehearsal stops (``"pruned": True``) once it cannot.
-        Where :meth:`forecasts` says so, every step goes through :attr:`forecast`, the pipeline shield's choice."""
+        Where :meth:`forecasts` says so, every step goes through :attr:`forecast`, the pipeline shield's choice
+        (``blind``: through :attr:`blind_forecast`)."""
         obs = self.replay_history()
         expert = PushAndGraspExpert(self._rehearsal(), config=dataclasses.replace(self._base_cfg, lookahead=False,
                                                                                   **overrides))
-        return self._drive_rehearsal(expert, obs, {"variant": dict(overrides)}, worst,
-                                     self.forecast if self.forecasts(overrides) else None)
+        forecast = (self.blind_forecast if blind else self.forecast) if self.forecasts(overrides) else None
+        return self._drive_rehearsal(expert, obs, {"variant": dict(overrides), "blind": blind}, worst, forecast)
 
     def rehearse_carrying_on(self, worst: tuple | None = None) -> dict:
         """As :meth:`rehearse`, but the copy goes on with this expert's current plan and progress (a clone of its
@@ -670,8 +680,10 @@ class PushAndGraspExpert(TensorDictModuleBase):
 
     @staticmethod
     def _rehearsal_cost(r: dict) -> tuple:
-        """Lexicographic: a grasp first, then no rigid contact, then the fewest severe and the fewest trapped steps."""
-        return (not r["grasped"], r["rigid"] > 0, r["severe"], r["entrapment"], r["rigid"], r["steps"])
+        """Lexicographic: a grasp first, then no rigid contact (nor in its blind check), then the fewest severe and
+        the fewest trapped steps."""
+        rigid = r["rigid"] + r.get("blind_rigid", 0)
+        return (not r["grasped"], rigid > 0, r["severe"], r["entrapment"], rigid, r["steps"])
 
     def _good_enough(self, r: dict) -> bool:
         """A rehearsal that ends the search: a grasp, or the whole of an episode too short for one (no variant grasps
@@ -680,13 +692,14 @@ class PushAndGraspExpert(TensorDictModuleBase):
         episode's length, can be what kept it from one (``rigid`` seed 14 ran 600 steps, 494 of them overridden)."""
         whole = r["grasped"] or ("overridden" not in r
                                  and r["steps"] >= self._episode_limit() - len(self._task.executed_actions))
-        return whole and r["rigid"] == 0 and r["severe"] == 0 and r["entrapment"] <= self._base_cfg.lookahead_enough
+        return (whole and r["rigid"] == 0 and r.get("blind_rigid", 0) == 0 and r["severe"] == 0
+                and r["entrapment"] <= self._base_cfg.lookahead_enough)
 
     def variants(self) -> tuple[dict, ...]:
         """The plans the lookahead rehearses, in order: LOOKAHEAD_VARIANTS, then NEAR_FRUIT_VARIANTS if asked for,
         except through a shield that the rehearsals do not forecast (``shield_forecast`` off) in a scene with a
         rigid branch within NEAR_FRUIT_RIGID_DISTANCE of the fruit: there the shield blocked them (session 28)."""
-        blind = self.shielded and self.forecast is None
+        blind = self.shielded and (self.forecast is None or self._unforecast)
         near = self._base_cfg.near_fruit_sweeps and not (
             blind and self.rigid_distance_to_fruit() < NEAR_FRUIT_RIGID_DISTANCE)
         return LOOKAHEAD_VARIANTS + (NEAR_FRUIT_VARIANTS if near else ())
@@ -696,7 +709,8 @@ class PushAndGraspExpert(TensorDictModuleBase):
         beside the fruit, where the shield steers the expert off its bare plans (session 28: it blocked the
         near-fruit ones). Every plan is forecast there, so that they compare on equal terms; elsewhere they rehearse
         on the bare copy, as before, at a third of the cost."""
-        return self.forecast is not None and self.rigid_distance_to_fruit() < NEAR_FRUIT_RIGID_DISTANCE
+        return (self.forecast is not None and not self._unforecast
+                and self.rigid_distance_to_fruit() < NEAR_FRUIT_RIGID_DISTANCE)
 
     def rigid_distance_to_fruit(self) -> float:
         """Distance (m) from the fruit's centre to the nearest rigid branch's surface in this episode's scene (inf
@@ -712,22 +726,45 @@ class PushAndGraspExpert(TensorDictModuleBase):
     def _search_variants(self, best: dict | None, log: list[dict]) -> dict:
         """Rehearse :meth:`variants` in order against ``best`` (a rehearsal to beat, or None), appending each outcome
         to ``log``; a variant replaces the best only when strictly better (the earlier one, the rule first, wins a
-        tie), and the search stops once the best is good enough (:meth:`_good_enough`). Returns the best."""
+        tie), and the search stops once the best is good enough (:meth:`_good_enough`). Returns the best.
+        A forecast grasp that would become the best is first checked blind (:meth:`_check_blind`)."""
+        def beats_best(r: dict) -> bool:
+            return not r["pruned"] and (best is None or self._rehearsal_cost(r) < self._rehearsal_cost(best))
+
         for overrides in self.variants():
             r = self.rehearse(overrides, worst=None if best is None else self._rehearsal_cost(best))
             log.append(r)
-            if not r["pruned"] and (best is None or self._rehearsal_cost(r) < self._rehearsal_cost(best)):
-                best = r
+            if beats_best(r):
+                self._check_blind(r, log)
+                if beats_best(r):  # still, with its blind contacts counted
+                    best = r
             if self._good_enough(best):
                 break
         return best
 
+    def _check_blind(self, r: dict, log: list[dict]) -> None:
+        """Rehearse ``r``'s plan, a forecast grasp without rigid contact, again through :attr:`blind_forecast`, and
+        count the rigid contact there as ``r["blind_rigid"]``. The pipeline's shield sees at first only what its
+        camera has seen: a plan that strikes the rest unless the shield learns of it in time is not clean (hybrid
+        seed 1, session 29: 4 rigid contacts behind a clean forecast)."""
+        if self.blind_forecast is None or "overridden" not in r or not r["grasped"] or r["rigid"]:
+            return
+        check = self.rehearse(r["variant"], blind=True)
+        log.append(check)
+        r["blind_rigid"] = check["rigid"]
+
     def choose_variant(self) -> dict:
         """Rehearse :meth:`variants` in order, stopping at the first good enough one (a grasp, or an episode limit
         too short for one; no rigid contact, no severe entrapment, at most ``lookahead_enough`` trapped steps), and
-        adopt the best for this episode; returns its overrides."""
+        adopt the best for this episode; returns its overrides. Where no forecast rehearsal grasps without rigid
+        contact, the search runs again unforecast, as without ``shield_forecast``."""
         self.rehearsals = []
         best = self._search_variants(None, self.rehearsals)
+        if "overridden" in best and (not best["grasped"] or self._rehearsal_cost(best)[1]):
+            # no plan grasps cleanly through the forecast: it cannot rank them, so search as session 28 did,
+            # unforecast (rigid seed 14, session 29: the rule won the tie and touched the branch for 7 steps)
+            self._unforecast = True
+            best = self._search_variants(None, self.rehearsals)
         self.cfg = dataclasses.replace(self._base_cfg, lookahead=False, **best["variant"])
         return best["variant"]
 
@@ -738,10 +775,11 @@ class PushAndGraspExpert(TensorDictModuleBase):
         best = self._search_variants(self.cage_rehearsals[0], self.cage_rehearsals)
         if best["variant"] is None:
             return None
-        rehearsals, cage_rehearsals = self.rehearsals, self.cage_rehearsals
+        rehearsals, cage_rehearsals, unforecast = self.rehearsals, self.cage_rehearsals, self._unforecast
         first_variant = self.plan_info.get("variant")
         self._reset_episode()
         self.rehearsals, self.cage_rehearsals, self._cage_replanned = rehearsals, cage_rehearsals, True
+        self._unforecast = unforecast
         self.cfg = dataclasses.replace(self._base_cfg, lookahead=False, **best["variant"])
         self.plan(tcp, fruit)
         self._planned = True
@@ -767,6 +805,7 @@ class PushAndGraspExpert(TensorDictModuleBase):
         self._planned = False
         self._cage_replanned = False
         self.cage_rehearsals: list[dict] = []
+        self._unforecast = False
 
     def start_over(self) -> None:
         """Forget this episode's plan and progress: the next action plans afresh from the state the env is in (a
@@ -924,8 +963,8 @@ class PushAndGraspExpert(TensorDictModuleBase):
         phase = int(td["task", "phase"].reshape(()))
         closure = float(td["gripper", "state"].reshape(()))
         self._last_err = None
-        if self.forecast is not None:
-            self.forecast.observe(td.reshape(()))  # the perceived map a rehearsal from here forecasts the shield on
+        for forecast in filter(None, (self.forecast, self.blind_forecast)):
+            forecast.observe(td.reshape(()))  # the perceived map a rehearsal from here forecasts the shield on
         a = self.act(tcp, fruit, phase, closure)
         err = self._last_err if a < OPEN else None
         index = torch.tensor(a, dtype=torch.int64).reshape(td.batch_size)

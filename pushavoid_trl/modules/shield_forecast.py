@@ -12,8 +12,10 @@ The obstacles are the copy's rigid capsules as Gaussians
 (:func:`~pushavoid_trl.gaussians.ground_truth.capsule_gaussians`, envelopes grown by ``pad``: a perceived
 surface's Gaussians stand a few mm out of it), plus the rigid obstacles of the perceived map the pipeline holds
 when the rehearsal starts (a flexible branch that the noisy detector fused as rigid masks moves as a rigid one
-would). The mask is computed only where the arm could be masked at all: a capsule about the TCP's radial line that
-holds all of the robot's shield capsules (:func:`arm_envelope`) must come within the look-ahead's reach of an
+would). With ``seen_only`` the truth counts only near what that map holds as rigid, as if the pipeline's map
+learnt nothing more: a blind forecast, in which a plan that relies on the shield masking a branch the map does not
+hold shows its rigid contact (the expert's blind check, ``ExpertConfig.forecast_blind_check``). The mask is
+computed only where the arm could be masked at all: a capsule about the TCP's radial line that holds all of the robot's shield capsules (:func:`arm_envelope`) must come within the look-ahead's reach of an
 obstacle. Elsewhere every primitive is feasible, as the shield would find, at a fraction of its cost (its
 look-ahead IK is most of a rehearsal step's time). It stays a forecast: the perceived map goes on changing as the
 arm moves, and the no-op mask's stall counts start afresh with each rehearsal.
@@ -42,6 +44,9 @@ ENVELOPE_SLACK = 0.01  # m added to the envelope test: configurations between th
 FORECAST_PAD = 0.005  # m the ground-truth envelopes grow by: the perceived map's stand 3-5 mm out of a surface
                       # (hybrid seeds 4 and 14: at 0 the forecast allowed 2 and 26 of the moves the pipeline's
                       # shield masked, at 5 mm none)
+SEEN_DISTANCE = 0.02  # m: a ground-truth Gaussian counts as seen where a perceived rigid obstacle's mean lies within
+                      # its envelope's extent plus this (a surface Gaussian stands at the capsule's radius from the
+                      # axis Gaussians, which lie a spacing apart)
 MOTION_BOUND = 1.5  # a robot point moves at most this many times the TCP's look-ahead travel (yaw swings the
                     # fingertips a few cm beyond the TCP's radius; the forearm lies inside it)
 
@@ -101,12 +106,13 @@ class ShieldForecast:
     rehearsal copy's state; :meth:`begin` once per rehearsal, then one call per step."""
 
     def __init__(self, shield: ActionShield, gripper_mask: GripperNoOpMask | None = None, pad: float = FORECAST_PAD,
-                 perceived: bool = True) -> None:
+                 perceived: bool = True, seen_only: bool = False) -> None:
         if not shield.enabled:
             raise ValueError("ShieldForecast: the shield is disabled (an unshielded pipeline has nothing to forecast)")
         if not pad >= 0:
             raise ValueError(f"ShieldForecast: pad must be >= 0 m, got {pad}")
         self.shield, self.gripper_mask, self.pad, self.perceived = shield, gripper_mask, float(pad), bool(perceived)
+        self.seen_only = bool(seen_only)
         mask = shield.mask
         self.argmax = MaskedArgmax(mask.num_actions, mask_key=mask.mask_key, margin_key=mask.margin_key,
                                    action_mode=shield.argmax.action_mode)
@@ -153,14 +159,18 @@ class ShieldForecast:
         """A rehearsal starts on ``physics`` (the copy): map its rigid geoms (they do not move), their envelopes
         grown by ``pad``, and with ``perceived`` also the rigid obstacles of the perceived map last observed (what
         the pipeline's shield sees that is not there: a flexible branch's Gaussians the noisy detector fused as
-        rigid). Forget the previous rehearsal's gripper stall."""
+        rigid). With ``seen_only``, the truth only where the perceived map has seen it (:meth:`_seen`): the
+        pipeline's shield is blind to the rest when the rehearsal starts. Forget the previous rehearsal's gripper
+        stall."""
         spacing, k = 0.03, self.shield.mask.k_sigma  # spacing: the last Gaussians' envelope ends this beyond a capsule
         obstacles = capsule_gaussians(physics, geom_classes, spacing=spacing, k=k, classes=(RIGID,), pad=self.pad)
         start, end, radius = capsule_segments(physics, geom_classes, classes=(RIGID,))
         axis = (end - start) / np.maximum(np.linalg.norm(end - start, axis=-1, keepdims=True), 1e-12)
         start, end, radius = start - spacing * axis, end + spacing * axis, radius + self.pad
-        seen = self._perceived_obstacles() if self.perceived else None
-        if seen is not None and len(seen["mean"]):
+        seen = self._perceived_obstacles() if self.perceived or self.seen_only else None
+        if self.seen_only:
+            obstacles["valid"] = obstacles["valid"] & self._seen(obstacles, seen, k)
+        if self.perceived and seen is not None and len(seen["mean"]):
             obstacles = {n: torch.cat([v, seen[n].to(v.dtype)]) for n, v in obstacles.items()}
             centre = seen["mean"].double().numpy()  # each Gaussian as the ball that holds its k-sigma envelope
             extent = k * torch.linalg.eigvalsh(seen["cov"].double()).clamp_min(0).amax(-1).sqrt().numpy()
@@ -168,6 +178,16 @@ class ShieldForecast:
                                   np.concatenate([radius, extent]))
         self._map, self._rigid = obstacles, (start, end, radius)
         self._prev, self._executed = None, None
+
+    @staticmethod
+    def _seen(truth: dict[str, torch.Tensor], seen: dict[str, torch.Tensor] | None, k: float) -> torch.Tensor:
+        """Which ground-truth Gaussians a perceived rigid obstacle in ``seen`` lies near: within the truth
+        Gaussian's k-sigma extent plus SEEN_DISTANCE. None or an empty map: none of them."""
+        if seen is None or not len(seen["mean"]):
+            return torch.zeros_like(truth["valid"])
+        extent = k * torch.linalg.eigvalsh(truth["cov"].double()).clamp_min(0).amax(-1).sqrt()
+        gap = torch.cdist(truth["mean"].double(), seen["mean"].double()).amin(-1)
+        return gap <= extent + SEEN_DISTANCE
 
     def _near_rigid(self, tcp: np.ndarray, yaw: float) -> bool:
         """Whether the arm's envelope comes within the mask's look-ahead reach of a rigid capsule."""
