@@ -65,8 +65,9 @@ def test_forecast_is_found_only_where_the_pipeline_has_its_shield_on():
     shielded = TransformedEnv(bare, Compose(make_orchard_shield(), GripperNoOpMask()))
     forecast = ShieldForecast.of(shielded)
     assert forecast is not None and isinstance(forecast.gripper_mask, GripperNoOpMask)
-    assert PushAndGraspExpert(shielded, config=ExpertConfig(shield_forecast=True)).forecast is not None
-    assert PushAndGraspExpert(shielded).forecast is None and PushAndGraspExpert(shielded).shielded  # off by default
+    assert PushAndGraspExpert(shielded).forecast is not None  # on by default
+    unforecast = PushAndGraspExpert(shielded, config=ExpertConfig(shield_forecast=False))
+    assert unforecast.forecast is None and unforecast.blind_forecast is None and unforecast.shielded
 
 
 def test_forecast_rehearses_every_plan_beside_a_rigid_branch_the_near_fruit_ones_included():
@@ -204,3 +205,23 @@ def test_a_forecast_grasp_that_strikes_a_rigid_branch_blind_is_not_adopted(monke
     unchecked = PushAndGraspExpert(TransformedEnv(bare, make_orchard_shield()),
                                    config=ExpertConfig(shield_forecast=True, forecast_blind_check=False))
     assert unchecked.blind_forecast is None
+
+
+def test_an_episode_too_short_for_a_grasp_ends_the_forecast_search_when_no_step_was_overridden(monkeypatch):
+    """A forecast rehearsal that reaches the episode's end without a grasp and without one override is the bare
+    rehearsal: the episode is too short for any plan, so the search stops there (and its fallback after one
+    unforecast rehearsal), instead of rehearsing every plan twice (a 20-step test episode)."""
+    bare = make_orchard_env("hybrid", seed=4, render_camera=False, max_steps=20)
+    bare.set_seed(4)
+    bare.reset()
+    expert = PushAndGraspExpert(TransformedEnv(bare, make_orchard_shield()))
+    assert expert._episode_limit() == 20
+
+    def rehearse(overrides, worst=None, blind=False):
+        out = {"variant": dict(overrides), "blind": blind, "grasped": False, "entrapment": 0, "severe": 0,
+               "rigid": 0, "steps": 20, "pruned": False}
+        return {**out, "overridden": 0} if expert.forecasts(overrides) else out
+
+    monkeypatch.setattr(expert, "rehearse", rehearse)
+    assert expert.choose_variant() == {}
+    assert len(expert.rehearsals) == 2

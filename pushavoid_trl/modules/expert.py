@@ -133,17 +133,19 @@ class ExpertConfig:
     near_fruit_sweeps: bool = True  # with lookahead: also rehearse NEAR_FRUIT_VARIANTS (session 28), after the others,
                                     # where no rigid branch is near the fruit; they trap less and press the closed
                                     # bundle on the fruit; False: session 18's 14 plans everywhere
-    shield_forecast: bool = False  # with lookahead, driving a pipeline with its shield on, in a scene with a rigid
-                                   # branch within NEAR_FRUIT_RIGID_DISTANCE of the fruit: every rehearsal runs
-                                   # through a forecast of that shield (ShieldForecast: the rigid capsules and the
-                                   # perceived map's rigid obstacles), the near-fruit plans included; not in the
-                                   # paper (session 29: hybrid through the full pipeline 9.0 -> 4.05 trapped steps, but
-                                   # rigid contact in 2 of 60 episodes and ~3x the wall time; docs/expert.md); False:
-                                   # through a shield, no near-fruit plan beside a rigid branch (session 28)
+    shield_forecast: bool = True  # with lookahead, driving a pipeline with its shield on, in a scene with a rigid
+                                  # branch within NEAR_FRUIT_RIGID_DISTANCE of the fruit: every rehearsal runs
+                                  # through a forecast of that shield (ShieldForecast: the rigid capsules and the
+                                  # perceived map's rigid obstacles), the near-fruit plans included, and where none
+                                  # grasps cleanly the search runs again unforecast; not in the paper (sessions 29-30:
+                                  # with forecast_blind_check, hybrid through the full pipeline 9.0 -> 6.15 trapped
+                                  # steps, random 1.5 -> 1.15, no rigid contact in 60 episodes, ~3x the wall time on
+                                  # hybrid and rigid; docs/expert.md "Session 30"); False: through a shield, no
+                                  # near-fruit plan beside a rigid branch (session 28)
     forecast_blind_check: bool = True  # with shield_forecast: a plan that would become the best is rehearsed again
                                        # through a blind forecast (ShieldForecast seen_only: the truth only where
                                        # the perceived map has seen it), and rigid contact there counts as its own
-                                       # (session 30; False: session 29's forecast alone)
+                                       # (session 30; False: session 29's forecast alone, rigid contact in 2 of 60)
     replan_on_cage: bool = False  # with lookahead: the first time a branch is in the finger cage, rehearse carrying on
                                   # against every variant planned afresh from there (replay_history), keep the better
                                   # (carrying on wins a tie); not in the paper
@@ -188,8 +190,8 @@ class ExpertConfig:
 # shield, which a rehearsal on the bare copy does not have, blocked four of them through the full pipeline, and the
 # re-plans trapped 20-157 steps (hybrid seeds 4, 14, 15, 17; a 2.5 cm rigid margin instead made seed 0 trap 462).
 # The bare env has no shield, so since session 29 they are rehearsed beside rigid branches there; through a shield,
-# ExpertConfig.shield_forecast (session 29, off by default) rehearses them there, with every other plan, through a
-# forecast of that shield (pushavoid_trl.modules.shield_forecast).
+# ExpertConfig.shield_forecast (session 29; on by default since session 30) rehearses them there, with every other
+# plan, through a forecast of that shield (pushavoid_trl.modules.shield_forecast).
 LOOKAHEAD_VARIANTS: tuple[dict, ...] = (
     {},
     {"finger_push_reach": 0.05},
@@ -688,9 +690,9 @@ class PushAndGraspExpert(TensorDictModuleBase):
     def _good_enough(self, r: dict) -> bool:
         """A rehearsal that ends the search: a grasp, or the whole of an episode too short for one (no variant grasps
         there either), with no rigid contact, no severe entrapment and at most ``lookahead_enough`` trapped steps.
-        A rehearsal through the shield's forecast (``"overridden"``) needs its grasp: there the shield, not the
-        episode's length, can be what kept it from one (``rigid`` seed 14 ran 600 steps, 494 of them overridden)."""
-        whole = r["grasped"] or ("overridden" not in r
+        A rehearsal whose forecast shield overrode a step needs its grasp: there the shield, not the episode's
+        length, can be what kept it from one (``rigid`` seed 14 ran 600 steps, 494 of them overridden)."""
+        whole = r["grasped"] or (not r.get("overridden")
                                  and r["steps"] >= self._episode_limit() - len(self._task.executed_actions))
         return (whole and r["rigid"] == 0 and r.get("blind_rigid", 0) == 0 and r["severe"] == 0
                 and r["entrapment"] <= self._base_cfg.lookahead_enough)
