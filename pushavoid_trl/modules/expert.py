@@ -139,9 +139,9 @@ class ExpertConfig:
                                   # perceived map's rigid obstacles), the near-fruit plans included, and where none
                                   # grasps cleanly the search runs again unforecast; not in the paper (sessions 29-30:
                                   # with forecast_blind_check, hybrid through the full pipeline 9.0 -> 6.15 trapped
-                                  # steps, random 1.5 -> 1.15, no rigid contact in 60 episodes, ~3x the wall time on
-                                  # hybrid and rigid; docs/expert.md "Session 30"); False: through a shield, no
-                                  # near-fruit plan beside a rigid branch (session 28)
+                                  # steps, random 1.5 -> 1.15, no rigid contact in 60 episodes, 3.4-3.9x the wall
+                                  # time on hybrid and rigid; docs/expert.md "Session 30"); False: through a shield,
+                                  # no near-fruit plan beside a rigid branch (session 28)
     forecast_blind_check: bool = True  # with shield_forecast: a plan that would become the best is rehearsed again
                                        # through a blind forecast (ShieldForecast seen_only: the truth only where
                                        # the perceived map has seen it), and rigid contact there counts as its own
