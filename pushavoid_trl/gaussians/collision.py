@@ -46,6 +46,7 @@ __all__ = [
     "select_local_gaussians",
     "select_near_capsules",
     "envelope_reach",
+    "gaussian_bounding_radii",
 ]
 
 Inflation = Literal["additive", "outer"]
@@ -269,6 +270,11 @@ def select_local_gaussians(
     d2 = (mean - center.unsqueeze(-2)).pow(2).sum(-1)  # (..., N)
     ok = valid & (sem[..., class_index] > threshold) & (d2 <= radius * radius)
     return _gather_smallest(d2, ok, mean, cov, opacity, min_opacity, max_count, n, adaptive)
+
+
+def gaussian_bounding_radii(cov: torch.Tensor, k_sigma: float) -> torch.Tensor:
+    """k * sqrt(largest eigenvalue): the radius of a sphere that holds the k-sigma ellipsoid."""
+    return k_sigma * torch.linalg.eigvalsh(cov)[..., -1].clamp_min(0.0).sqrt()
 
 
 def envelope_reach(

@@ -681,10 +681,15 @@ class PushAndGraspExpert(TensorDictModuleBase):
                 return out
 
     @staticmethod
-    def _rehearsal_cost(r: dict) -> tuple:
+    def _rigid_steps(r: dict) -> int:
+        """A rehearsal's rigid-contact steps, those of its blind check (:meth:`_check_blind`) included."""
+        return r["rigid"] + r.get("blind_rigid", 0)
+
+    @classmethod
+    def _rehearsal_cost(cls, r: dict) -> tuple:
         """Lexicographic: a grasp first, then no rigid contact (nor in its blind check), then the fewest severe and
         the fewest trapped steps."""
-        rigid = r["rigid"] + r.get("blind_rigid", 0)
+        rigid = cls._rigid_steps(r)
         return (not r["grasped"], rigid > 0, r["severe"], r["entrapment"], rigid, r["steps"])
 
     def _good_enough(self, r: dict) -> bool:
@@ -694,7 +699,7 @@ class PushAndGraspExpert(TensorDictModuleBase):
         length, can be what kept it from one (``rigid`` seed 14 ran 600 steps, 494 of them overridden)."""
         whole = r["grasped"] or (not r.get("overridden")
                                  and r["steps"] >= self._episode_limit() - len(self._task.executed_actions))
-        return (whole and r["rigid"] == 0 and r.get("blind_rigid", 0) == 0 and r["severe"] == 0
+        return (whole and self._rigid_steps(r) == 0 and r["severe"] == 0
                 and r["entrapment"] <= self._base_cfg.lookahead_enough)
 
     def variants(self) -> tuple[dict, ...]:
@@ -762,7 +767,7 @@ class PushAndGraspExpert(TensorDictModuleBase):
         contact, the search runs again unforecast, as without ``shield_forecast``."""
         self.rehearsals = []
         best = self._search_variants(None, self.rehearsals)
-        if "overridden" in best and (not best["grasped"] or self._rehearsal_cost(best)[1]):
+        if "overridden" in best and (not best["grasped"] or self._rigid_steps(best)):
             # no plan grasps cleanly through the forecast: it cannot rank them, so search as session 28 did,
             # unforecast (rigid seed 14, session 29: the rule won the tie and touched the branch for 7 steps)
             self._unforecast = True

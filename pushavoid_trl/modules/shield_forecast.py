@@ -15,8 +15,8 @@ when the rehearsal starts (a flexible branch that the noisy detector fused as ri
 would). With ``seen_only`` the truth counts only near what that map holds as rigid, as if the pipeline's map
 learnt nothing more: a blind forecast, in which a plan that relies on the shield masking a branch the map does not
 hold shows its rigid contact (the expert's blind check, ``ExpertConfig.forecast_blind_check``). The mask is
-computed only where the arm could be masked at all: a capsule about the TCP's radial line that holds all of the robot's shield capsules (:func:`arm_envelope`) must come within the look-ahead's reach of an
-obstacle. Elsewhere every primitive is feasible, as the shield would find, at a fraction of its cost (its
+computed only where the arm could be masked at all: a capsule about the TCP's radial line that holds all of the
+robot's shield capsules (:func:`arm_envelope`) must come within the look-ahead's reach of an obstacle. Elsewhere every primitive is feasible, as the shield would find, at a fraction of its cost (its
 look-ahead IK is most of a rehearsal step's time). It stays a forecast: the perceived map goes on changing as the
 arm moves, and the no-op mask's stall counts start afresh with each rehearsal.
 """
@@ -31,6 +31,7 @@ from torchrl.data import Categorical
 from torchrl.envs import Compose, EnvBase, Transform, TransformedEnv
 
 from pushavoid_trl.conventions.classes import RIGID
+from pushavoid_trl.gaussians.collision import gaussian_bounding_radii
 from pushavoid_trl.gaussians.ground_truth import capsule_gaussians, capsule_segments
 from pushavoid_trl.geometry import closest_segment_points
 from pushavoid_trl.kinematics import STEP
@@ -173,7 +174,7 @@ class ShieldForecast:
         if self.perceived and seen is not None and len(seen["mean"]):
             obstacles = {n: torch.cat([v, seen[n].to(v.dtype)]) for n, v in obstacles.items()}
             centre = seen["mean"].double().numpy()  # each Gaussian as the ball that holds its k-sigma envelope
-            extent = k * torch.linalg.eigvalsh(seen["cov"].double()).clamp_min(0).amax(-1).sqrt().numpy()
+            extent = gaussian_bounding_radii(seen["cov"].double(), k).numpy()
             start, end, radius = (np.concatenate([start, centre]), np.concatenate([end, centre]),
                                   np.concatenate([radius, extent]))
         self._map, self._rigid = obstacles, (start, end, radius)
@@ -185,7 +186,7 @@ class ShieldForecast:
         Gaussian's k-sigma extent plus SEEN_DISTANCE. None or an empty map: none of them."""
         if seen is None or not len(seen["mean"]):
             return torch.zeros_like(truth["valid"])
-        extent = k * torch.linalg.eigvalsh(truth["cov"].double()).clamp_min(0).amax(-1).sqrt()
+        extent = gaussian_bounding_radii(truth["cov"].double(), k)
         gap = torch.cdist(truth["mean"].double(), seen["mean"].double()).amin(-1)
         return gap <= extent + SEEN_DISTANCE
 

@@ -26,6 +26,8 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
+from pushavoid_trl.gaussians.collision import gaussian_bounding_radii
+
 CapsuleFn = Callable[[torch.Tensor], tuple[torch.Tensor, torch.Tensor, torch.Tensor]]
 FkFn = Callable[[torch.Tensor], torch.Tensor]
 
@@ -39,11 +41,6 @@ OPEN, CLOSE = 6, 7
 # --------------------------------------------------------------------------------------------------
 # Collision (private and small: the exact version lives in pushavoid_trl.gaussians.collision)
 # --------------------------------------------------------------------------------------------------
-
-
-def gaussian_bounding_radii(cov: torch.Tensor, k_sigma: float) -> torch.Tensor:
-    """k * sqrt(largest eigenvalue): the radius of a sphere that holds the k-sigma ellipsoid."""
-    return k_sigma * torch.linalg.eigvalsh(cov)[..., -1].clamp_min(0.0).sqrt()
 
 
 def _capsules_hit_gaussians(
