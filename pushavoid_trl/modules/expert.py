@@ -68,6 +68,7 @@ import numpy as np
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
+from torchrl.envs.utils import step_mdp
 
 from dm_control import composer
 
@@ -77,10 +78,10 @@ from pushavoid_trl.envs.orchard.task import BIN_POS, GRASPING, PLACING
 from pushavoid_trl.envs.torchrl_env import MAX_STEPS, BatchedOrchardEnv, make_orchard_env, orchard_base
 from pushavoid_trl.geometry import closest_segment_points
 from pushavoid_trl.kinematics import CLOSE, OPEN, PRIMITIVE_DIRECTIONS, STEP, ArmKinematics
+from pushavoid_trl.modules.pipeline_copy import PipelineCopy, replay_episode, supports_copy
 from pushavoid_trl.modules.shield_forecast import ShieldForecast, pipeline_shield
 
 PAPER_PREGRASP_OFFSET = (0.45, 0.4)  # (back along the approach axis, below), paper section 2.4, metres
-REPLAY_TOLERANCE = 1e-9  # the largest qpos/qvel difference a replayed rehearsal copy may show (replay_history)
 
 
 @dataclass
@@ -146,6 +147,13 @@ class ExpertConfig:
                                        # through a blind forecast (ShieldForecast seen_only: the truth only where
                                        # the perceived map has seen it), and rigid contact there counts as its own
                                        # (session 30; False: session 29's forecast alone, rigid contact in 2 of 60)
+    pipeline_check: bool = True  # with forecast_blind_check, driving one unbatched pipeline: that check runs the plan
+                                 # through an exact copy of the pipeline instead (PipelineCopy: its camera, detector
+                                 # noise, map and shield), and its counts replace the forecast's (session 31); False,
+                                 # or a batched pipeline: the blind forecast's check
+    pipeline_rehearsals: bool = False  # with shield_forecast, driving one unbatched pipeline: every rehearsal that would
+                                       # run through the forecast runs through that exact copy instead (~5x a forecast
+                                       # rehearsal's wall time); not in the paper
     replan_on_cage: bool = False  # with lookahead: the first time a branch is in the finger cage, rehearse carrying on
                                   # against every variant planned afresh from there (replay_history), keep the better
                                   # (carrying on wins a tie); not in the paper
@@ -223,6 +231,7 @@ NEAR_FRUIT_RIGID_DISTANCE = 0.15  # m: through an unforecast shield, no near-fru
 
 # What an expert's plan and progress through it consist of (plan, act): copied onto a clone on the rehearsal copy
 # to rehearse carrying on (rehearse_carrying_on), besides ``_scene``, the episode's Scene object the copy replays.
+PIPELINE_COUNTS = ("grasped", "entrapment", "severe", "rigid", "steps", "pruned")  # what a pipeline check replaces
 PLAN_STATE = ("_last_phase", "plan_info", "waypoints", "_h", "_grasp_offset", "_retreat", "_wp", "_replans",
               "_excluded", "_recover", "_grip_hist", "_wp_steps", "_open_tries", "_best", "_since_best", "_closes",
               "_place", "_planned", "_cage_replanned")
@@ -344,6 +353,7 @@ class PushAndGraspExpert(TensorDictModuleBase):
         self._rehearsal_env = None  # the camera-less copy of the env that lookahead rehearses on (built on first use)
         self.rehearsals: list[dict] = []  # this episode's rehearsal outcomes, one per variant tried (lookahead)
         self._unforecast = False  # this episode's forecast search found no clean grasp (choose_variant)
+        self._exact = False  # ... and this episode's rehearsals beside the rigid branch run through the pipeline's copy
         self.kin = ArmKinematics()
         p0 = self.kin.ee_pose(torch.zeros(4))[:3, 3].double().numpy()
         self._tcp_radial0, self._tcp_z0 = float(p0[0]), float(p0[2])  # TCP at q = 0 (yaw 0, lift 0, reach 0)
@@ -363,6 +373,11 @@ class PushAndGraspExpert(TensorDictModuleBase):
         #: the same shield as blind as the pipeline's at the rehearsal's start (forecast_blind_check), or None
         self.blind_forecast = ShieldForecast(*found, seen_only=True) \
             if on and self._base_cfg.forecast_blind_check else None
+        #: the exact copy of the pipeline that checks a plan in the blind forecast's stead (pipeline_check), or None
+        cfg = self._base_cfg
+        exact = on and (cfg.pipeline_rehearsals or (cfg.forecast_blind_check and cfg.pipeline_check))
+        self.pipeline_copy = PipelineCopy(self.env, self._camera_copy) if exact and supports_copy(self.env) else None
+        self._td: TensorDictBase | None = None  # the pipeline's tensordict this step (forward), where the copy starts
 
     # ------------------------------------------------------------------------------ privileged geometry
     @property
@@ -579,18 +594,30 @@ class PushAndGraspExpert(TensorDictModuleBase):
                               clearance=float(mins[best]), feasible=bool(ok[best]), pregrasp=pts[1])
 
     # ------------------------------------------------------------------------------------- lookahead
+    def _copy_options(self) -> dict:
+        """``make_orchard_env`` keywords for a copy of this env: its scenario, step limit and task settings."""
+        task = self._task
+        return dict(scenario=task.scenario, max_steps=self._episode_limit(),
+                    control_timestep=task.control_timestep, physics_timestep=task.physics_timestep,
+                    grasp_radius=task.grasp_radius, stem_break_force=task.stem_break_force,
+                    stem_break_distance=task.stem_break_distance, pregrasp_standoff=task.pregrasp_standoff,
+                    closed_severity=task.closed_severity,
+                    severe_entrapment_s=task.severe_entrapment_steps * task.control_timestep)
+
     def _rehearsal(self):
         """The camera-less composer env, with this env's task settings, that the lookahead rehearses on."""
         if self._rehearsal_env is None:
-            task = self._task
-            self._rehearsal_env = make_orchard_env(
-                task.scenario, max_steps=self._episode_limit(), render_camera=False,
-                control_timestep=task.control_timestep,
-                physics_timestep=task.physics_timestep, grasp_radius=task.grasp_radius,
-                stem_break_force=task.stem_break_force, stem_break_distance=task.stem_break_distance,
-                pregrasp_standoff=task.pregrasp_standoff, closed_severity=task.closed_severity,
-                severe_entrapment_s=task.severe_entrapment_steps * task.control_timestep)._env
+            self._rehearsal_env = make_orchard_env(render_camera=False, **self._copy_options())._env
         return self._rehearsal_env
+
+    def _camera_copy(self):
+        """A copy of this env with its camera (:class:`PipelineCopy`'s base): what the pipeline's transforms read."""
+        camera = self._task.camera
+        return make_orchard_env(camera_width=camera.width, camera_height=camera.height,
+                                camera_backend=camera.backend, camera_pitch_deg=camera.pitch_deg,
+                                render_camera=self._task.render_camera,
+                                cage_geometry="info/cage_geometry" in self._task.task_observables,
+                                **self._copy_options())
 
     def _episode_limit(self) -> int:
         """The real episode's step limit (its composer env's time limit): no rehearsal need look further."""
@@ -607,19 +634,7 @@ class PushAndGraspExpert(TensorDictModuleBase):
         positions and velocities must then equal the real env's; a copy that does not (a physics that is not
         deterministic, a batched env's IK rounding differently) is an error that names the step count and the
         largest difference, never a silently wrong forecast."""
-        env = self._rehearsal()
-        history = list(self._task.executed_actions)
-        env.task.replay_scene(self._task.scene)
-        ts = env.reset()
-        for a in history:
-            ts = env.step(np.array(a, dtype=np.int64))
-        real, copy = self._physics.data, env.physics.data
-        gap = max(float(np.abs(copy.qpos - real.qpos).max()), float(np.abs(copy.qvel - real.qvel).max()))
-        if gap > REPLAY_TOLERANCE or env.task.phase != self._task.phase:
-            raise RuntimeError(f"lookahead: the rehearsal copy replayed {len(history)} executed primitives but does "
-                               f"not match the env (largest qpos/qvel difference {gap:.3g}, tolerance "
-                               f"{REPLAY_TOLERANCE}; phase {env.task.phase} against {self._task.phase})")
-        return ts.observation
+        return replay_episode(self._rehearsal(), orchard_base(self.env)._env).observation
 
     def rehearse(self, overrides: dict, worst: tuple | None = None, blind: bool = False) -> dict:
         """This episode's plan under ``overrides`` (ExpertConfig fields), run on the camera-less copy of the env from
@@ -629,7 +644,11 @@ class PushAndGraspExpert(TensorDictModuleBase):
         bare env, approximate where a shield or perception stands between the expert and the env.
         ``worst``: a :meth:`_rehearsal_cost` to beat; the rehearsal stops (``"pruned": True``) once it cannot.
         Where :meth:`forecasts` says so, every step goes through :attr:`forecast`, the pipeline shield's choice
-        (``blind``: through :attr:`blind_forecast`)."""
+        (``blind``: through :attr:`blind_forecast`), or with ``pipeline_rehearsals`` through the pipeline's exact copy
+        (:meth:`rehearse_through_pipeline`)."""
+        exact = self._base_cfg.pipeline_rehearsals or self._exact
+        if not blind and exact and self.forecasts(overrides) and self._copyable():
+            return self.rehearse_through_pipeline(overrides, worst)
         obs = self.replay_history()
         expert = PushAndGraspExpert(self._rehearsal(), config=dataclasses.replace(self._base_cfg, lookahead=False,
                                                                                   **overrides))
@@ -742,35 +761,85 @@ class PushAndGraspExpert(TensorDictModuleBase):
             r = self.rehearse(overrides, worst=None if best is None else self._rehearsal_cost(best))
             log.append(r)
             if beats_best(r):
-                self._check_blind(r, log)
+                self._check_blind(r, log, worst=None if best is None else self._rehearsal_cost(best))
                 if beats_best(r):  # still, with its blind contacts counted
                     best = r
             if self._good_enough(best):
                 break
         return best
 
-    def _check_blind(self, r: dict, log: list[dict]) -> None:
-        """Rehearse ``r``'s plan, a forecast grasp without rigid contact, again through :attr:`blind_forecast`, and
-        count the rigid contact there as ``r["blind_rigid"]``. The pipeline's shield sees at first only what its
-        camera has seen: a plan that strikes the rest unless the shield learns of it in time is not clean (hybrid
-        seed 1, session 29: 4 rigid contacts behind a clean forecast)."""
-        if self.blind_forecast is None or "overridden" not in r or not r["grasped"] or r["rigid"]:
+    def _check_blind(self, r: dict, log: list[dict], worst: tuple | None = None) -> None:
+        """Check ``r``, a forecast grasp without rigid contact, before it becomes the best. The pipeline's shield sees
+        at first only what its camera has seen, and its map fuses only part of that: a plan that strikes the rest
+        unless the shield learns of it in time is not clean (hybrid seed 1, session 29: 4 rigid contacts behind a
+        clean forecast). Through :attr:`pipeline_copy` the plan runs as the pipeline would run it, and those counts
+        replace the forecast's (``r["forecast"]`` keeps them; ``worst``: a cost to beat, as for a rehearsal).
+        Otherwise it runs again through :attr:`blind_forecast`, and the rigid contact there counts as
+        ``r["blind_rigid"]``."""
+        if (self.blind_forecast is None or "overridden" not in r or not r["grasped"] or r["rigid"]
+                or r.get("through") == "pipeline"):  # a rehearsal through the pipeline's copy needs no check
+            return
+        if self._base_cfg.pipeline_check and self._copyable():
+            check = self.rehearse_through_pipeline(r["variant"], worst=worst)
+            log.append(check)
+            r["forecast"] = {k: r[k] for k in PIPELINE_COUNTS}
+            r.update({k: check[k] for k in PIPELINE_COUNTS}, checked="pipeline")
             return
         check = self.rehearse(r["variant"], blind=True)
         log.append(check)
         r["blind_rigid"] = check["rigid"]
 
+    def _copyable(self) -> bool:
+        """Whether a rehearsal can run through :attr:`pipeline_copy`: there is one, and the pipeline's tensordict of
+        this step (:meth:`forward`) to start it from."""
+        return self.pipeline_copy is not None and self._td is not None
+
+    def rehearse_through_pipeline(self, overrides: dict, worst: tuple | None = None) -> dict:
+        """This episode's plan under ``overrides``, as :meth:`rehearse`, run from the pipeline's current step on an
+        exact copy of it (:attr:`pipeline_copy`): its camera, detector noise, map and shield decide every step as
+        they will in the pipeline itself, so the counts are the pipeline's, not a forecast."""
+        env, td = self.pipeline_copy.start(self._td)
+        expert = PushAndGraspExpert(env, action_key=self.action_key, pref_key=self.pref_key,
+                                    config=dataclasses.replace(self._base_cfg, lookahead=False, shield_forecast=False,
+                                                               **overrides))
+        out = {"variant": dict(overrides), "through": "pipeline", "grasped": False, "entrapment": 0, "severe": 0,
+               "rigid": 0, "steps": 0, "pruned": False, "overridden": 0}
+        after_grasp = 0
+        while True:
+            td = env.step(expert(td))
+            nxt = td["next"]
+            out["steps"] += 1
+            out["overridden"] += int(nxt["shield", "overridden"].any())
+            for name, key in (("entrapment", "entrapment"), ("severe", "severe_entrapment"),
+                              ("rigid", "rigid_contact")):
+                out[name] += int(nxt["info", key].any())
+            if nxt["info", "grasped"].any():
+                out["grasped"] = True
+                after_grasp += 1
+            if nxt["done"].any() or after_grasp >= self._base_cfg.lookahead_steps:
+                return out
+            if worst is not None and not worst[0] and self._rehearsal_cost(out)[1:4] > worst[1:4]:
+                out["pruned"] = True
+                return out
+            td = step_mdp(td)
+
     def choose_variant(self) -> dict:
         """Rehearse :meth:`variants` in order, stopping at the first good enough one (a grasp, or an episode limit
         too short for one; no rigid contact, no severe entrapment, at most ``lookahead_enough`` trapped steps), and
         adopt the best for this episode; returns its overrides. Where no forecast rehearsal grasps without rigid
-        contact, the search runs again unforecast, as without ``shield_forecast``."""
+        contact, the forecast cannot rank the plans, and the search runs again through the pipeline's exact copy
+        where there is one (:meth:`rehearse_through_pipeline`), else unforecast, as without ``shield_forecast``."""
         self.rehearsals = []
         best = self._search_variants(None, self.rehearsals)
-        if "overridden" in best and (not best["grasped"] or self._rigid_steps(best)):
-            # no plan grasps cleanly through the forecast: it cannot rank them, so search as session 28 did,
-            # unforecast (rigid seed 14, session 29: the rule won the tie and touched the branch for 7 steps)
-            self._unforecast = True
+        if "overridden" in best and (not best["grasped"] or self._rigid_steps(best)) and not best.get("through"):
+            # hybrid seed 2, session 31: the padded truth blocks every plan (400-494 of 600 steps overridden) that
+            # the pipeline's shield lets through. Through the copy, the plans rank as they will run; the unforecast
+            # search's choice runs as its copy rehearsal does, so the copy's best is no worse. Without a copy, search
+            # as session 28 did (rigid seed 14, session 29: the rule won the tie and touched the branch for 7 steps)
+            if self._copyable():
+                self._exact = True
+            else:
+                self._unforecast = True
             best = self._search_variants(None, self.rehearsals)
         self.cfg = dataclasses.replace(self._base_cfg, lookahead=False, **best["variant"])
         return best["variant"]
@@ -782,11 +851,12 @@ class PushAndGraspExpert(TensorDictModuleBase):
         best = self._search_variants(self.cage_rehearsals[0], self.cage_rehearsals)
         if best["variant"] is None:
             return None
-        rehearsals, cage_rehearsals, unforecast = self.rehearsals, self.cage_rehearsals, self._unforecast
+        rehearsals, cage_rehearsals = self.rehearsals, self.cage_rehearsals
+        unforecast, exact = self._unforecast, self._exact
         first_variant = self.plan_info.get("variant")
         self._reset_episode()
         self.rehearsals, self.cage_rehearsals, self._cage_replanned = rehearsals, cage_rehearsals, True
-        self._unforecast = unforecast
+        self._unforecast, self._exact = unforecast, exact
         self.cfg = dataclasses.replace(self._base_cfg, lookahead=False, **best["variant"])
         self.plan(tcp, fruit)
         self._planned = True
@@ -813,6 +883,7 @@ class PushAndGraspExpert(TensorDictModuleBase):
         self._cage_replanned = False
         self.cage_rehearsals: list[dict] = []
         self._unforecast = False
+        self._exact = False
 
     def start_over(self) -> None:
         """Forget this episode's plan and progress: the next action plans afresh from the state the env is in (a
@@ -970,6 +1041,7 @@ class PushAndGraspExpert(TensorDictModuleBase):
         phase = int(td["task", "phase"].reshape(()))
         closure = float(td["gripper", "state"].reshape(()))
         self._last_err = None
+        self._td = td
         for forecast in filter(None, (self.forecast, self.blind_forecast)):
             forecast.observe(td.reshape(()))  # the perceived map a rehearsal from here forecasts the shield on
         a = self.act(tcp, fruit, phase, closure)
