@@ -118,6 +118,41 @@ def test_a_batched_pipeline_has_no_copy_and_its_experts_check_through_the_blind_
     assert all(e.pipeline_copy is None and e.blind_forecast is not None for e in batched.experts)
 
 
+def test_every_rehearsal_beside_a_rigid_branch_runs_through_the_pipelines_copy_and_needs_no_check(monkeypatch):
+    """The default (``pipeline_rehearsals``), driving one pipeline: each plan rehearses through its exact copy, none
+    through the forecast, and no plan is checked again; without the pipeline's tensordict (no step yet) the forecast
+    serves."""
+    from torchrl.envs import TransformedEnv
+
+    from pushavoid_trl.modules.expert import LOOKAHEAD_VARIANTS
+    from pushavoid_trl.transforms.orchard_shield import make_orchard_shield
+
+    bare = make_orchard_env("hybrid", seed=4, render_camera=False)
+    bare.set_seed(4)
+    td = bare.reset()
+    expert = PushAndGraspExpert(TransformedEnv(bare, make_orchard_shield()))
+    assert expert.cfg.pipeline_rehearsals and expert.forecasts({})
+
+    def through_pipeline(overrides, worst=None):  # the second plan grasps cleanly
+        clean = overrides == LOOKAHEAD_VARIANTS[1]
+        return {"variant": dict(overrides), "through": "pipeline", "grasped": True, "entrapment": 0 if clean else 9,
+                "severe": 0, "rigid": 0, "steps": 100, "pruned": False, "overridden": 0}
+
+    def no_forecast(*args, **kwargs):
+        raise AssertionError("a rehearsal ran through the forecast where the pipeline's copy serves")
+
+    monkeypatch.setattr(expert, "rehearse_through_pipeline", through_pipeline)
+    monkeypatch.setattr(expert, "_drive_rehearsal", no_forecast)
+    monkeypatch.setattr(expert, "replay_history", lambda: None)
+    expert._td = td
+    assert expert.choose_variant() == LOOKAHEAD_VARIANTS[1]
+    assert [r["variant"] for r in expert.rehearsals] == [dict(v) for v in LOOKAHEAD_VARIANTS[:2]]
+    assert all(r["through"] == "pipeline" and "checked" not in r for r in expert.rehearsals)
+    expert._td = None
+    with pytest.raises(AssertionError, match="through the forecast"):
+        expert.rehearse({})
+
+
 def test_a_forecast_grasp_is_kept_only_if_its_pipeline_check_is_clean_and_takes_the_checks_counts(monkeypatch):
     """Driving one pipeline, the check of a forecast grasp about to become the best runs through the pipeline's
     copy, not the blind forecast: the rule, clean in the forecast, strikes the rigid branch there and loses to the
@@ -130,7 +165,8 @@ def test_a_forecast_grasp_is_kept_only_if_its_pipeline_check_is_clean_and_takes_
     bare = make_orchard_env("hybrid", seed=4, render_camera=False)
     bare.set_seed(4)
     td = bare.reset()
-    expert = PushAndGraspExpert(TransformedEnv(bare, make_orchard_shield()), config=ExpertConfig())
+    expert = PushAndGraspExpert(TransformedEnv(bare, make_orchard_shield()),
+                                config=ExpertConfig(pipeline_rehearsals=False))
     assert expert.pipeline_copy is not None
     expert._td = td  # forward keeps the pipeline's tensordict there
 
@@ -165,7 +201,8 @@ def test_a_forecast_search_that_never_grasps_searches_again_through_the_pipeline
     bare = make_orchard_env("hybrid", seed=4, render_camera=False)
     bare.set_seed(4)
     td = bare.reset()
-    expert = PushAndGraspExpert(TransformedEnv(bare, make_orchard_shield()), config=ExpertConfig())
+    expert = PushAndGraspExpert(TransformedEnv(bare, make_orchard_shield()),
+                                config=ExpertConfig(pipeline_rehearsals=False))
     expert._td = td
     plans = expert.variants()
     assert all(v in plans for v in NEAR_FRUIT_VARIANTS)

@@ -147,13 +147,16 @@ class ExpertConfig:
                                        # through a blind forecast (ShieldForecast seen_only: the truth only where
                                        # the perceived map has seen it), and rigid contact there counts as its own
                                        # (session 30; False: session 29's forecast alone, rigid contact in 2 of 60)
-    pipeline_check: bool = True  # with forecast_blind_check, driving one unbatched pipeline: that check runs the plan
-                                 # through an exact copy of the pipeline instead (PipelineCopy: its camera, detector
-                                 # noise, map and shield), and its counts replace the forecast's (session 31); False,
-                                 # or a batched pipeline: the blind forecast's check
-    pipeline_rehearsals: bool = False  # with shield_forecast, driving one unbatched pipeline: every rehearsal that would
-                                       # run through the forecast runs through that exact copy instead (~5x a forecast
-                                       # rehearsal's wall time); not in the paper
+    pipeline_rehearsals: bool = True  # with shield_forecast, driving one unbatched pipeline: every rehearsal that would
+                                      # run through the forecast runs through an exact copy of the pipeline instead
+                                      # (PipelineCopy: its camera, detector noise, map and shield; session 31: hybrid
+                                      # through the full pipeline 6.15 -> 3.25 trapped steps at 1.07x the wall time,
+                                      # rigid at 0.54x; docs/expert.md "Session 31"); not in the paper. False, or a
+                                      # batched pipeline: through the forecast
+    pipeline_check: bool = True  # without pipeline_rehearsals, with forecast_blind_check, driving one unbatched
+                                 # pipeline: a forecast grasp about to become the best runs through that copy instead
+                                 # of the blind forecast, and its counts replace the forecast's; where no forecast
+                                 # grasps cleanly, the plans rank again through the copy (session 31, 3.95)
     replan_on_cage: bool = False  # with lookahead: the first time a branch is in the finger cage, rehearse carrying on
                                   # against every variant planned afresh from there (replay_history), keep the better
                                   # (carrying on wins a tie); not in the paper

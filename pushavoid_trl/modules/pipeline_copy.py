@@ -105,5 +105,5 @@ class PipelineCopy:
 
 
 def supports_copy(env: EnvBase) -> bool:
-    """Whether ``env`` is a pipeline :class:`PipelineCopy` can copy: one layer of transforms over one unbatched orchard env."""
+    """Whether :class:`PipelineCopy` can copy ``env``: one layer of transforms over one unbatched orchard env."""
     return isinstance(env, TransformedEnv) and tuple(env.batch_size) == () and isinstance(env.base_env, OrchardEnv)
