@@ -807,9 +807,13 @@ class PushAndGraspExpert(TensorDictModuleBase):
                                                                **overrides))
         out = {"variant": dict(overrides), "through": "pipeline", "grasped": False, "entrapment": 0, "severe": 0,
                "rigid": 0, "steps": 0, "pruned": False, "overridden": 0}
+        # what the pipeline executes of the expert's choice: its graded preference where the env takes a preference
+        # vector (this expert's pref_key, or a hand-over's label copied into the action), else its primitive index
+        chosen = self.pref_key if env.full_action_spec[env.action_key].dtype.is_floating_point else self.action_key
         after_grasp = 0
         while True:
-            td = env.step(expert(td))
+            td = expert(td)
+            td = env.step(td.set(env.action_key, td[chosen]))
             nxt = td["next"]
             out["steps"] += 1
             out["overridden"] += int(nxt["shield", "overridden"].any())
