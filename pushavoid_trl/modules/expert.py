@@ -62,6 +62,7 @@ from __future__ import annotations
 import copy
 import dataclasses
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -232,9 +233,10 @@ NEAR_FRUIT_RIGID_DISTANCE = 0.15  # m: through an unforecast shield, no near-fru
                                   # nearer the fruit's centre
 
 
+PIPELINE_COUNTS = ("grasped", "entrapment", "severe", "rigid", "steps", "pruned")  # what a pipeline check replaces
+
 # What an expert's plan and progress through it consist of (plan, act): copied onto a clone on the rehearsal copy
 # to rehearse carrying on (rehearse_carrying_on), besides ``_scene``, the episode's Scene object the copy replays.
-PIPELINE_COUNTS = ("grasped", "entrapment", "severe", "rigid", "steps", "pruned")  # what a pipeline check replaces
 PLAN_STATE = ("_last_phase", "plan_info", "waypoints", "_h", "_grasp_offset", "_retreat", "_wp", "_replans",
               "_excluded", "_recover", "_grip_hist", "_wp_steps", "_open_tries", "_best", "_since_best", "_closes",
               "_place", "_planned", "_cage_replanned")
@@ -674,12 +676,12 @@ class PushAndGraspExpert(TensorDictModuleBase):
         given) until ``lookahead_steps`` after the grasp (or the episode's end, or ``worst`` beaten): the counts of
         :meth:`rehearse`."""
         env = self._rehearsal()
-        out.update({"grasped": False, "entrapment": 0, "severe": 0, "rigid": 0, "steps": 0, "pruned": False})
         if forecast is not None:
             forecast.begin(env.physics, env.task.geom_classes)
             out["overridden"] = 0  # steps on which the forecast shield executed another primitive
-        after_grasp = 0
-        while True:
+
+        def step() -> tuple[Callable[[str], bool], bool]:
+            nonlocal obs
             expert._last_err = None
             a = expert.act(obs["arm/ee_pos"].astype(np.float64), obs["info/fruit_pos"].astype(np.float64),
                            int(obs["task/phase"].reshape(())), float(obs["arm/gripper/state"].reshape(())))
@@ -689,14 +691,27 @@ class PushAndGraspExpert(TensorDictModuleBase):
                 a = chosen
             ts = env.step(np.array(a, dtype=np.int64))
             obs = ts.observation
+            return (lambda key: bool(obs[f"info/{key}"].any())), ts.last()
+
+        return self._run_rehearsal(step, out, worst)
+
+    def _run_rehearsal(self, step: Callable[[], tuple[Callable[[str], bool], bool]], out: dict,
+                       worst: tuple | None) -> dict:
+        """The rehearsals' one loop: ``step()`` runs one step of the copy and returns ``(flag, done)``, ``flag(key)``
+        that step's ``info/<key>``. Counts the grasp, the entrapment, severe-entrapment and rigid-contact steps into
+        ``out`` until ``lookahead_steps`` after the grasp, the episode's end, or ``worst`` beaten (``"pruned"``)."""
+        out.update({"grasped": False, "entrapment": 0, "severe": 0, "rigid": 0, "steps": 0, "pruned": False})
+        after_grasp = 0
+        while True:
+            flag, done = step()
             out["steps"] += 1
             for name, key in (("entrapment", "entrapment"), ("severe", "severe_entrapment"),
                               ("rigid", "rigid_contact")):
-                out[name] += int(obs[f"info/{key}"].any())
-            if obs["info/grasped"].any():
+                out[name] += int(flag(key))
+            if flag("grasped"):
                 out["grasped"] = True
                 after_grasp += 1
-            if ts.last() or after_grasp >= self._base_cfg.lookahead_steps:
+            if done or after_grasp >= self._base_cfg.lookahead_steps:
                 return out
             if worst is not None and not worst[0] and self._rehearsal_cost(out)[1:4] > worst[1:4]:
                 out["pruned"] = True  # already worse than the best so far, which grasped, in all but the grasp
@@ -805,30 +820,21 @@ class PushAndGraspExpert(TensorDictModuleBase):
         expert = PushAndGraspExpert(env, action_key=self.action_key, pref_key=self.pref_key,
                                     config=dataclasses.replace(self._base_cfg, lookahead=False, shield_forecast=False,
                                                                **overrides))
-        out = {"variant": dict(overrides), "through": "pipeline", "grasped": False, "entrapment": 0, "severe": 0,
-               "rigid": 0, "steps": 0, "pruned": False, "overridden": 0}
+        out = {"variant": dict(overrides), "through": "pipeline", "overridden": 0}
         # what the pipeline executes of the expert's choice: its graded preference where the env takes a preference
         # vector (this expert's pref_key, or a hand-over's label copied into the action), else its primitive index
         chosen = self.pref_key if env.full_action_spec[env.action_key].dtype.is_floating_point else self.action_key
-        after_grasp = 0
-        while True:
+
+        def step() -> tuple[Callable[[str], bool], bool]:
+            nonlocal td
             td = expert(td)
-            td = env.step(td.set(env.action_key, td[chosen]))
-            nxt = td["next"]
-            out["steps"] += 1
+            stepped = env.step(td.set(env.action_key, td[chosen]))
+            nxt = stepped["next"]
+            td = step_mdp(stepped)
             out["overridden"] += int(nxt["shield", "overridden"].any())
-            for name, key in (("entrapment", "entrapment"), ("severe", "severe_entrapment"),
-                              ("rigid", "rigid_contact")):
-                out[name] += int(nxt["info", key].any())
-            if nxt["info", "grasped"].any():
-                out["grasped"] = True
-                after_grasp += 1
-            if nxt["done"].any() or after_grasp >= self._base_cfg.lookahead_steps:
-                return out
-            if worst is not None and not worst[0] and self._rehearsal_cost(out)[1:4] > worst[1:4]:
-                out["pruned"] = True
-                return out
-            td = step_mdp(td)
+            return (lambda key: bool(nxt["info", key].any())), bool(nxt["done"].any())
+
+        return self._run_rehearsal(step, out, worst)
 
     def choose_variant(self) -> dict:
         """Rehearse :meth:`variants` in order, stopping at the first good enough one (a grasp, or an episode limit

@@ -16,8 +16,9 @@ would). With ``seen_only`` the truth counts only near what that map holds as rig
 learnt nothing more: a blind forecast, in which a plan that relies on the shield masking a branch the map does not
 hold shows its rigid contact (the expert's blind check, ``ExpertConfig.forecast_blind_check``). The mask is
 computed only where the arm could be masked at all: a capsule about the TCP's radial line that holds all of the
-robot's shield capsules (:func:`arm_envelope`) must come within the look-ahead's reach of an obstacle. Elsewhere every primitive is feasible, as the shield would find, at a fraction of its cost (its
-look-ahead IK is most of a rehearsal step's time). It stays a forecast: the perceived map goes on changing as the
+robot's shield capsules (:func:`arm_envelope`) must come within the look-ahead's reach of an obstacle. Elsewhere
+every primitive is feasible, as the shield would find, at a fraction of its cost (its look-ahead IK is most of a
+rehearsal step's time). It stays a forecast: the perceived map goes on changing as the
 arm moves, and the no-op mask's stall counts start afresh with each rehearsal.
 """
 from __future__ import annotations
