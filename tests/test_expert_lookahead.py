@@ -238,6 +238,20 @@ def test_a_sweep_nearer_the_fruit_frees_a_branch_every_far_plan_leaves_in_the_ca
     assert nearer["grasped"] and nearer["entrapment"] == 0 and nearer["severe"] == 0 and nearer["rigid"] == 0
 
 
+
+def test_a_pushed_detour_swept_nearer_the_fruit_frees_the_hybrid_branch_every_other_plan_traps():
+    # hybrid seed 0: the best of the other 21 plans traps 9 steps (session 29); the detour pushing at 330 deg with the
+    # sweep 3 cm nearer the fruit (NEAR_FRUIT_VARIANTS' last, session 32, from benchmarks/plan_sweep.py) traps none
+    env = make_orchard_env("hybrid", seed=0, render_camera=False)
+    expert = PushAndGraspExpert(env, config=ExpertConfig(lookahead=False))
+    env.set_seed(0)
+    env.reset()
+    plan = {"lift_back": 0.065, "push_angle_deg": 330.0, "push_detours": True}
+    assert NEAR_FRUIT_VARIANTS[-1] == plan
+    nearer = expert.rehearse(plan)
+    assert nearer["grasped"] and nearer["entrapment"] == 0 and nearer["severe"] == 0 and nearer["rigid"] == 0
+    assert expert.rehearse({})["entrapment"] > 3  # the rule, for contrast
+
 def _fruit_contact_before_the_final_approach(config: ExpertConfig, scenario: str, seed: int) -> int:
     env = make_orchard_env(scenario, seed=0, render_camera=False)
     expert = PushAndGraspExpert(env, config=config)

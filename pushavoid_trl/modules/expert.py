@@ -203,7 +203,10 @@ class ExpertConfig:
 # re-plans trapped 20-157 steps (hybrid seeds 4, 14, 15, 17; a 2.5 cm rigid margin instead made seed 0 trap 462).
 # The bare env has no shield, so since session 29 they are rehearsed beside rigid branches there; through a shield,
 # ExpertConfig.shield_forecast (session 29; on by default since session 30) rehearses them there, with every other
-# plan, through a forecast of that shield (pushavoid_trl.modules.shield_forecast).
+# plan, through a forecast of that shield (pushavoid_trl.modules.shield_forecast). Session 32 appended the detour
+# pushing at 330 deg with the sweep 3 cm nearer the fruit: of benchmarks/plan_sweep.py's 315 plans it grasps with
+# none trapped on hybrid seeds 0 and 1, where the best of the others trapped 9 and 11 steps (docs/expert.md
+# "Session 32").
 LOOKAHEAD_VARIANTS: tuple[dict, ...] = (
     {},
     {"finger_push_reach": 0.05},
@@ -228,6 +231,7 @@ NEAR_FRUIT_VARIANTS: tuple[dict, ...] = (
     {"lift_back": 0.055, "push_angle_deg": 120.0},
     {"lift_back": 0.065, "push_angle_deg": 0.0},
     {"lift_back": 0.055, "sweep_overshoot": 0.06},
+    {"lift_back": 0.065, "push_angle_deg": 330.0, "push_detours": True},
 )
 NEAR_FRUIT_RIGID_DISTANCE = 0.15  # m: through an unforecast shield, no near-fruit plan where a rigid branch's surface is
                                   # nearer the fruit's centre
