@@ -113,6 +113,9 @@ def check_config(cfg) -> None:
     bad = [s for s in cfg.scenarios if s not in SCENARIOS]
     if not cfg.scenarios or bad:
         raise ValueError(f"scenarios: unknown {bad or '(empty)'}; known {list(SCENARIOS)}")
+    only = cfg.get("only_scenarios", None)
+    if only is not None and (not only or any(s not in cfg.scenarios for s in only)):
+        raise ValueError(f"only_scenarios: {list(only)} must be a non-empty subset of scenarios={list(cfg.scenarios)}")
     bad = [k for k in cfg.store_keys if set(str(k).split("/")[:2]) & set(NEVER)]
     if bad:
         raise ValueError(f"store_keys: {bad} must not be stored ({', '.join(NEVER)} stay out of replay buffers)")
@@ -406,6 +409,8 @@ def collect(cfg) -> dict:
                 w.writerows(rows[-len(missing):])
     # episodes end out of order on a batched env: a resumed run does the ones not logged yet
     pending = [(i, *episode_scene(cfg, i)) for i in range(first, cfg.episodes) if i not in logged]
+    if cfg.get("only_scenarios", None) is not None:  # one family's share of a mixture, its episode numbers and scenes
+        pending = [p for p in pending if p[1] in cfg.only_scenarios]
     logger = CSVLogger(exp_name="collect_expert", log_dir=str(out / "logs"))
     ours = [r for r in rows if first <= int(r["episode"]) < cfg.episodes]
     successes, attempted = sum(r["harvested"] == "True" for r in ours), len(ours)
@@ -417,7 +422,7 @@ def collect(cfg) -> dict:
         writer = csv.DictWriter(f, fieldnames=CSV_FIELDS)
         if new_log:
             writer.writeheader()
-        bar = tqdm(total=cfg.episodes - first, initial=attempted,
+        bar = tqdm(total=attempted + len(pending), initial=attempted,
                    desc="self-imitation demonstrations: the learner drives and labels itself" if _self_labelled(cfg)
                    else "hand-over demonstrations: learner drives, expert takes over" if cfg.get("handover")
                    else "DAgger round: learner drives, expert labels" if cfg.get("learner")

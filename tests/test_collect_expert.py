@@ -112,6 +112,14 @@ def test_two_shards_merge_into_the_buffer_one_process_would_write(tmp_path):
         collect_expert.merge([str(tmp_path / "s0"), str(tmp_path / "whole")], str(tmp_path / "again"), 5000)
 
 
+def test_only_scenarios_collects_one_familys_share_of_a_mixture_numbered_and_seeded_as_in_the_whole(tmp_path):
+    mix = {"max_steps": 40, "only_successful": False, "scenarios": ["single_flexible", "rigid"], "episodes": 4}
+    collect_expert.collect(_cfg(tmp_path, only_scenarios=["rigid"], **mix))
+    rows = collect_expert.read_log(tmp_path / "expert" / "episodes.csv")
+    assert [(r["episode"], r["seed"], r["scenario"]) for r in rows] == [("1", "1", "rigid"), ("3", "3", "rigid")]
+    with pytest.raises(ValueError, match="only_scenarios"):
+        collect_expert.collect(_cfg(tmp_path, only_scenarios=["hybrid"], out_dir=str(tmp_path / "bad"), **mix))
+
 def test_the_expert_section_is_overridable_from_the_command_line():
     """``expert={finger_push: false}`` as typed after ``collect_expert.py`` (Hydra's struct mode refuses new keys
     in a mapping, so the section defaults to null)."""
