@@ -132,6 +132,10 @@ class ExpertConfig:
     lookahead_steps: int = 60  # a rehearsal runs until this many steps after the grasp (the fruit carried off)
     lookahead_enough: int = 3  # a rehearsal with a grasp, no harmful collision and at most this many trapped steps
                                # ends the search (issue 10's target per episode)
+    place_steps: int = 220  # a rehearsal's grasp counts only with this many steps of the episode left to place the
+                            # fruit (the rule's grasp to harvest: 156-213 steps, rigid, hybrid, multi_flexible seeds
+                            # 0-4, bare); a later one times out (rigid scene 702, session 32: a detour the shield
+                            # overrode 373 steps grasped 459 steps in; 0: every grasp counts, as before)
     near_fruit_sweeps: bool = True  # with lookahead: also rehearse NEAR_FRUIT_VARIANTS (session 28), after the others,
                                     # where no rigid branch is near the fruit; they trap less and press the closed
                                     # bundle on the fruit; False: session 18's 14 plans everywhere
@@ -169,6 +173,8 @@ class ExpertConfig:
         if not isinstance(self.lookahead_steps, int) or isinstance(self.lookahead_steps, bool) \
                 or self.lookahead_steps < 1:
             raise ValueError(f"lookahead_steps must be a positive int, got {self.lookahead_steps!r}")
+        if not isinstance(self.place_steps, int) or isinstance(self.place_steps, bool) or self.place_steps < 0:
+            raise ValueError(f"place_steps must be an int >= 0, got {self.place_steps!r}")
         if not isinstance(self.lookahead_enough, int) or isinstance(self.lookahead_enough, bool) \
                 or self.lookahead_enough < 0:
             raise ValueError(f"lookahead_enough must be an int >= 0, got {self.lookahead_enough!r}")
@@ -706,6 +712,8 @@ class PushAndGraspExpert(TensorDictModuleBase):
         ``out`` until ``lookahead_steps`` after the grasp, the episode's end, or ``worst`` beaten (``"pruned"``)."""
         out.update({"grasped": False, "entrapment": 0, "severe": 0, "rigid": 0, "steps": 0, "pruned": False})
         after_grasp = 0
+        # a grasp with too few steps left to place the fruit is no grasp: the episode would time out holding it
+        latest = self._episode_limit() - len(self._task.executed_actions) - self._base_cfg.place_steps
         while True:
             flag, done = step()
             out["steps"] += 1
@@ -713,7 +721,9 @@ class PushAndGraspExpert(TensorDictModuleBase):
                               ("rigid", "rigid_contact")):
                 out[name] += int(flag(key))
             if flag("grasped"):
-                out["grasped"] = True
+                if after_grasp == 0 and out["steps"] > latest:
+                    out["late_grasp"] = True
+                out["grasped"] = not out.get("late_grasp", False)
                 after_grasp += 1
             if done or after_grasp >= self._base_cfg.lookahead_steps:
                 return out
