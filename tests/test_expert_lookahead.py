@@ -127,11 +127,33 @@ def test_lookahead_frees_a_branch_the_fingers_crests_close_on_with_a_push_betwee
     ("push_angle_deg", float("nan"), "push_angle_deg must be a finite angle"),
     ("lookahead_steps", 0, "lookahead_steps must be a positive int"),
     ("lookahead_enough", -1, "lookahead_enough must be an int >= 0"),
+    ("place_steps", -1, "place_steps must be an int >= 0"),
 ])
 def test_bad_lookahead_settings_are_named(field, value, message):
     with pytest.raises(ValueError, match=message):
         ExpertConfig(**{field: value})
 
+
+
+@pytest.mark.parametrize("grasp_at, counts", [(380, True), (381, False)])
+def test_a_rehearsed_grasp_too_late_to_place_the_fruit_is_no_grasp(grasp_at, counts):
+    # rigid scene 702 through the full pipeline (session 32): a detour the shield overrode grasped 459 steps in and
+    # was kept, and the episode timed out holding the fruit. With place_steps (220) of 600 left, 380 is the latest
+    env = make_orchard_env("rigid", seed=0, render_camera=False)
+    expert = PushAndGraspExpert(env, config=ExpertConfig(place_steps=220))
+    env.set_seed(0)
+    env.reset()
+    assert expert._episode_limit() == 600 and len(env.task.executed_actions) == 0
+    n = [0]
+
+    def step():
+        n[0] += 1
+        return (lambda key: key == "grasped" and n[0] >= grasp_at), False
+
+    r = expert._run_rehearsal(step, {}, None)
+    assert r["steps"] == grasp_at + expert.cfg.lookahead_steps - 1
+    assert r["grasped"] is counts and r.get("late_grasp", False) is not counts
+    assert expert._good_enough(r) is counts
 
 def _rule_steps(env, expert, steps: int):
     """``steps`` steps of ``expert`` on ``env`` from a reset of ``SCENARIO`` seed ``SEED``; the last observation."""
