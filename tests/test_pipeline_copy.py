@@ -86,8 +86,9 @@ def test_a_pipeline_rehearsal_counts_what_the_pipeline_then_does():
     entrapment, rigid-contact and grasp that the same plan then has in the pipeline (``hybrid`` seed 0: 13 trapped
     steps in its first 60)."""
     env = pushavoid_trl.make_env("hybrid", seed=0, max_steps=60)
+    # place_steps=0: in a 60-step episode every grasp is too late to place the fruit, and the count is of grasps
     expert = PushAndGraspExpert(env, action_key="expert_index", pref_key="action",
-                                config=ExpertConfig(lookahead=False))
+                                config=ExpertConfig(lookahead=False, place_steps=0))
     assert expert.pipeline_copy is not None
     seed_pipeline(env, 0)
     td = expert(env.reset())  # plans the rule and keeps the pipeline's tensordict, where a rehearsal starts
