@@ -471,12 +471,16 @@ def check_mergeable(first: TensorDict, row: TensorDict, part: Path) -> None:
                              f"{tuple(first[k].shape[1:])}")
 
 
-def merge(parts: list[str], out_dir: str, max_transitions: int) -> dict:
+def merge(parts: list[str], out_dir: str, max_transitions: int, only_scenarios: list[str] | None = None) -> dict:
     """Concatenate shard folders (each a finished ``collect`` out_dir) into one buffer and one episodes.csv.
-    Shards must not overlap in episode index: they would duplicate demos."""
+    Shards must not overlap in episode index: they would duplicate demos. ``only_scenarios`` keeps only those
+    families' episodes, so that an older mixture's other families can join a family collected again with
+    ``only_scenarios`` (merge the older folder alone with it first, then the result with the new shards)."""
     out = Path(out_dir)
     if (out / "episodes.csv").exists():
         raise ValueError(f"merge: {out} already holds a collection; pick an empty out_dir")
+    if only_scenarios is not None and (not only_scenarios or any(s not in SCENARIOS for s in only_scenarios)):
+        raise ValueError(f"merge: only_scenarios={list(only_scenarios)} must be a non-empty list of {list(SCENARIOS)}")
     rows, seen = [], set()
     rb = make_buffer(out / "buffer", max_transitions)
     pitch = demo_camera_pitch(Path(parts[0])) if parts else 0.0
@@ -485,6 +489,8 @@ def merge(parts: list[str], out_dir: str, max_transitions: int) -> dict:
         if not (part / "buffer" / "storage" / "storage_metadata.json").exists():
             raise ValueError(f"merge: {part} holds no collected buffer")
         part_rows = read_log(part / "episodes.csv")
+        if only_scenarios is not None:
+            part_rows = [r for r in part_rows if r["scenario"] in only_scenarios]
         idx = {int(r["episode"]) for r in part_rows}
         if idx & seen:
             raise ValueError(f"merge: {part} repeats episodes {sorted(idx & seen)[:5]}...")
@@ -492,6 +498,8 @@ def merge(parts: list[str], out_dir: str, max_transitions: int) -> dict:
         src = make_buffer(part / "buffer", max_transitions)
         src.loads(part / "buffer")
         rows_td = src[: len(src)]
+        if only_scenarios is not None:
+            rows_td = rows_td[torch.isin(rows_td["episode"].reshape(len(rows_td)), torch.tensor(sorted(idx)))]
         if len(rb):
             check_mergeable(rb[:1], rows_td[:1], part)
         rb.extend(rows_td)
@@ -541,7 +549,8 @@ def main(cfg: DictConfig) -> None:
     # ran 44 s an episode; pinned to one thread each, 7-9 s (recipes/train.py's own collection uses num_threads)
     torch.set_num_threads(1)
     if cfg.get("merge"):
-        merge(list(cfg.merge), cfg.out_dir, int(cfg.max_transitions))
+        only = cfg.get("only_scenarios", None)
+        merge(list(cfg.merge), cfg.out_dir, int(cfg.max_transitions), None if only is None else list(only))
     else:
         collect(cfg)
 

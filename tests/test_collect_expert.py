@@ -120,6 +120,24 @@ def test_only_scenarios_collects_one_familys_share_of_a_mixture_numbered_and_see
     with pytest.raises(ValueError, match="only_scenarios"):
         collect_expert.collect(_cfg(tmp_path, only_scenarios=["hybrid"], out_dir=str(tmp_path / "bad"), **mix))
 
+def test_a_merge_with_only_scenarios_keeps_those_families_rows_and_log_lines(tmp_path):
+    mix = {"max_steps": 40, "only_successful": False, "scenarios": ["single_flexible", "rigid"], "episodes": 4}
+    collect_expert.collect(_cfg(tmp_path, **mix))
+    out = collect_expert.merge([str(tmp_path / "expert")], str(tmp_path / "rigid"), 5000, only_scenarios=["rigid"])
+    assert out["episodes"] == 2
+    rows = collect_expert.read_log(tmp_path / "rigid" / "episodes.csv")
+    assert [(r["episode"], r["scenario"]) for r in rows] == [("1", "rigid"), ("3", "rigid")]
+    whole, kept = (collect_expert.make_buffer(tmp_path / d / "buffer", 5000) for d in ("expert", "rigid"))
+    whole.loads(tmp_path / "expert" / "buffer")
+    kept.loads(tmp_path / "rigid" / "buffer")
+    a, b = whole[:], kept[:]
+    rigid = (a["episode"] % 2 == 1).reshape(len(a))
+    assert len(b) == int(rigid.sum()) > 0 and out["transitions"] == len(b)
+    assert torch.equal(a["episode"][rigid], b["episode"]) and torch.equal(a["action"][rigid], b["action"])
+    with pytest.raises(ValueError, match="only_scenarios"):
+        collect_expert.merge([str(tmp_path / "expert")], str(tmp_path / "bad"), 5000, only_scenarios=["orchard"])
+
+
 def test_the_expert_section_is_overridable_from_the_command_line():
     """``expert={finger_push: false}`` as typed after ``collect_expert.py`` (Hydra's struct mode refuses new keys
     in a mapping, so the section defaults to null)."""

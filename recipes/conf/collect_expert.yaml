@@ -3,7 +3,8 @@ episodes: 600                     # episodes to attempt in total (a resumed run 
 first_episode: 0                  # a shard: attempt episodes first_episode .. episodes-1 (merge shards with +merge=[...])
 scenarios: [random]               # episode i runs scenarios[i % len(scenarios)]
 only_scenarios: null              # a subset of scenarios: attempt only their episodes, numbered and seeded as in the
-                                  # whole mixture (collect one family's share again; merge with the others' shards)
+                                  # whole mixture (collect one family's share again; merge with the others' shards).
+                                  # With +merge=[...]: keep only these families' episodes of the merged folders
 seed: 0                           # episode i gets env seed  seed + i
 max_steps: 600
 only_successful: true             # store harvested episodes only
