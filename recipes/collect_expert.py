@@ -499,7 +499,8 @@ def merge(parts: list[str], out_dir: str, max_transitions: int, only_scenarios: 
         src.loads(part / "buffer")
         rows_td = src[: len(src)]
         if only_scenarios is not None:
-            rows_td = rows_td[torch.isin(rows_td["episode"].reshape(len(rows_td)), torch.tensor(sorted(idx)))]
+            episode = rows_td["episode"].reshape(len(rows_td))
+            rows_td = rows_td[torch.isin(episode, torch.tensor(sorted(idx), dtype=episode.dtype))]
         if len(rb):
             check_mergeable(rb[:1], rows_td[:1], part)
         rb.extend(rows_td)

@@ -120,6 +120,7 @@ def test_only_scenarios_collects_one_familys_share_of_a_mixture_numbered_and_see
     with pytest.raises(ValueError, match="only_scenarios"):
         collect_expert.collect(_cfg(tmp_path, only_scenarios=["hybrid"], out_dir=str(tmp_path / "bad"), **mix))
 
+
 def test_a_merge_with_only_scenarios_keeps_those_families_rows_and_log_lines(tmp_path):
     mix = {"max_steps": 40, "only_successful": False, "scenarios": ["single_flexible", "rigid"], "episodes": 4}
     collect_expert.collect(_cfg(tmp_path, **mix))
