@@ -642,6 +642,10 @@ class PushAndGraspExpert(TensorDictModuleBase):
         limit = env._time_limit  # composer keeps it private; make_orchard_env sets (max_steps - 0.5) control steps
         return max(1, round(limit / env.task.control_timestep + 0.5)) if math.isfinite(limit) else MAX_STEPS
 
+    def _steps_left(self) -> int:
+        """Steps of the real episode still to run: what a rehearsal from the current state can use."""
+        return self._episode_limit() - len(self._task.executed_actions)
+
     def replay_history(self) -> dict:
         """Bring the camera-less copy to the real env's current state and return the copy's observation there: replay
         the episode's scene, then the primitives it has executed so far (``HarvestTask.executed_actions``, after any
@@ -713,7 +717,7 @@ class PushAndGraspExpert(TensorDictModuleBase):
         out.update({"grasped": False, "entrapment": 0, "severe": 0, "rigid": 0, "steps": 0, "pruned": False})
         after_grasp = 0
         # a grasp with too few steps left to place the fruit is no grasp: the episode would time out holding it
-        latest = self._episode_limit() - len(self._task.executed_actions) - self._base_cfg.place_steps
+        latest = self._steps_left() - self._base_cfg.place_steps
         while True:
             flag, done = step()
             out["steps"] += 1
@@ -721,9 +725,9 @@ class PushAndGraspExpert(TensorDictModuleBase):
                               ("rigid", "rigid_contact")):
                 out[name] += int(flag(key))
             if flag("grasped"):
-                if after_grasp == 0 and out["steps"] > latest:
-                    out["late_grasp"] = True
-                out["grasped"] = not out.get("late_grasp", False)
+                if after_grasp == 0:  # the first grasped step decides whether the grasp counts
+                    out["late_grasp"] = out["steps"] > latest
+                    out["grasped"] = not out["late_grasp"]
                 after_grasp += 1
             if done or after_grasp >= self._base_cfg.lookahead_steps:
                 return out
@@ -749,7 +753,7 @@ class PushAndGraspExpert(TensorDictModuleBase):
         A rehearsal whose forecast shield overrode a step needs its grasp: there the shield, not the episode's
         length, can be what kept it from one (``rigid`` seed 14 ran 600 steps, 494 of them overridden)."""
         whole = r["grasped"] or (not r.get("overridden")
-                                 and r["steps"] >= self._episode_limit() - len(self._task.executed_actions))
+                                 and r["steps"] >= self._steps_left())
         return (whole and self._rigid_steps(r) == 0 and r["severe"] == 0
                 and r["entrapment"] <= self._base_cfg.lookahead_enough)
 
