@@ -23,7 +23,7 @@ Three steps, each a subcommand:
   tabulates two such files side by side.
 
 Run: ``OMP_NUM_THREADS=1 .venv/bin/python benchmarks/harm_critic.py collect --checkpoint
-assets/checkpoints/ae_td3.pt --seed 100 --trials 25 --out harm/collect_100.pt``; ``train --data harm/*.pt --out
+assets/checkpoints/ae_td3.pt --seed 100 --trials 60 --eps 0.1 --out harm/collect_100.pt``; ``train --data harm/*.pt --out
 harm/critic.pt``; ``evaluate --critic harm/critic.pt --seed 1 --trials 20 --out harm/eval_s1.jsonl``.
 """
 from __future__ import annotations
@@ -303,28 +303,28 @@ def compare(control: list[Path], masked_runs: list[Path]) -> None:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     sub = ap.add_subparsers(dest="cmd", required=True)
-    c = sub.add_parser("collect")
-    c.add_argument("--checkpoint", default="assets/checkpoints/ae_td3.pt")
+    def rollouts(name: str, seed: int, trials: int) -> argparse.ArgumentParser:
+        """A subcommand that plays the actor on trials: collect and evaluate."""
+        p = sub.add_parser(name)
+        p.add_argument("--checkpoint", default="assets/checkpoints/ae_td3.pt")
+        p.add_argument("--seed", type=int, default=seed)
+        p.add_argument("--trials", type=int, default=trials, help="per lab scenario")
+        p.add_argument("--num-envs", type=int, default=10)
+        p.add_argument("--out", type=Path, required=True)
+        return p
+
+    c = rollouts("collect", seed=100, trials=60)
     c.add_argument("--scenarios", nargs="+", default=list(LAB))
-    c.add_argument("--seed", type=int, default=100)
-    c.add_argument("--trials", type=int, default=25)
     c.add_argument("--eps", type=float, default=0.1)
-    c.add_argument("--num-envs", type=int, default=10)
-    c.add_argument("--out", type=Path, required=True)
     t = sub.add_parser("train")
     t.add_argument("--data", type=Path, nargs="+", required=True)
     t.add_argument("--horizon", type=int, default=20)
-    t.add_argument("--epochs", type=int, default=20)
+    t.add_argument("--epochs", type=int, default=15)
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--out", type=Path, required=True)
-    e = sub.add_parser("evaluate")
-    e.add_argument("--checkpoint", default="assets/checkpoints/ae_td3.pt")
+    e = rollouts("evaluate", seed=1, trials=20)
     e.add_argument("--critic", type=Path, default=None, help="omit for the control arm (no mask)")
     e.add_argument("--threshold", type=float, default=0.5)
-    e.add_argument("--seed", type=int, default=1)
-    e.add_argument("--trials", type=int, default=20)
-    e.add_argument("--num-envs", type=int, default=10)
-    e.add_argument("--out", type=Path, required=True)
     m = sub.add_parser("compare")
     m.add_argument("--control", type=Path, nargs="+", required=True)
     m.add_argument("--masked", type=Path, nargs="+", required=True)
