@@ -150,6 +150,8 @@ def roc_auc(score: torch.Tensor, label: torch.Tensor) -> float:
 
 
 def train(data: list[Path], horizon: int, epochs: int, seed: int, out: Path) -> None:
+    if horizon < 1 or epochs < 1:
+        raise ValueError(f"--horizon and --epochs must be >= 1, got {horizon} and {epochs}")
     torch.manual_seed(seed)
     episodes = [ep for p in data for ep in torch.load(p, weights_only=False)["episodes"]]
     steps = labelled_steps(episodes, horizon)
