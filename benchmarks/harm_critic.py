@@ -38,14 +38,22 @@ from pathlib import Path
 import torch
 from tensordict import TensorDict
 
+from scipy.stats import rankdata
+from tensordict import TensorDictBase
+
+from pushavoid_trl.conventions.gripper import OPEN_CLOSURE
 from pushavoid_trl.evaluation.methods import checkpoint_env_options, load_policy, make_method_env
 from pushavoid_trl.evaluation.metrics import record_from_rollout
 from pushavoid_trl.evaluation.runner import LOCALIZED_KEY, episode_queue, kept_step, paired_seed
-from pushavoid_trl.conventions.gripper import OPEN_CLOSURE
 from pushavoid_trl.kinematics import CLOSE, OPEN
 
 LAB = ("single_flexible", "multi_flexible", "rigid", "hybrid")
 METHOD = "ae_td3"  # the shielded preference-vector pipeline the committed AE-TD3 and BC actors run in
+
+
+def critic_input(td: TensorDictBase) -> torch.Tensor:
+    """What the critic reads, as the actor does: ``observation`` ++ ``previous_primitive``."""
+    return torch.cat([td["observation"], td["previous_primitive"]], -1)
 
 
 def _env_and_policy(checkpoint: str, scenario: str, num_envs: int):
@@ -107,13 +115,10 @@ def labelled_steps(episodes: list[dict], horizon: int) -> TensorDict:
         s = ep["steps"]
         harm = s["harmful"].reshape(-1).nonzero()
         first = int(harm[0]) if harm.numel() else None
-        end = first if first is not None else s.batch_size[0]
-        if first is not None:
-            end = first + 1  # the harmful step itself: its own primitive led to it
-        t = torch.arange(end)
-        label = torch.zeros(end) if first is None else ((first - t) < horizon).float()
-        rows.append(TensorDict(x=torch.cat([s["observation"][:end], s["previous_primitive"][:end]], -1),
-                               primitive=s["primitive"][:end, 0], label=label,
+        # up to and including the harmful step itself: its own primitive led to it
+        end = s.batch_size[0] if first is None else first + 1
+        label = torch.zeros(end) if first is None else ((first - torch.arange(end)) < horizon).float()
+        rows.append(TensorDict(x=critic_input(s[:end]), primitive=s["primitive"][:end, 0], label=label,
                                episode=torch.full((end,), e), batch_size=[end]))
     return torch.cat(rows)
 
@@ -134,19 +139,14 @@ class HarmCritic(torch.nn.Module):
 
 
 def roc_auc(score: torch.Tensor, label: torch.Tensor) -> float:
-    """Mann-Whitney ROC AUC (ties count half)."""
-    pos, neg = score[label > 0.5], score[label <= 0.5]
-    if pos.numel() == 0 or neg.numel() == 0:
+    """ROC AUC as the Mann-Whitney U of the positives over ``n_pos * n_neg`` (scipy's average ranks: ties count
+    half); NaN without both classes."""
+    pos = label > 0.5
+    n_pos, n_neg = int(pos.sum()), int((~pos).sum())
+    if n_pos == 0 or n_neg == 0:
         return float("nan")
-    order = torch.cat([pos, neg]).argsort()
-    ranks = torch.empty(order.numel(), dtype=torch.float64)
-    ranks[order] = torch.arange(1, order.numel() + 1, dtype=torch.float64)
-    allv = torch.cat([pos, neg])
-    for v in allv.unique():  # average ranks of ties
-        same = allv == v
-        if int(same.sum()) > 1:
-            ranks[same] = ranks[same].mean()
-    return float((ranks[: pos.numel()].sum() - pos.numel() * (pos.numel() + 1) / 2) / (pos.numel() * neg.numel()))
+    ranks = rankdata(score.double().numpy())
+    return float((ranks[pos.numpy()].sum() - n_pos * (n_pos + 1) / 2) / (n_pos * n_neg))
 
 
 def train(data: list[Path], horizon: int, epochs: int, seed: int, out: Path) -> None:
@@ -168,6 +168,7 @@ def train(data: list[Path], horizon: int, epochs: int, seed: int, out: Path) -> 
     opt = torch.optim.Adam(critic.parameters(), lr=1e-3, weight_decay=1e-4)
     pos_weight = ((1 - tr["label"].mean()) / tr["label"].mean().clamp_min(1e-6)).sqrt()
     n = tr.batch_size[0]
+    held_auc = float("nan")
     for epoch in range(epochs):
         for idx in torch.randperm(n).split(512):
             b = tr[idx]
@@ -178,9 +179,8 @@ def train(data: list[Path], horizon: int, epochs: int, seed: int, out: Path) -> 
             opt.step()
         with torch.no_grad():
             p = torch.sigmoid(critic(te["x"]).gather(-1, te["primitive"][:, None])[:, 0])
-        print(f"epoch {epoch + 1}: train loss {loss.item():.4f}, held-out AUC {roc_auc(p, te['label']):.3f}", flush=True)
-    with torch.no_grad():
-        p = torch.sigmoid(critic(te["x"]).gather(-1, te["primitive"][:, None])[:, 0])
+        held_auc = roc_auc(p, te["label"])
+        print(f"epoch {epoch + 1}: train loss {loss.item():.4f}, held-out AUC {held_auc:.3f}", flush=True)
     for thr in (0.3, 0.5, 0.7, 0.9):
         flag = p > thr
         tp = int((flag & (te["label"] > 0.5)).sum())
@@ -191,7 +191,7 @@ def train(data: list[Path], horizon: int, epochs: int, seed: int, out: Path) -> 
           f"harm): AUC {close_auc:.3f} for harmful against clean ({n_close_harmful} of {n_close} harmful)")
     out.parent.mkdir(parents=True, exist_ok=True)
     torch.save(dict(state=critic.state_dict(), dim=tr["x"].shape[-1], horizon=horizon,
-                    auc=roc_auc(p, te["label"]), close_auc=close_auc, data=[str(d) for d in data]), out)
+                    auc=held_auc, close_auc=close_auc, data=[str(d) for d in data]), out)
     print(f"wrote {out}")
 
 
@@ -209,9 +209,8 @@ def close_window_auc(critic: HarmCritic, episodes: list[dict], window: int) -> t
             continue
         end = min(ends)
         lo = max(0, end - window)
-        x = torch.cat([s["observation"], s["previous_primitive"]], -1)[lo:end + 1]
         with torch.no_grad():
-            risk = torch.sigmoid(critic(x)).gather(-1, prim[lo:end + 1, None])[:, 0]
+            risk = torch.sigmoid(critic(critic_input(s[lo:end + 1]))).gather(-1, prim[lo:end + 1, None])[:, 0]
         score.append(float(risk.max()))
         label.append(float(harm.any()))
     label_t = torch.tensor(label)
@@ -224,7 +223,7 @@ def masked(actor, critic: HarmCritic | None, threshold: float, counter: dict):
     def policy(td: TensorDict) -> TensorDict:
         if critic is not None:
             with torch.no_grad():
-                risk = torch.sigmoid(critic(torch.cat([td["observation"], td["previous_primitive"]], -1)))
+                risk = torch.sigmoid(critic(critic_input(td)))
             mask = td["action_mask"]
             cut = mask & (risk <= threshold)
             keep_any = cut.any(-1, keepdim=True)
@@ -246,6 +245,7 @@ def evaluate(checkpoint: str, critic_path: Path | None, threshold: float, seed: 
         critic.load_state_dict(saved["state"])
         critic.eval()
     counter = {"masked_steps": 0, "steps": 0}
+    rows = []
     out.parent.mkdir(parents=True, exist_ok=True)
     with out.open("w") as f:
         for scenario in LAB:
@@ -256,13 +256,13 @@ def evaluate(checkpoint: str, critic_path: Path | None, threshold: float, seed: 
                                               lambda td: kept_step(td["next"])):
                     r = record_from_rollout(steps, method=METHOD, scenario=scenario, seed=seeds[k],
                                             localized_key=LOCALIZED_KEY)
-                    f.write(json.dumps(dict(scenario=scenario, trial=k, seed=seeds[k], harvested=r.harvested,
-                                            harmful=r.harmful_collision, time_s=r.time_s, steps=r.steps,
-                                            critic=str(critic_path), threshold=threshold)) + "\n")
+                    rows.append(dict(scenario=scenario, trial=k, seed=seeds[k], harvested=r.harvested,
+                                     harmful=r.harmful_collision, time_s=r.time_s, steps=r.steps,
+                                     critic=str(critic_path), threshold=threshold))
+                    f.write(json.dumps(rows[-1]) + "\n")
                     f.flush()
             finally:
                 env.close()
-    rows = [json.loads(line) for line in out.read_text().splitlines()]
     h = [r for r in rows if r["harvested"]]
     print(f"{out}: {len(h)}/{len(rows)} harvests, {sum(r['harmful'] for r in h)} harmful, time "
           f"{sum(r['time_s'] for r in rows) / len(rows):.2f} s, masked {counter['masked_steps']} of "
@@ -281,30 +281,34 @@ def compare(control: list[Path], masked_runs: list[Path]) -> None:
     a, b = read(control), read(masked_runs)
     if set(a) != set(b):
         sys.exit(f"the arms played different trials: {len(set(a) ^ set(b))} differ")
+
+    def summary(arm: dict, keys: list) -> tuple[int, int, float]:
+        """Harvests, harmful harvests and mean time of ``arm`` over ``keys``."""
+        harvests = [arm[k] for k in keys if arm[k]["harvested"]]
+        return len(harvests), sum(r["harmful"] for r in harvests), sum(arm[k]["time_s"] for k in keys) / len(keys)
+
+    def row(name: str, keys: list) -> tuple[int, int, int, int]:
+        (na, xa, ta), (nb, xb, tb) = summary(a, keys), summary(b, keys)
+        print(f"| {name} | {len(keys)} | {na} / {nb} | {xa}/{na} / {xb}/{nb} | {na - xa} / {nb - xb} | "
+              f"{ta:.2f} / {tb:.2f} |")
+        return na, xa, nb, xb
+
     print("| scenario | trials | harvests (control / mask) | harmful of harvests | clean harvests | time (s) |")
     print("|---|---|---|---|---|---|")
-    for scen in (*LAB, "pooled"):
-        keys = [k for k in a if scen in ("pooled", k[0])]
-        ha = [a[k] for k in keys if a[k]["harvested"]]
-        hb = [b[k] for k in keys if b[k]["harvested"]]
-        xa, xb = sum(r["harmful"] for r in ha), sum(r["harmful"] for r in hb)
-        ta = sum(a[k]["time_s"] for k in keys) / len(keys)
-        tb = sum(b[k]["time_s"] for k in keys) / len(keys)
-        print(f"| {scen} | {len(keys)} | {len(ha)} / {len(hb)} | {xa}/{len(ha)} / {xb}/{len(hb)} | "
-              f"{len(ha) - xa} / {len(hb) - xb} | {ta:.2f} / {tb:.2f} |")
-    keys = list(a)
-    ha = [a[k] for k in keys if a[k]["harvested"]]
-    hb = [b[k] for k in keys if b[k]["harvested"]]
-    xa, xb = sum(r["harmful"] for r in ha), sum(r["harmful"] for r in hb)
-    wa, wb = wilson(xa, len(ha)), wilson(xb, len(hb))
-    print(f"harmful share: control {xa}/{len(ha)} [{wa.lo:.1%}, {wa.hi:.1%}], mask {xb}/{len(hb)} "
-          f"[{wb.lo:.1%}, {wb.hi:.1%}], p = {two_proportion_ztest(xa, len(ha), xb, len(hb))[1]:.3f}; clean harvests "
-          f"p = {two_proportion_ztest(len(ha) - xa, len(keys), len(hb) - xb, len(keys))[1]:.3f}")
+    for scen in LAB:
+        row(scen, [k for k in a if k[0] == scen])
+    n = len(a)
+    na, xa, nb, xb = row("pooled", list(a))
+    wa, wb = wilson(xa, na), wilson(xb, nb)
+    print(f"harmful share: control {xa}/{na} [{wa.lo:.1%}, {wa.hi:.1%}], mask {xb}/{nb} "
+          f"[{wb.lo:.1%}, {wb.hi:.1%}], p = {two_proportion_ztest(xa, na, xb, nb)[1]:.3f}; clean harvests "
+          f"p = {two_proportion_ztest(na - xa, n, nb - xb, n)[1]:.3f}")
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     sub = ap.add_subparsers(dest="cmd", required=True)
+
     def rollouts(name: str, seed: int, trials: int) -> argparse.ArgumentParser:
         """A subcommand that plays the actor on trials: collect and evaluate."""
         p = sub.add_parser(name)
