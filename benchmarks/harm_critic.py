@@ -269,9 +269,9 @@ def evaluate(checkpoint: str, critic_path: Path | None, threshold: float, seed: 
           f"{counter['steps']} steps")
 
 
-def compare(control: list[Path], masked_runs: list[Path]) -> None:
+def compare(control: list[Path], masked_runs: list[Path], label: str = "mask") -> None:
     """Both arms on the same trials: harvests, harmful share of harvests, clean harvests and time, per scenario
-    and pooled, with two-proportion z-tests (``evaluation.stats``)."""
+    and pooled, with two-proportion z-tests (``evaluation.stats``). ``label`` names the second arm."""
     from pushavoid_trl.evaluation.stats import two_proportion_ztest, wilson
 
     def read(paths: list[Path]) -> dict:
@@ -293,14 +293,14 @@ def compare(control: list[Path], masked_runs: list[Path]) -> None:
               f"{ta:.2f} / {tb:.2f} |")
         return na, xa, nb, xb
 
-    print("| scenario | trials | harvests (control / mask) | harmful of harvests | clean harvests | time (s) |")
+    print(f"| scenario | trials | harvests (control / {label}) | harmful of harvests | clean harvests | time (s) |")
     print("|---|---|---|---|---|---|")
     for scen in LAB:
         row(scen, [k for k in a if k[0] == scen])
     n = len(a)
     na, xa, nb, xb = row("pooled", list(a))
     wa, wb = wilson(xa, na), wilson(xb, nb)
-    print(f"harmful share: control {xa}/{na} [{wa.lo:.1%}, {wa.hi:.1%}], mask {xb}/{nb} "
+    print(f"harmful share: control {xa}/{na} [{wa.lo:.1%}, {wa.hi:.1%}], {label} {xb}/{nb} "
           f"[{wb.lo:.1%}, {wb.hi:.1%}], p = {two_proportion_ztest(xa, na, xb, nb)[1]:.3f}; clean harvests "
           f"p = {two_proportion_ztest(na - xa, n, nb - xb, n)[1]:.3f}")
 

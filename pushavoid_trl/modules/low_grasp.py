@@ -1,0 +1,109 @@
+"""Grasp low: when the policy first closes on the fruit with the TCP not below the fruit's centre, lower the open
+gripper by whole primitive steps first, then close.
+
+Why: the shipped actor's grasps in ``multi_flexible`` are harmful in 4 of 29 where its TCP sits a primitive step
+below the fruit's centre, against 23 of 44 level with it and 12 of 15 a step above (100 episodes; docs/agents.md,
+"Session 35"). The branches of that scene cross above the fruit, and the top finger of a cage closed level with
+the fruit sweeps them in. The test of whether the height itself is the cause, rather than a marker of how the
+actor came in, is to change the height alone at the close, which this does. It reads only the map's fruit
+estimate (``proprio``'s ``fruit_rel`` and ``fruit_visible`` slots), so it needs no privileged state. The moves
+are written as preference vectors (+1 on the move, -1 elsewhere), so the shield still vets each of them; a
+masked lowering step is skipped. Neither torchrl nor tensordict ships a trigger-then-script policy wrapper (as
+for ``reflex.CageReflex``), hence this module.
+"""
+from __future__ import annotations
+
+import math
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from tensordict.utils import NestedKey
+
+from pushavoid_trl.conventions.gripper import OPEN_CLOSURE
+from pushavoid_trl.kinematics import CLOSE, PRIMITIVE_NAMES, STEP
+from pushavoid_trl.transforms.perception import PROPRIO_SLOTS
+
+__all__ = ["LowGrasp"]
+
+DOWN = PRIMITIVE_NAMES.index("-z")
+
+
+class LowGrasp(TensorDictModuleBase):
+    """Run ``policy`` on a batch of envs (or one). In an env whose gripper is open (``gripper`` slot at or below
+    ``OPEN_CLOSURE``) and whose perceived fruit is within ``reach`` of the TCP, the policy's first close an episode
+    is replaced by ``-z`` steps until the TCP's planned height is ``below`` or more under the fruit's centre (at most
+    ``max_steps`` of them), then 'close'; then the policy drives again.
+
+    Args:
+        policy: writes its preference vector (B, 8) at ``action_key``.
+
+    Keyword Args:
+        below: how far under the fruit's centre to close (m), >= 0.
+        max_steps: the most lowering steps (>= 1).
+        reach: the TCP-to-fruit distance (m) within which a close counts as the grasp's, > 0.
+        proprio_key, mask_key, grasp_key, init_key, action_key: the keys read and written.
+    """
+
+    def __init__(self, policy: TensorDictModuleBase, *, below: float = 0.005, max_steps: int = 2,
+                 reach: float = 0.03, proprio_key: NestedKey = "proprio", mask_key: NestedKey = "action_mask",
+                 grasp_key: NestedKey = ("info", "grasped"), init_key: NestedKey = "is_init",
+                 action_key: NestedKey = "action") -> None:
+        super().__init__()
+        if not (isinstance(below, (int, float)) and math.isfinite(below) and below >= 0):
+            raise ValueError(f"LowGrasp: below must be a finite float >= 0, got {below!r}")
+        if not isinstance(max_steps, int) or isinstance(max_steps, bool) or max_steps < 1:
+            raise ValueError(f"LowGrasp: max_steps must be an int >= 1, got {max_steps!r}")
+        if not (isinstance(reach, (int, float)) and math.isfinite(reach) and reach > 0):
+            raise ValueError(f"LowGrasp: reach must be a finite float > 0, got {reach!r}")
+        self.policy, self.below, self.max_steps, self.reach = policy, float(below), max_steps, float(reach)
+        self.proprio_key, self.mask_key, self.grasp_key = proprio_key, mask_key, grasp_key
+        self.init_key, self.action_key = init_key, action_key
+        self.in_keys = list(dict.fromkeys([*policy.in_keys, proprio_key, mask_key, grasp_key, init_key]))
+        self.out_keys = list(dict.fromkeys([*policy.out_keys, action_key]))
+        self._queues: list[list[int] | None] = []  # None: this episode's grasp not gated yet
+        self.gated = 0  # closes replaced (diagnostics)
+        self.lowering_steps = 0
+
+    def _get(self, td: TensorDictBase, key: NestedKey, n: int) -> torch.Tensor:
+        value = td.get(key, None)
+        if value is None:
+            raise KeyError(f"LowGrasp: the step's input has no {key!r}")
+        return value.reshape(n, -1)
+
+    def forward(self, td: TensorDictBase) -> TensorDictBase:
+        if td.batch_dims > 1:
+            raise ValueError(f"LowGrasp takes a batch of envs (B,) or one env; got batch size {tuple(td.batch_size)}")
+        n = max(td.batch_size.numel(), 1)
+        init = self._get(td, self.init_key, n).any(-1)
+        grasped = self._get(td, self.grasp_key, n).any(-1)
+        proprio = self._get(td, self.proprio_key, n)
+        mask = self._get(td, self.mask_key, n).bool()
+        if len(self._queues) != n:
+            self._queues = [None] * n
+        self.policy(td)
+        action = td.get(self.action_key)
+        flat = action.reshape(n, -1).clone()
+        executed = torch.where(mask, flat, torch.full_like(flat, -math.inf)).argmax(-1)  # the shield's argmax
+        rel = proprio[:, PROPRIO_SLOTS["fruit_rel"]]
+        seen = proprio[:, PROPRIO_SLOTS["fruit_visible"]].reshape(n) > 0.5
+        open_ = proprio[:, PROPRIO_SLOTS["gripper"]].reshape(n) <= OPEN_CLOSURE
+        for i in range(n):
+            if bool(init[i]):
+                self._queues[i] = None
+            if (self._queues[i] is None and not bool(grasped[i]) and int(executed[i]) == CLOSE and bool(seen[i])
+                    and bool(open_[i]) and float(rel[i].norm()) <= self.reach):
+                height = -float(rel[i, 2])  # TCP above the fruit's centre (m)
+                steps = min(max(math.ceil((height + self.below) / STEP - 1e-9), 0), self.max_steps)
+                self._queues[i] = [DOWN] * steps + [CLOSE]
+                self.gated += 1
+            queue = self._queues[i]
+            while queue:
+                move = queue.pop(0)
+                if bool(mask[i, move]):
+                    flat[i] = -1.0
+                    flat[i, move] = 1.0
+                    self.lowering_steps += move == DOWN
+                    break
+        td.set(self.action_key, flat.reshape(action.shape).to(action.dtype))
+        return td
