@@ -29,6 +29,7 @@ harm/critic.pt``; ``evaluate --critic harm/critic.pt --seed 1 --trials 20 --out 
 from __future__ import annotations
 
 import argparse
+import csv
 import json
 import math
 import sys
@@ -272,10 +273,21 @@ def evaluate(checkpoint: str, critic_path: Path | None, threshold: float, seed: 
 def compare(control: list[Path], masked_runs: list[Path], label: str = "mask") -> None:
     """Both arms on the same trials: harvests, harmful share of harvests, clean harvests and time, per scenario
     and pooled, with two-proportion z-tests (``evaluation.stats``). ``label`` names the second arm."""
+    from statsmodels.stats.contingency_tables import mcnemar
+
     from pushavoid_trl.evaluation.stats import two_proportion_ztest, wilson
 
     def read(paths: list[Path]) -> dict:
-        rows = [json.loads(line) for p in paths for line in p.read_text().splitlines()]
+        """JSON lines of this script's, or an evaluator's ``records.csv`` (its ``ae_td3`` rows)."""
+        rows = []
+        for p in paths:
+            if p.suffix == ".csv":
+                with p.open() as f:
+                    rows += [dict(scenario=r["scenario"], seed=int(r["seed"]), harvested=r["harvested"] == "True",
+                                  harmful=r["harmful_collision"] == "True", time_s=float(r["time_s"]))
+                             for r in csv.DictReader(f) if r["method"] == METHOD]
+            else:
+                rows += [json.loads(line) for line in p.read_text().splitlines()]
         return {(r["scenario"], r["seed"]): r for r in rows}
 
     a, b = read(control), read(masked_runs)
@@ -296,13 +308,24 @@ def compare(control: list[Path], masked_runs: list[Path], label: str = "mask") -
     print(f"| scenario | trials | harvests (control / {label}) | harmful of harvests | clean harvests | time (s) |")
     print("|---|---|---|---|---|---|")
     for scen in LAB:
-        row(scen, [k for k in a if k[0] == scen])
+        keys = [k for k in a if k[0] == scen]
+        if keys:
+            row(scen, keys)
     n = len(a)
     na, xa, nb, xb = row("pooled", list(a))
     wa, wb = wilson(xa, na), wilson(xb, nb)
+
+    def clean(r: dict) -> bool:
+        return r["harvested"] and not r["harmful"]
+
+    # the trials are paired (one scene, both arms): McNemar's exact test on the trials whose clean harvest differs
+    only_a = sum(clean(a[k]) and not clean(b[k]) for k in a)
+    only_b = sum(clean(b[k]) and not clean(a[k]) for k in a)
+    paired = mcnemar([[0, only_a], [only_b, 0]], exact=True).pvalue
     print(f"harmful share: control {xa}/{na} [{wa.lo:.1%}, {wa.hi:.1%}], {label} {xb}/{nb} "
           f"[{wb.lo:.1%}, {wb.hi:.1%}], p = {two_proportion_ztest(xa, na, xb, nb)[1]:.3f}; clean harvests "
-          f"p = {two_proportion_ztest(na - xa, n, nb - xb, n)[1]:.3f}")
+          f"p = {two_proportion_ztest(na - xa, n, nb - xb, n)[1]:.3f}; paired: clean in control only {only_a}, in "
+          f"{label} only {only_b}, McNemar exact p = {paired:.3f}")
 
 
 def main() -> None:

@@ -9,8 +9,9 @@ actor alone (``--wrapper none``: the control arm) or wrapped (docs/agents.md, "S
 - ``low_grasp``: ``LowGrasp``, lower the open gripper by whole steps until it is ``--below`` under the perceived
   fruit centre before the first close.
 
-It writes one JSON line per trial, with the steps of the first grasp and of the first harmful collision.
-``compare`` tabulates a control file against a treated one on the same trials (harm_critic.py's table: harvests,
+It writes one JSON line per trial, with the steps of the first grasp and of the first harmful collision and the
+TCP's offset from the fruit's centre at that grasp (privileged, a metric only). ``heights`` tabulates the harmful
+share by that grasp height; ``compare`` tabulates a control file against a treated one on the same trials (harm_critic.py's table: harvests,
 harmful share, clean harvests and time, with z-tests).
 
 Run: ``OMP_NUM_THREADS=1 .venv/bin/python benchmarks/policy_wrappers.py evaluate --seed 1 --out w/control_s1.jsonl``;
@@ -21,10 +22,12 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from pathlib import Path
 
 import torch
+from tensordict import TensorDictBase
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # benchmarks/: its sibling harm_critic.py
 from harm_critic import LAB, METHOD, compare  # noqa: E402
@@ -32,6 +35,7 @@ from harm_critic import LAB, METHOD, compare  # noqa: E402
 from pushavoid_trl.evaluation.methods import checkpoint_env_options, load_policy, make_method_env  # noqa: E402
 from pushavoid_trl.evaluation.metrics import record_from_rollout  # noqa: E402
 from pushavoid_trl.evaluation.runner import LOCALIZED_KEY, episode_queue, kept_step, paired_seed  # noqa: E402
+from pushavoid_trl.modules.expert import approach_frame  # noqa: E402
 from pushavoid_trl.modules.low_grasp import LowGrasp  # noqa: E402
 from pushavoid_trl.modules.retrace import RetraceAfterGrasp  # noqa: E402
 
@@ -62,6 +66,37 @@ def _counts(policy) -> dict:
     return {}
 
 
+def keep(td: TensorDictBase) -> TensorDictBase:
+    """What a step keeps: the evaluator's (``kept_step``) and the TCP position."""
+    kept = kept_step(td["next"])
+    kept["ee_pos"] = td["next", "arm", "ee_pos"].reshape(*td.batch_size, 3)
+    return kept
+
+
+def grasp_offset_mm(steps: TensorDictBase) -> list[float] | None:
+    """The TCP's offset from the fruit's centre at the first grasped step, in the fruit's approach frame (along the
+    approach axis, sideways, up; mm), or None without a grasp. Privileged (``info/fruit_pos``): a metric only."""
+    t = _first(steps["next", "info", "grasped"])
+    if t is None:
+        return None
+    fruit = steps["next", "info", "fruit_pos"][t].reshape(3).double().numpy()
+    offset = steps["ee_pos"][t].reshape(3).double().numpy() - fruit
+    return [round(1e3 * float(offset @ axis), 2) for axis in approach_frame(fruit)]
+
+
+def heights(files: list[Path]) -> None:
+    """Harmful share of harvests by the grasp's height over the fruit's centre, in bins of one primitive step."""
+    rows = [json.loads(line) for p in files for line in p.read_text().splitlines()]
+    rows = [r for r in rows if r["harvested"] and r.get("grasp_offset_mm")]
+    print(f"{len(rows)} harvests with a grasp ({', '.join(str(p) for p in files)})\n")
+    print("| TCP height over the fruit's centre at the grasp | harvests | harmful | share |")
+    print("|---|---|---|---|")
+    for lo, hi in [(-math.inf, -15), (-15, -5), (-5, 5), (5, 15), (15, math.inf)]:
+        b = [r for r in rows if lo <= r["grasp_offset_mm"][2] < hi]
+        x = sum(r["harmful"] for r in b)
+        print(f"| [{lo:g}, {hi:g}) mm | {len(b)} | {x} | {x / len(b) if b else float('nan'):.0%} |")
+
+
 def evaluate(checkpoint: str, wrapper: str, max_moves: int, below: float, seed: int, trials: int, num_envs: int,
              out: Path, scenarios: list[str]) -> None:
     """The arm's records on the validation trials of ``scenarios``."""
@@ -75,14 +110,15 @@ def evaluate(checkpoint: str, wrapper: str, max_moves: int, below: float, seed: 
             policy = wrap(policy, wrapper, max_moves, below)
             seeds = [paired_seed(seed, scenario, t) for t in range(trials)]
             try:
-                for k, steps in episode_queue(env, policy, seeds, [600] * trials, lambda td: kept_step(td["next"])):
+                for k, steps in episode_queue(env, policy, seeds, [600] * trials, keep):
                     r = record_from_rollout(steps, method=METHOD, scenario=scenario, seed=seeds[k],
                                             localized_key=LOCALIZED_KEY)
                     info = steps["next", "info"]
                     rows.append(dict(scenario=scenario, trial=k, seed=seeds[k], harvested=r.harvested,
                                      harmful=r.harmful_collision, time_s=r.time_s, steps=r.steps,
                                      first_grasp_step=_first(info["grasped"]),
-                                     first_harm_step=_first(info["harmful_collision"]), wrapper=wrapper))
+                                     first_harm_step=_first(info["harmful_collision"]),
+                                     grasp_offset_mm=grasp_offset_mm(steps), wrapper=wrapper))
                     f.write(json.dumps(rows[-1]) + "\n")
                     f.flush()
             finally:
@@ -107,6 +143,8 @@ def main() -> None:
     e.add_argument("--num-envs", type=int, default=10)
     e.add_argument("--scenarios", nargs="+", default=list(LAB), choices=LAB)
     e.add_argument("--out", type=Path, required=True)
+    g = sub.add_parser("heights")
+    g.add_argument("files", type=Path, nargs="+")
     c = sub.add_parser("compare")
     c.add_argument("--control", type=Path, nargs="+", required=True)
     c.add_argument("--treated", type=Path, nargs="+", required=True)
@@ -114,6 +152,9 @@ def main() -> None:
     torch.set_num_threads(1)
     if a.cmd == "compare":
         compare(a.control, a.treated, label="treated")
+        return
+    if a.cmd == "heights":
+        heights(a.files)
         return
     if a.max_moves < 0:
         sys.exit(f"--max-moves must be >= 0 (0: the whole path), got {a.max_moves}")

@@ -145,3 +145,32 @@ def test_real_episode_loop_on_a_toy_env(tmp_path, monkeypatch):
     assert frames.shape[0] == int(row["steps"])  # one frame per step: depth and map panels, overlay, no 3rd person
     back = read_ply(paths["videos/rrt_connect_rigid_map.ply"])
     assert len(back) == len(_toy_orchard._gaussians())  # the final map, every Gaussian of it
+
+
+def test_low_grasp_wraps_only_the_listed_shielded_methods_and_bad_entries_are_named():
+    assert config()["low_grasp"] == ["ae_td3"]  # on for AE-TD3; low_grasp=[] is the paper's protocol
+    specs = make_specs(config("trials=1", "low_grasp_below=0.01"))
+    assert {s.method: s.low_grasp for s in specs} == {"ae_td3": {"below": 0.01}, "td3": None, "dqn": None,
+                                                       "rrt_connect": None}
+    assert not any(s.low_grasp for s in make_specs(config("trials=1", "low_grasp=[]")))
+    check_config(config("methods=[bc]", "reference=bc"))  # a listed method that is not run is no error
+    assert [s.low_grasp for s in make_specs(config("trials=1", "methods=[bc]", "reference=bc", "low_grasp=[bc]"))][0]
+    for bad, name in [("low_grasp=[td3]", "td3"), ("low_grasp=[rrt_connect]", "rrt_connect"),
+                      ("low_grasp=ae_td3", "low_grasp"), ("low_grasp_below=-1", "low_grasp_below")]:
+        with pytest.raises(ValueError, match=name):
+            check_config(config(bad))
+
+
+def test_load_policy_puts_the_committed_actor_under_low_grasp():
+    from pushavoid_trl.evaluation.methods import load_policy, make_method_env
+    from pushavoid_trl.modules.low_grasp import LowGrasp
+
+    ckpt = ROOT / "assets" / "checkpoints" / "ae_td3.pt"
+    env = make_method_env("ae_td3", "single_flexible", 0, max_steps=5)
+    try:
+        policy = load_policy("ae_td3", env=env, checkpoint=ckpt, low_grasp={"below": 0.01})
+        assert isinstance(policy, LowGrasp) and policy.below == 0.01
+        with pytest.raises(ValueError, match="td3 runs unshielded"):
+            load_policy("td3", env=env, checkpoint=ROOT / "assets" / "checkpoints" / "td3.pt", low_grasp={})
+    finally:
+        env.close()

@@ -181,12 +181,15 @@ def load_actor(checkpoint: str | Path, env: EnvBase) -> tuple[TensorDictModuleBa
 
 
 def load_policy(method: str, *, env: EnvBase, checkpoint: str | Path | None, seed: int = 0,
-                planner: dict[str, Any] | None = None) -> TensorDictModuleBase:
+                planner: dict[str, Any] | None = None,
+                low_grasp: dict[str, Any] | None = None) -> TensorDictModuleBase:
     """The evaluator's hook (``pushavoid_trl.evaluation.runner.orchard_episode``) for learned methods.
 
     The evaluator runs it under ``ExplorationType.DETERMINISTIC``: the TD3-family actors have no
     noise in them, SAC takes its TanhNormal's deterministic action, DQN is greedy. ``seed`` is unused:
     a deterministic actor has nothing to seed. ``planner`` is the RRT methods' config block (``RRTConfig`` keys).
+    ``low_grasp``: a shielded learned method's actor under ``modules.low_grasp.LowGrasp`` with these keyword
+    arguments (the evaluator's ``low_grasp`` option; not the paper's, docs/agents.md "Session 35").
     """
     if method in RRT_METHODS:
         return _rrt_connect_policy(env, seed, method, planner)
@@ -203,4 +206,10 @@ def load_policy(method: str, *, env: EnvBase, checkpoint: str | Path | None, see
     actor, saved = load_actor(checkpoint, env)
     if saved["algo"] != method:
         raise ValueError(f"checkpoint {checkpoint} holds a {saved['algo']!r} actor, not {method!r}")
-    return actor
+    if low_grasp is None:
+        return actor
+    if not METHOD_ENV[method]["shield"]:
+        raise ValueError(f"low_grasp: {method} runs unshielded; LowGrasp reads the shield's action_mask")
+    from pushavoid_trl.modules.low_grasp import LowGrasp
+
+    return LowGrasp(actor, **low_grasp)

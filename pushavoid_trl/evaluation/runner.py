@@ -22,7 +22,7 @@ import multiprocessing as mp
 import numpy as np
 
 from pushavoid_trl.algorithms import LEARNED as _ALGORITHMS
-from pushavoid_trl.evaluation.methods import RRT_METHODS  # these take the config's ``planner.<method>`` block
+from pushavoid_trl.evaluation.methods import METHOD_ENV, RRT_METHODS  # RRT_METHODS take the ``planner.<method>`` block
 from pushavoid_trl.evaluation.metrics import TIME_BASES, EpisodeRecord, fruit_seen, record_from_rollout
 
 if TYPE_CHECKING:
@@ -46,6 +46,7 @@ class EpisodeSpec:
     options: Mapping = field(default_factory=dict)  # the config's ``episode`` block, passed through
     planner: Mapping = field(default_factory=dict)  # RRT methods: the config's ``planner.<method>`` block
     video_fps: float = 10.0
+    low_grasp: Mapping | None = None  # a shielded learned method under ``LowGrasp``: its keyword arguments
 
 
 @dataclass
@@ -110,6 +111,16 @@ def check_config(cfg: Mapping) -> None:
     n = cfg.get("envs_per_worker", 1)
     if isinstance(n, bool) or not isinstance(n, int) or n < 1:
         raise ValueError(f"envs_per_worker={n!r}: need a positive int (1 = one env per episode)")
+    low_grasp = cfg.get("low_grasp") or []
+    if isinstance(low_grasp, str) or not all(isinstance(m, str) for m in low_grasp):
+        raise ValueError(f"low_grasp={low_grasp!r}: expected a list of methods")
+    bad = [m for m in low_grasp if m not in LEARNED or not METHOD_ENV[m]["shield"]]
+    if bad:
+        shielded = [m for m in LEARNED if METHOD_ENV[m]["shield"]]
+        raise ValueError(f"low_grasp: {bad} are not shielded learned methods {shielded}")
+    below = cfg.get("low_grasp_below", 0.005)
+    if isinstance(below, bool) or not isinstance(below, (int, float)) or not below >= 0:
+        raise ValueError(f"low_grasp_below={below!r}: need a distance >= 0 (m)")
     video = cfg.get("video", True)
     if not isinstance(video, bool):
         if isinstance(video, str) or not all(isinstance(m, str) for m in video):
@@ -132,6 +143,8 @@ def make_specs(cfg: Mapping) -> list[EpisodeSpec]:
     ckpt_dir = Path(cfg.get("checkpoints_dir", "assets/checkpoints"))
     overrides = dict(cfg.get("checkpoints") or {})
     filmed = video_methods(cfg)
+    low_grasp_methods = tuple(cfg.get("low_grasp") or ())
+    low_grasp = {"below": float(cfg.get("low_grasp_below", 0.005))}
     specs = []
     for s in cfg["scenarios"]:
         for i in range(int(cfg["trials"])):
@@ -141,7 +154,8 @@ def make_specs(cfg: Mapping) -> list[EpisodeSpec]:
                 specs.append(EpisodeSpec(m, s, i, seed, int(cfg["max_steps"]), ckpt,
                                          m in filmed and i == 0, dict(cfg.get("episode") or {}),
                                          planner=dict((cfg.get("planner") or {}).get(m) or {}) if m in RRT_METHODS else {},
-                                         video_fps=float(cfg.get("video_fps", 10))))
+                                         video_fps=float(cfg.get("video_fps", 10)),
+                                         low_grasp=low_grasp if m in low_grasp_methods else None))
     return specs
 
 
@@ -422,6 +436,8 @@ def orchard_episode(spec: EpisodeSpec) -> EpisodeOutcome:
     actor_options = _import("pushavoid_trl.evaluation.methods", "checkpoint_env_options", "the actor's env inputs")
     env = make_env(spec.method, spec.scenario, spec.seed, **{**actor_options(spec.checkpoint), **dict(spec.options)})
     extra = {"planner": dict(spec.planner)} if spec.method in RRT_METHODS else {}
+    if spec.low_grasp is not None:
+        extra["low_grasp"] = dict(spec.low_grasp)
     policy = load_policy(spec.method, env=env, checkpoint=spec.checkpoint, seed=spec.seed, **extra)
     steps, video, nxt = [], {}, None
     tmp = tempfile.TemporaryDirectory(prefix="episode_video_") if spec.record_video else None
@@ -545,9 +561,9 @@ def orchard_episodes(specs: Sequence[EpisodeSpec], num_envs: int) -> list[Episod
         if not batchable(s):
             raise ValueError(f"orchard_episodes runs learned methods without video; got {s.method!r} "
                              f"(record_video={s.record_video}): use orchard_episode")
-        if (s.method, s.scenario, s.checkpoint, dict(s.options)) != (s0.method, s0.scenario, s0.checkpoint,
-                                                                     dict(s0.options)):
-            raise ValueError(f"orchard_episodes wants one method, scenario, checkpoint and options; got "
+        if (s.method, s.scenario, s.checkpoint, dict(s.options), s.low_grasp) != (
+                s0.method, s0.scenario, s0.checkpoint, dict(s0.options), s0.low_grasp):
+            raise ValueError(f"orchard_episodes wants one method, scenario, checkpoint, options and low_grasp; got "
                              f"{(s0.method, s0.scenario)} and {(s.method, s.scenario)}")
     if s0.checkpoint is not None and not Path(s0.checkpoint).is_file():
         raise FileNotFoundError(f"{s0.method}: checkpoint {s0.checkpoint} does not exist")
@@ -557,7 +573,8 @@ def orchard_episodes(specs: Sequence[EpisodeSpec], num_envs: int) -> list[Episod
     actor_options = _import("pushavoid_trl.evaluation.methods", "checkpoint_env_options", "the actor's env inputs")
     env = make_env(s0.method, s0.scenario, s0.seed, num_envs=n,
                    **{**actor_options(s0.checkpoint), **dict(s0.options)})
-    policy = load_policy(s0.method, env=env, checkpoint=s0.checkpoint, seed=s0.seed)
+    extra = {} if s0.low_grasp is None else {"low_grasp": dict(s0.low_grasp)}
+    policy = load_policy(s0.method, env=env, checkpoint=s0.checkpoint, seed=s0.seed, **extra)
     outcomes: list[EpisodeOutcome | None] = [None] * len(specs)
 
     try:

@@ -367,8 +367,10 @@ class PushAndGraspExpert(TensorDictModuleBase):
         self.cfg = self._base_cfg = config or ExpertConfig()
         self._rehearsal_env = None  # the camera-less copy of the env that lookahead rehearses on (built on first use)
         self.rehearsals: list[dict] = []  # this episode's rehearsal outcomes, one per variant tried (lookahead)
-        self._unforecast = False  # this episode's forecast search found no clean grasp (choose_variant)
-        self._exact = False  # ... and this episode's rehearsals beside the rigid branch run through the pipeline's copy
+        # how this episode's rehearsals run after its forecast search found no clean grasp (choose_variant): None
+        # (it did, or no search yet), "exact" (beside the rigid branch, through the pipeline's copy) or "unforecast"
+        # (no copy: without the forecast, as session 28 did)
+        self._fallback: str | None = None
         self.kin = ArmKinematics()
         p0 = self.kin.ee_pose(torch.zeros(4))[:3, 3].double().numpy()
         self._tcp_radial0, self._tcp_z0 = float(p0[0]), float(p0[2])  # TCP at q = 0 (yaw 0, lift 0, reach 0)
@@ -665,7 +667,7 @@ class PushAndGraspExpert(TensorDictModuleBase):
         Where :meth:`forecasts` says so, every step goes through :attr:`forecast`, the pipeline shield's choice
         (``blind``: through :attr:`blind_forecast`), or with ``pipeline_rehearsals`` through the pipeline's exact copy
         (:meth:`rehearse_through_pipeline`)."""
-        exact = self._base_cfg.pipeline_rehearsals or self._exact
+        exact = self._base_cfg.pipeline_rehearsals or self._fallback == "exact"
         if not blind and exact and self.forecasts(overrides) and self._copyable():
             return self.rehearse_through_pipeline(overrides, worst)
         obs = self.replay_history()
@@ -761,7 +763,7 @@ class PushAndGraspExpert(TensorDictModuleBase):
         """The plans the lookahead rehearses, in order: LOOKAHEAD_VARIANTS, then NEAR_FRUIT_VARIANTS if asked for,
         except through a shield that the rehearsals do not forecast (``shield_forecast`` off) in a scene with a
         rigid branch within NEAR_FRUIT_RIGID_DISTANCE of the fruit: there the shield blocked them (session 28)."""
-        blind = self.shielded and (self.forecast is None or self._unforecast)
+        blind = self.shielded and (self.forecast is None or self._fallback == "unforecast")
         near = self._base_cfg.near_fruit_sweeps and not (
             blind and self.rigid_distance_to_fruit() < NEAR_FRUIT_RIGID_DISTANCE)
         return LOOKAHEAD_VARIANTS + (NEAR_FRUIT_VARIANTS if near else ())
@@ -771,7 +773,7 @@ class PushAndGraspExpert(TensorDictModuleBase):
         beside the fruit, where the shield steers the expert off its bare plans (session 28: it blocked the
         near-fruit ones). Every plan is forecast there, so that they compare on equal terms; elsewhere they rehearse
         on the bare copy, as before, at a third of the cost."""
-        return (self.forecast is not None and not self._unforecast
+        return (self.forecast is not None and self._fallback != "unforecast"
                 and self.rigid_distance_to_fruit() < NEAR_FRUIT_RIGID_DISTANCE)
 
     def rigid_distance_to_fruit(self) -> float:
@@ -867,10 +869,7 @@ class PushAndGraspExpert(TensorDictModuleBase):
             # the pipeline's shield lets through. Through the copy, the plans rank as they will run; the unforecast
             # search's choice runs as its copy rehearsal does, so the copy's best is no worse. Without a copy, search
             # as session 28 did (rigid seed 14, session 29: the rule won the tie and touched the branch for 7 steps)
-            if self._copyable():
-                self._exact = True
-            else:
-                self._unforecast = True
+            self._fallback = "exact" if self._copyable() else "unforecast"
             best = self._search_variants(None, self.rehearsals)
         self.cfg = dataclasses.replace(self._base_cfg, lookahead=False, **best["variant"])
         return best["variant"]
@@ -883,11 +882,11 @@ class PushAndGraspExpert(TensorDictModuleBase):
         if best["variant"] is None:
             return None
         rehearsals, cage_rehearsals = self.rehearsals, self.cage_rehearsals
-        unforecast, exact = self._unforecast, self._exact
+        fallback = self._fallback
         first_variant = self.plan_info.get("variant")
         self._reset_episode()
         self.rehearsals, self.cage_rehearsals, self._cage_replanned = rehearsals, cage_rehearsals, True
-        self._unforecast, self._exact = unforecast, exact
+        self._fallback = fallback
         self.cfg = dataclasses.replace(self._base_cfg, lookahead=False, **best["variant"])
         self.plan(tcp, fruit)
         self._planned = True
@@ -913,8 +912,7 @@ class PushAndGraspExpert(TensorDictModuleBase):
         self._planned = False
         self._cage_replanned = False
         self.cage_rehearsals: list[dict] = []
-        self._unforecast = False
-        self._exact = False
+        self._fallback = None
 
     def start_over(self) -> None:
         """Forget this episode's plan and progress: the next action plans afresh from the state the env is in (a
