@@ -8,8 +8,7 @@ the fruit sweeps them in. The test of whether the height itself is the cause, ra
 actor came in, is to change the height alone at the close, which this does. It reads only the map's fruit
 estimate (``proprio``'s ``fruit_rel`` and ``fruit_visible`` slots), so it needs no privileged state. The moves
 are written as preference vectors (+1 on the move, -1 elsewhere), so the shield still vets each of them; a
-masked lowering step is skipped. Neither torchrl nor tensordict ships a trigger-then-script policy wrapper (as
-for ``reflex.CageReflex``), hence this module.
+masked lowering step is skipped.
 """
 from __future__ import annotations
 
@@ -22,6 +21,7 @@ from tensordict.utils import NestedKey
 
 from pushavoid_trl.conventions.gripper import OPEN_CLOSURE
 from pushavoid_trl.kinematics import CLOSE, PRIMITIVE_NAMES, STEP
+from pushavoid_trl.modules.scripted import batch_rows, play_queued, read_rows
 from pushavoid_trl.transforms.perception import PROPRIO_SLOTS
 
 __all__ = ["LowGrasp"]
@@ -65,20 +65,11 @@ class LowGrasp(TensorDictModuleBase):
         self.gated = 0  # closes replaced (diagnostics)
         self.lowering_steps = 0
 
-    def _get(self, td: TensorDictBase, key: NestedKey, n: int) -> torch.Tensor:
-        value = td.get(key, None)
-        if value is None:
-            raise KeyError(f"LowGrasp: the step's input has no {key!r}")
-        return value.reshape(n, -1)
-
     def forward(self, td: TensorDictBase) -> TensorDictBase:
-        if td.batch_dims > 1:
-            raise ValueError(f"LowGrasp takes a batch of envs (B,) or one env; got batch size {tuple(td.batch_size)}")
-        n = max(td.batch_size.numel(), 1)
-        init = self._get(td, self.init_key, n).any(-1)
-        grasped = self._get(td, self.grasp_key, n).any(-1)
-        proprio = self._get(td, self.proprio_key, n)
-        mask = self._get(td, self.mask_key, n).bool()
+        n = batch_rows(td, "LowGrasp")
+        init, grasped, proprio, mask = (read_rows(td, k, n, "LowGrasp") for k in (
+            self.init_key, self.grasp_key, self.proprio_key, self.mask_key))
+        init, grasped, mask = init.any(-1), grasped.any(-1), mask.bool()
         if len(self._queues) != n:
             self._queues = [None] * n
         self.policy(td)
@@ -97,13 +88,8 @@ class LowGrasp(TensorDictModuleBase):
                 steps = min(max(math.ceil((height + self.below) / STEP - 1e-9), 0), self.max_steps)
                 self._queues[i] = [DOWN] * steps + [CLOSE]
                 self.gated += 1
-            queue = self._queues[i]
-            while queue:
-                move = queue.pop(0)
-                if bool(mask[i, move]):
-                    flat[i] = -1.0
-                    flat[i, move] = 1.0
-                    self.lowering_steps += move == DOWN
-                    break
+            if self._queues[i]:
+                move, _ = play_queued(self._queues[i], flat[i], mask[i])
+                self.lowering_steps += move == DOWN
         td.set(self.action_key, flat.reshape(action.shape).to(action.dtype))
         return td

@@ -13,8 +13,7 @@ The path is kept on the primitives' 1 cm lattice from the executed primitive of 
 loop-erased: a move back onto a lattice point already on the path cuts the loop, so the retrace skips the
 dithering and the push's out-and-back. The retrace plays the reverse of the last ``max_moves`` moves of that path
 as preference vectors (+1 on the move, -1 elsewhere), so the shield still vets each of them; a masked one is
-skipped for the next, and where none is left the policy's own choice runs. Neither torchrl nor tensordict ships a trigger-then-script
-policy wrapper (the same reason as ``reflex.CageReflex``), hence this module.
+skipped for the next, and where none is left the policy's own choice runs.
 """
 from __future__ import annotations
 
@@ -22,6 +21,8 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
+
+from pushavoid_trl.modules.scripted import batch_rows, play_queued, read_rows
 
 __all__ = ["RetraceAfterGrasp", "loop_erased_moves"]
 
@@ -101,21 +102,11 @@ class RetraceAfterGrasp(TensorDictModuleBase):
         self.retrace_steps = 0  # steps a retrace move ran, over every env and episode (diagnostics)
         self.skipped = 0  # retrace moves the shield masked
 
-    def _get(self, td: TensorDictBase, key: NestedKey, n: int) -> torch.Tensor:
-        value = td.get(key, None)
-        if value is None:
-            raise KeyError(f"RetraceAfterGrasp: the step's input has no {key!r}")
-        return value.reshape(n, -1)
-
     def forward(self, td: TensorDictBase) -> TensorDictBase:
-        if td.batch_dims > 1:
-            raise ValueError(f"RetraceAfterGrasp takes a batch of envs (B,) or one env; got batch size "
-                             f"{tuple(td.batch_size)}")
-        n = max(td.batch_size.numel(), 1)
-        init = self._get(td, self.init_key, n).any(-1)
-        grasped = self._get(td, self.grasp_key, n).any(-1)
-        executed = self._get(td, self.executed_key, n)
-        mask = self._get(td, self.mask_key, n).bool()
+        n = batch_rows(td, "RetraceAfterGrasp")
+        init, grasped, executed, mask = (read_rows(td, k, n, "RetraceAfterGrasp") for k in (
+            self.init_key, self.grasp_key, self.executed_key, self.mask_key))
+        init, grasped, mask = init.any(-1), grasped.any(-1), mask.bool()
         if len(self._paths) != n:
             self._paths, self._queues = [_LatticePath() for _ in range(n)], [None] * n
         self.policy(td)
@@ -133,14 +124,9 @@ class RetraceAfterGrasp(TensorDictModuleBase):
                 if self.max_moves is not None:
                     moves = moves[-self.max_moves:]
                 self._queues[i] = [_opposite(m) for m in reversed(moves)]
-            queue = self._queues[i]
-            while queue:
-                move = queue.pop(0)
-                if bool(mask[i, move]):
-                    flat[i] = -1.0
-                    flat[i, move] = 1.0
-                    self.retrace_steps += 1
-                    break
-                self.skipped += 1
+            if self._queues[i]:
+                move, skipped = play_queued(self._queues[i], flat[i], mask[i])
+                self.retrace_steps += move is not None
+                self.skipped += skipped
         td.set(self.action_key, flat.reshape(action.shape).to(action.dtype))
         return td
