@@ -270,22 +270,23 @@ def evaluate(checkpoint: str, critic_path: Path | None, threshold: float, seed: 
           f"{counter['steps']} steps")
 
 
-def compare(control: list[Path], masked_runs: list[Path], label: str = "mask") -> None:
+def compare(control: list[Path], masked_runs: list[Path], label: str = "mask", method: str = METHOD) -> None:
     """Both arms on the same trials: harvests, harmful share of harvests, clean harvests and time, per scenario
-    and pooled, with two-proportion z-tests (``evaluation.stats``). ``label`` names the second arm."""
+    and pooled, with two-proportion z-tests (``evaluation.stats``). ``label`` names the second arm; ``method`` picks
+    the rows of an evaluator's ``records.csv``."""
     from statsmodels.stats.contingency_tables import mcnemar
 
     from pushavoid_trl.evaluation.stats import two_proportion_ztest, wilson
 
     def read(paths: list[Path]) -> dict:
-        """JSON lines of this script's, or an evaluator's ``records.csv`` (its ``ae_td3`` rows)."""
+        """JSON lines of this script's, or an evaluator's ``records.csv`` (its ``method`` rows)."""
         rows = []
         for p in paths:
             if p.suffix == ".csv":
                 with p.open() as f:
                     rows += [dict(scenario=r["scenario"], seed=int(r["seed"]), harvested=r["harvested"] == "True",
                                   harmful=r["harmful_collision"] == "True", time_s=float(r["time_s"]))
-                             for r in csv.DictReader(f) if r["method"] == METHOD]
+                             for r in csv.DictReader(f) if r["method"] == method]
             else:
                 rows += [json.loads(line) for line in p.read_text().splitlines()]
         return {(r["scenario"], r["seed"]): r for r in rows}

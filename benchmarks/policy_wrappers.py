@@ -148,10 +148,11 @@ def main() -> None:
     c = sub.add_parser("compare")
     c.add_argument("--control", type=Path, nargs="+", required=True)
     c.add_argument("--treated", type=Path, nargs="+", required=True)
+    c.add_argument("--method", default=METHOD, help="the rows of an evaluator's records.csv to compare")
     a = ap.parse_args()
     torch.set_num_threads(1)
     if a.cmd == "compare":
-        compare(a.control, a.treated, label="treated")
+        compare(a.control, a.treated, label="treated", method=a.method)
         return
     if a.cmd == "heights":
         heights(a.files)

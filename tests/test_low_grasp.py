@@ -1,6 +1,6 @@
 """LowGrasp: the policy's first close at the fruit becomes whole -z steps down to ``below`` under the perceived
-fruit centre, then 'close'; a close away from the fruit, with the gripper shut, or after the grasp passes, each env
-keeps its own state, and the policy drives every other step."""
+fruit centre, then 'close'; a close away from the fruit, unseen, or with the gripper shut passes, each env keeps its
+own state, and the policy drives every other step; no privileged key is read."""
 from __future__ import annotations
 
 import pytest
@@ -26,7 +26,7 @@ class _Wants(TensorDictModuleBase):
 
 
 def _step(gate, want: list[str], height: list[float], *, dist: float = 0.01, gripper: float = 0.0,
-          seen: bool = True, grasped: bool = False, init: bool = False, masked: str | None = None) -> list[str]:
+          seen: bool = True, init: bool = False, masked: str | None = None) -> list[str]:
     """One call; ``height``: each env's TCP height above the perceived fruit centre (m)."""
     n = len(want)
     proprio = torch.zeros(n, PROPRIO_DIM)
@@ -40,7 +40,7 @@ def _step(gate, want: list[str], height: list[float], *, dist: float = 0.01, gri
     if masked is not None:
         mask[:, P[masked]] = False
     td = TensorDict({"want": torch.tensor([P[w] for w in want]), "proprio": proprio, "action_mask": mask,
-                     "is_init": torch.full((n, 1), init), "info": {"grasped": torch.full((n, 1), grasped)}}, [n])
+                     "is_init": torch.full((n, 1), init)}, [n])
     return [PRIMITIVE_NAMES[int(a)] for a in gate(td)["action"].argmax(-1)]
 
 
@@ -64,8 +64,8 @@ def test_a_close_already_below_the_centre_is_left_alone():
     assert gate.lowering_steps == 0
 
 
-@pytest.mark.parametrize("kw", [dict(dist=0.2), dict(gripper=0.9), dict(seen=False), dict(grasped=True)])
-def test_a_close_away_from_the_fruit_or_with_the_gripper_shut_or_after_the_grasp_passes(kw):
+@pytest.mark.parametrize("kw", [dict(dist=0.2), dict(gripper=0.9), dict(seen=False)])
+def test_a_close_away_from_the_fruit_or_unseen_or_with_the_gripper_shut_passes(kw):
     gate = LowGrasp(_Wants())
     assert _step(gate, ["close"], [0.0], **kw) == ["close"]
     assert gate.gated == 0
@@ -90,7 +90,7 @@ def test_bad_settings_are_named(kw, message):
 
 def test_a_step_without_proprio_is_named():
     td = TensorDict({"want": torch.zeros(1, dtype=torch.long), "action_mask": torch.ones(1, 8, dtype=torch.bool),
-                     "is_init": torch.ones(1, 1, dtype=torch.bool), "info": {"grasped": torch.zeros(1, 1, dtype=torch.bool)}},
-                    [1])
+                     "is_init": torch.ones(1, 1, dtype=torch.bool)}, [1])
     with pytest.raises(KeyError, match="no 'proprio'"):
         LowGrasp(_Wants())(td)
+    assert not any(isinstance(k, tuple) and k[0] == "info" for k in LowGrasp(_Wants()).in_keys)

@@ -91,6 +91,18 @@ def test_method_runs_without_privileged_state(method, monkeypatch):
     assert r.method == method and r.steps >= 1 and np.isfinite(r.time_s) and r.time_s > 0
 
 
+def test_ae_td3_under_the_low_grasp_runs_without_privileged_state(monkeypatch):
+    """The evaluator's default wraps AE-TD3 in ``LowGrasp`` (recipes/conf/evaluate.yaml ``low_grasp``): it reads
+    ``proprio`` and the shield's mask, never ``info/*`` or the scene."""
+    torch.set_num_threads(1)
+    calls = []
+    monkeypatch.setattr("pushavoid_trl.evaluation.methods.load_policy", _guarded_loader(calls))
+    spec = _spec("ae_td3")
+    out = runner.orchard_episode(runner.EpisodeSpec(**{**spec.__dict__, "low_grasp": {"below": 0.005}}))
+    (g,) = calls
+    assert type(g.inner).__name__ == "LowGrasp" and g.calls >= 1 and out.record.steps >= 1
+
+
 def test_the_guard_catches_a_privileged_reader(monkeypatch):
     """The expert reads info/fruit_pos and the scene; the old RRT goal (the simulator's fruit, kept only as the
     ``goal_source=simulator`` diagnostic) reads task.scene: both are caught."""

@@ -1,12 +1,12 @@
 """Grasp low: when the policy first closes on the fruit with the TCP not below the fruit's centre, lower the open
 gripper by whole primitive steps first, then close.
 
-Why: the shipped actor's grasps in ``multi_flexible`` are harmful in 4 of 29 where its TCP sits a primitive step
-below the fruit's centre, against 23 of 44 level with it and 12 of 15 a step above (100 episodes; docs/agents.md,
-"Session 35"). The branches of that scene cross above the fruit, and the top finger of a cage closed level with
-the fruit sweeps them in. The test of whether the height itself is the cause, rather than a marker of how the
-actor came in, is to change the height alone at the close, which this does. It reads only the map's fruit
-estimate (``proprio``'s ``fruit_rel`` and ``fruit_visible`` slots), so it needs no privileged state. The moves
+Why: the shipped actor's harvests in ``multi_flexible`` are harmful in 4 of 29 where its TCP sits a primitive step
+below the fruit's centre at the grasp, against 23 of 44 level with it and 11 of 14 a step above (99 harvests;
+docs/agents.md, "Session 35"); presumably the top finger of a cage closed level with the fruit or above it reaches
+the branches that cross above the fruit. Whether the height itself is the cause, rather than a marker of how the
+actor came in, is tested by changing the height alone at the close, which this does. It reads only ``proprio``
+(the map's fruit estimate, its visibility flag and the gripper's closure), so it needs no privileged state. The moves
 are written as preference vectors (+1 on the move, -1 elsewhere), so the shield still vets each of them; a
 masked lowering step is skipped.
 """
@@ -31,8 +31,8 @@ DOWN = PRIMITIVE_NAMES.index("-z")
 
 class LowGrasp(TensorDictModuleBase):
     """Run ``policy`` on a batch of envs (or one). In an env whose gripper is open (``gripper`` slot at or below
-    ``OPEN_CLOSURE``) and whose perceived fruit is within ``reach`` of the TCP, the policy's first close an episode
-    is replaced by ``-z`` steps until the TCP's planned height is ``below`` or more under the fruit's centre (at most
+    ``OPEN_CLOSURE``: so never while it holds the fruit) and whose perceived fruit is within ``reach`` of the TCP,
+    the policy's first such close an episode is replaced by ``-z`` steps until the TCP's planned height is ``below`` or more under the fruit's centre (at most
     ``max_steps`` of them), then 'close'; then the policy drives again.
 
     Args:
@@ -42,13 +42,12 @@ class LowGrasp(TensorDictModuleBase):
         below: how far under the fruit's centre to close (m), >= 0.
         max_steps: the most lowering steps (>= 1).
         reach: the TCP-to-fruit distance (m) within which a close counts as the grasp's, > 0.
-        proprio_key, mask_key, grasp_key, init_key, action_key: the keys read and written.
+        proprio_key, mask_key, init_key, action_key: the keys read and written.
     """
 
     def __init__(self, policy: TensorDictModuleBase, *, below: float = 0.005, max_steps: int = 2,
                  reach: float = 0.03, proprio_key: NestedKey = "proprio", mask_key: NestedKey = "action_mask",
-                 grasp_key: NestedKey = ("info", "grasped"), init_key: NestedKey = "is_init",
-                 action_key: NestedKey = "action") -> None:
+                 init_key: NestedKey = "is_init", action_key: NestedKey = "action") -> None:
         super().__init__()
         if not (isinstance(below, (int, float)) and math.isfinite(below) and below >= 0):
             raise ValueError(f"LowGrasp: below must be a finite float >= 0, got {below!r}")
@@ -57,9 +56,9 @@ class LowGrasp(TensorDictModuleBase):
         if not (isinstance(reach, (int, float)) and math.isfinite(reach) and reach > 0):
             raise ValueError(f"LowGrasp: reach must be a finite float > 0, got {reach!r}")
         self.policy, self.below, self.max_steps, self.reach = policy, float(below), max_steps, float(reach)
-        self.proprio_key, self.mask_key, self.grasp_key = proprio_key, mask_key, grasp_key
+        self.proprio_key, self.mask_key = proprio_key, mask_key
         self.init_key, self.action_key = init_key, action_key
-        self.in_keys = list(dict.fromkeys([*policy.in_keys, proprio_key, mask_key, grasp_key, init_key]))
+        self.in_keys = list(dict.fromkeys([*policy.in_keys, proprio_key, mask_key, init_key]))
         self.out_keys = list(dict.fromkeys([*policy.out_keys, action_key]))
         self._queues: list[list[int] | None] = []  # None: this episode's grasp not gated yet
         self.gated = 0  # closes replaced (diagnostics)
@@ -67,9 +66,9 @@ class LowGrasp(TensorDictModuleBase):
 
     def forward(self, td: TensorDictBase) -> TensorDictBase:
         n = batch_rows(td, "LowGrasp")
-        init, grasped, proprio, mask = (read_rows(td, k, n, "LowGrasp") for k in (
-            self.init_key, self.grasp_key, self.proprio_key, self.mask_key))
-        init, grasped, mask = init.any(-1), grasped.any(-1), mask.bool()
+        init, proprio, mask = (read_rows(td, k, n, "LowGrasp") for k in (self.init_key, self.proprio_key,
+                                                                          self.mask_key))
+        init, mask = init.any(-1), mask.bool()
         if len(self._queues) != n:
             self._queues = [None] * n
         self.policy(td)
@@ -82,8 +81,8 @@ class LowGrasp(TensorDictModuleBase):
         for i in range(n):
             if bool(init[i]):
                 self._queues[i] = None
-            if (self._queues[i] is None and not bool(grasped[i]) and int(executed[i]) == CLOSE and bool(seen[i])
-                    and bool(open_[i]) and float(rel[i].norm()) <= self.reach):
+            if (self._queues[i] is None and int(executed[i]) == CLOSE and bool(seen[i]) and bool(open_[i])
+                    and float(rel[i].norm()) <= self.reach):
                 height = -float(rel[i, 2])  # TCP above the fruit's centre (m)
                 steps = min(max(math.ceil((height + self.below) / STEP - 1e-9), 0), self.max_steps)
                 self._queues[i] = [DOWN] * steps + [CLOSE]
