@@ -29,7 +29,6 @@ harm/critic.pt``; ``evaluate --critic harm/critic.pt --seed 1 --trials 20 --out 
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 import math
 import sys
@@ -45,10 +44,11 @@ from tensordict import TensorDictBase
 from pushavoid_trl.conventions.gripper import OPEN_CLOSURE
 from pushavoid_trl.evaluation.methods import checkpoint_env_options, load_policy, make_method_env
 from pushavoid_trl.evaluation.metrics import record_from_rollout
-from pushavoid_trl.evaluation.runner import LOCALIZED_KEY, episode_queue, kept_step, paired_seed
+from pushavoid_trl.evaluation.runner import (SCENARIOS, LOCALIZED_KEY, episode_queue, kept_step, paired_seed,
+                                             read_records)
 from pushavoid_trl.kinematics import CLOSE, OPEN
 
-LAB = ("single_flexible", "multi_flexible", "rigid", "hybrid")
+LAB = SCENARIOS  # the four lab scenarios the evaluator plays
 METHOD = "ae_td3"  # the shielded preference-vector pipeline the committed AE-TD3 and BC actors run in
 
 
@@ -283,10 +283,8 @@ def compare(control: list[Path], masked_runs: list[Path], label: str = "mask", m
         rows = []
         for p in paths:
             if p.suffix == ".csv":
-                with p.open() as f:
-                    rows += [dict(scenario=r["scenario"], seed=int(r["seed"]), harvested=r["harvested"] == "True",
-                                  harmful=r["harmful_collision"] == "True", time_s=float(r["time_s"]))
-                             for r in csv.DictReader(f) if r["method"] == method]
+                rows += [dict(scenario=r.scenario, seed=r.seed, harvested=r.harvested, harmful=r.harmful_collision,
+                              time_s=r.time_s) for r in read_records(p) if r.method == method]
             else:
                 rows += [json.loads(line) for line in p.read_text().splitlines()]
         return {(r["scenario"], r["seed"]): r for r in rows}

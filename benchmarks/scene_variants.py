@@ -24,7 +24,6 @@ then ``table --variants variants_s1.jsonl --records docs/figures/records_validat
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 import sys
 import time
@@ -33,12 +32,9 @@ from pathlib import Path
 import torch
 
 from pushavoid_trl.envs import make_orchard_env
-from pushavoid_trl.evaluation.runner import paired_seed
+from pushavoid_trl.evaluation.runner import SCENARIOS, paired_seed, read_records
 from pushavoid_trl.evaluation.seeding import seed_pipeline
 from pushavoid_trl.modules.expert import ExpertConfig, PushAndGraspExpert
-
-SCENARIOS = ("single_flexible", "multi_flexible", "rigid", "hybrid")
-
 
 def rehearse(seed: int, trials: int, scenarios: list[str], out: Path) -> None:
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -85,14 +81,12 @@ def table(variant_files: list[Path], record_files: list[Path]) -> None:
     harm: dict[tuple, list[int]] = {k: [0, 0] for k in scenes}  # harmful harvests, harvests
     used = 0
     for p in record_files:
-        with p.open() as f:
-            rows = [r for r in csv.DictReader(f) if (r["scenario"], int(r["seed"])) in scenes]
+        rows = [r for r in read_records(p) if (r.scenario, r.seed) in scenes]
         used += bool(rows)
         for r in rows:
-            if r["harvested"] == "True":
-                k = (r["scenario"], int(r["seed"]))
-                harm[k][1] += 1
-                harm[k][0] += r["harmful_collision"] == "True"
+            if r.harvested:
+                harm[(r.scenario, r.seed)][1] += 1
+                harm[(r.scenario, r.seed)][0] += r.harmful_collision
     if not used:
         sys.exit("no record file holds any of the rehearsed trials")
     print(f"{len(scenes)} scenes, {used} record files\n")

@@ -410,6 +410,15 @@ def kept_step(nxt: TensorDictBase) -> TensorDict:
                       batch_size=b)
 
 
+def policy_options(spec: EpisodeSpec) -> dict:
+    """What ``load_policy`` takes beside the method, env and checkpoint for ``spec``: an RRT method's planner block,
+    a method's ``LowGrasp`` arguments."""
+    out = {"planner": dict(spec.planner)} if spec.method in RRT_METHODS else {}
+    if spec.low_grasp is not None:
+        out["low_grasp"] = dict(spec.low_grasp)
+    return out
+
+
 def orchard_episode(spec: EpisodeSpec) -> EpisodeOutcome:
     """One episode of ``spec.method`` in the orchard scenario, seeded by ``spec.seed``.
 
@@ -435,10 +444,7 @@ def orchard_episode(spec: EpisodeSpec) -> EpisodeOutcome:
         raise FileNotFoundError(f"{spec.method}: checkpoint {spec.checkpoint} does not exist")
     actor_options = _import("pushavoid_trl.evaluation.methods", "checkpoint_env_options", "the actor's env inputs")
     env = make_env(spec.method, spec.scenario, spec.seed, **{**actor_options(spec.checkpoint), **dict(spec.options)})
-    extra = {"planner": dict(spec.planner)} if spec.method in RRT_METHODS else {}
-    if spec.low_grasp is not None:
-        extra["low_grasp"] = dict(spec.low_grasp)
-    policy = load_policy(spec.method, env=env, checkpoint=spec.checkpoint, seed=spec.seed, **extra)
+    policy = load_policy(spec.method, env=env, checkpoint=spec.checkpoint, seed=spec.seed, **policy_options(spec))
     steps, video, nxt = [], {}, None
     tmp = tempfile.TemporaryDirectory(prefix="episode_video_") if spec.record_video else None
     recorder = (EpisodeRecorder(env, Path(tmp.name) / f"episode{video_extension()}", method=spec.method,
@@ -573,8 +579,7 @@ def orchard_episodes(specs: Sequence[EpisodeSpec], num_envs: int) -> list[Episod
     actor_options = _import("pushavoid_trl.evaluation.methods", "checkpoint_env_options", "the actor's env inputs")
     env = make_env(s0.method, s0.scenario, s0.seed, num_envs=n,
                    **{**actor_options(s0.checkpoint), **dict(s0.options)})
-    extra = {} if s0.low_grasp is None else {"low_grasp": dict(s0.low_grasp)}
-    policy = load_policy(s0.method, env=env, checkpoint=s0.checkpoint, seed=s0.seed, **extra)
+    policy = load_policy(s0.method, env=env, checkpoint=s0.checkpoint, seed=s0.seed, **policy_options(s0))
     outcomes: list[EpisodeOutcome | None] = [None] * len(specs)
 
     try:
