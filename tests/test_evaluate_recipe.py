@@ -148,8 +148,9 @@ def test_real_episode_loop_on_a_toy_env(tmp_path, monkeypatch):
 
 
 def test_low_grasp_wraps_only_the_listed_shielded_methods_and_bad_entries_are_named():
-    assert config()["low_grasp"] == ["ae_td3"]  # on for AE-TD3; low_grasp=[] is the paper's protocol
-    specs = make_specs(config("trials=1", "low_grasp_below=0.01"))
+    assert config()["low_grasp"] == []  # off by default: the paper's protocol
+    assert not any(s.low_grasp for s in make_specs(config("trials=1")))
+    specs = make_specs(config("trials=1", "low_grasp=[ae_td3]", "low_grasp_below=0.01"))
     assert {s.method: s.low_grasp for s in specs} == {"ae_td3": {"below": 0.01}, "td3": None, "dqn": None,
                                                        "rrt_connect": None}
     assert not any(s.low_grasp for s in make_specs(config("trials=1", "low_grasp=[]")))

@@ -92,8 +92,8 @@ def test_method_runs_without_privileged_state(method, monkeypatch):
 
 
 def test_ae_td3_under_the_low_grasp_runs_without_privileged_state(monkeypatch):
-    """The evaluator's default wraps AE-TD3 in ``LowGrasp`` (recipes/conf/evaluate.yaml ``low_grasp``): it reads
-    ``proprio`` and the shield's mask, never ``info/*`` or the scene."""
+    """The evaluator's option ``low_grasp=[ae_td3]`` wraps AE-TD3 in ``LowGrasp`` (recipes/conf/evaluate.yaml): it
+    reads ``proprio`` and the shield's mask, never ``info/*`` or the scene."""
     torch.set_num_threads(1)
     calls = []
     monkeypatch.setattr("pushavoid_trl.evaluation.methods.load_policy", _guarded_loader(calls))

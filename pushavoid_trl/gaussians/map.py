@@ -180,16 +180,20 @@ def one_shot_covariance(
     l11 = sy * sy * (1.0 + g[:, 1] * g[:, 1])
     sz = sigma_axial(depth, cfg.eta, cfg.beta)
 
-    def outer(u: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
-        return u[:, :, None] * v[:, None, :]
-
-    # A Sigma_lat A^T + sigma_z^2 r r^T, A = [a1 a2], written out (no tiny batched matmuls)
-    return (
-        l00[:, None, None] * outer(a1, a1)
-        + l01[:, None, None] * (outer(a1, a2) + outer(a2, a1))
-        + l11[:, None, None] * outer(a2, a2)
-        + (sz * sz)[:, None, None] * outer(r, r)
+    # A Sigma_lat A^T + sigma_z^2 r r^T, A = [a1 a2], written out (no tiny batched matmuls) on the flattened
+    # (P, 9) layout: entry 3i+j of an outer product u v^T is u_i v_j, so the factors are u repeated per row
+    # (``ui``) and per column (``uj``); the same products and sums as broadcasting (P, 3, 1) x (P, 1, 3), at
+    # about half the cost (contiguous rows of 9 instead of strided 3x3 broadcasts)
+    a1i, a1j = a1.repeat_interleave(3, 1), a1.repeat(1, 3)
+    a2i, a2j = a2.repeat_interleave(3, 1), a2.repeat(1, 3)
+    ri, rj = r.repeat_interleave(3, 1), r.repeat(1, 3)
+    cov = (
+        l00[:, None] * (a1i * a1j)
+        + l01[:, None] * (a1i * a2j + a2i * a1j)
+        + l11[:, None] * (a2i * a2j)
+        + (sz * sz)[:, None] * (ri * rj)
     )
+    return cov.view(cov.shape[0], 3, 3)
 
 
 def _min_pool_valid_depth(depth: torch.Tensor, valid: torch.Tensor, window: int) -> torch.Tensor:
@@ -291,8 +295,10 @@ def update_map(
     probs = torch.where(torch.isfinite(probs), probs, torch.zeros_like(probs))
     pose = pose.reshape(B, 4, 4).to(f64)
     K = K.reshape(B, 3, 3).to(f64)
-    R = pose[:, :3, :3]
-    t = pose[:, :3, 3]
+    # contiguous copies: index_select on a strided view of the pose takes a path 15-20x slower (~0.2 ms a call
+    # at B=8 on these CPUs), and it is called per pixel and per Gaussian below; same values
+    R = pose[:, :3, :3].contiguous()
+    t = pose[:, :3, 3].contiguous()
     frame = m["frame"][:, 0] + 1
     m["frame"] = frame[:, None]
 
@@ -312,7 +318,7 @@ def update_map(
     Kp = K.index_select(0, pb)
     cov_w = one_shot_covariance(
         d_p, ray_p, grad.reshape(-1, 2).index_select(0, pflat), Kp[:, 0, 0], Kp[:, 1, 1], cfg,
-        x_axis=R[:, :, 0].index_select(0, pb),
+        x_axis=R[:, :, 0].contiguous().index_select(0, pb),
     )
     pts_w = ray_p * d_p[:, None] + t.index_select(0, pb)
     sem_p = probs.reshape(-1, NUM_CLASSES).index_select(0, pflat)

@@ -88,8 +88,9 @@ def render_gaussians(
     if gi.numel() > 0:
         # index_select on flat tensors throughout: much faster than advanced indexing on CPU
         gb = torch.div(gi, N, rounding_mode="floor")
-        R = pose[:, :3, :3].index_select(0, gb)  # (G, 3, 3)
-        xc = vecmat3(mean.reshape(B * N, 3).index_select(0, gi) - pose[:, :3, 3].index_select(0, gb), R)
+        # contiguous pose parts first: index_select on a strided view is 15-20x slower (same values)
+        R = pose[:, :3, :3].contiguous().index_select(0, gb)  # (G, 3, 3)
+        xc = vecmat3(mean.reshape(B * N, 3).index_select(0, gi) - pose[:, :3, 3].contiguous().index_select(0, gb), R)
         Kg = Kw.index_select(0, gb)
         uv, z = project_points(xc, Kg)
         front = z > cfg.near

@@ -12,10 +12,10 @@ envs_per_worker: 10                            # learned methods' episodes (no v
                                                # 10: the 20 trials of a (method, scenario) fill two waves (8 left a third, half-empty one)
 backend: process                               # process (spawned local processes) | ray (Ray tasks)
 ray_address: null                              # backend=ray: null = a local Ray instance, else the cluster
-low_grasp: [ae_td3]                            # shielded learned methods (those listed in methods) whose first close
+low_grasp: []                                  # shielded learned methods (those listed in methods) whose first close
                                                # at the fruit is lowered below its perceived centre first
-                                               # (modules/low_grasp.py; not in the paper: low_grasp=[] is its
-                                               # protocol; docs/agents.md "Session 35")
+                                               # (modules/low_grasp.py; not in the paper, so off: [] is its
+                                               # protocol; [ae_td3] measured in docs/agents.md "Session 36")
 low_grasp_below: 0.005                         # m under the fruit's centre to close at
 video: true                                    # film trial 0 of each scenario: true (every method), false, or [methods]
 video_fps: 10
