@@ -6,8 +6,9 @@
 
 Every records.csv must come from ``recipes/evaluate.py`` with the same ``seed`` (trial i of a scenario then has
 the same scene for every method, ``runner.paired_seed``); ``--trials N`` keeps trials 0..N-1 of each, so a
-20-trial ``make run`` and a 5-trial ladder run pool on their 5 shared trials. A (method, scenario, seed) found in
-two files must agree, or the script stops, naming it.
+20-trial ``make run`` and a 5-trial ladder run pool on their 5 shared trials. ``--seed 3 4`` pools the trials of
+several seeds' runs (a ladder on held-out seeds: ``docs/figures/ladder_fresh_s36.md``). A (method, scenario, seed)
+found in two files must agree, or the script stops, naming it.
 """
 from __future__ import annotations
 
@@ -25,8 +26,10 @@ from pushavoid_trl.evaluation.tables import display_table, pooled_table, to_mark
 RUNGS = ("expert", "bc", "ae_td3", "td3", "dqn", "ddpg", "sac", "rrt_connect")
 
 
-def pool(files: list[Path], trials: int, seed: int) -> list[EpisodeRecord]:
-    keep = {(s, paired_seed(seed, s, i)) for s in SCENARIOS for i in range(trials)}
+def pool(files: list[Path], trials: int, seed: int | list[int]) -> list[EpisodeRecord]:
+    """The records of trials 0..trials-1 of every lab scenario, for each of ``seed`` (one seed or several)."""
+    seeds = [seed] if isinstance(seed, int) else list(seed)
+    keep = {(s, paired_seed(k, s, i)) for k in seeds for s in SCENARIOS for i in range(trials)}
     out: dict[tuple, EpisodeRecord] = {}
     for f in files:
         for r in read_records(f):
@@ -37,7 +40,7 @@ def pool(files: list[Path], trials: int, seed: int) -> list[EpisodeRecord]:
                 raise SystemExit(f"{f}: {key} differs from an earlier file ({out[key]} vs {r})")
             out[key] = r
     if not out:
-        raise SystemExit(f"no records of trials 0..{trials - 1} (seed={seed}) in {[str(f) for f in files]}")
+        raise SystemExit(f"no records of trials 0..{trials - 1} (seed={seeds}) in {[str(f) for f in files]}")
     return list(out.values())
 
 
@@ -45,7 +48,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("records", nargs="+", type=Path)
     ap.add_argument("--trials", type=int, default=5)
-    ap.add_argument("--seed", type=int, default=0, help="the evaluate runs' seed")
+    ap.add_argument("--seed", type=int, nargs="+", default=[0], help="the evaluate runs' seed(s)")
     ap.add_argument("--reference", default="ae_td3")
     a = ap.parse_args()
     recs = pool(a.records, a.trials, a.seed)
@@ -53,7 +56,7 @@ def main() -> None:
     methods += sorted({r.method for r in recs} - set(methods))
     df = pooled_table(recs, methods, reference=a.reference if a.reference in methods else methods[0])
     n = {m: sum(r.method == m for r in recs) for m in methods}
-    print(f"Ladder: {a.trials} paired trials x {len(SCENARIOS)} lab scenarios per method "
+    print(f"Ladder: {a.trials} paired trials x {len(SCENARIOS)} lab scenarios x seed {' and '.join(map(str, a.seed))} per method "
           f"({', '.join(f'{m} n={k}' for m, k in n.items())}); collision = rigid contact or severe entrapment, of "
           "harvests; time in simulated seconds.\n")
     print(to_markdown(display_table(df, ["method"], pooled=True)))

@@ -33,3 +33,12 @@ def test_refuses_two_files_that_disagree_on_one_trial(tmp_path):
     b = write_records([_rec("bc", 0, harvested=False)], tmp_path / "b.csv")
     with pytest.raises(SystemExit, match="bc"):
         ladder.pool([a, b], trials=1, seed=0)
+
+
+def test_pools_the_trials_of_several_seeds_and_only_those(tmp_path):
+    def rec(seed: int, trial: int) -> EpisodeRecord:
+        return EpisodeRecord("bc", "rigid", paired_seed(seed, "rigid", trial), True, True, True, False, 8.0, 160)
+
+    a = write_records([rec(3, i) for i in range(4)] + [rec(4, i) for i in range(4)] + [rec(0, 0)], tmp_path / "a.csv")
+    recs = ladder.pool([a], trials=2, seed=[3, 4])
+    assert sorted(r.seed for r in recs) == sorted(paired_seed(k, "rigid", i) for k in (3, 4) for i in range(2))
