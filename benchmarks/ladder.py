@@ -56,7 +56,8 @@ def main() -> None:
     methods += sorted({r.method for r in recs} - set(methods))
     df = pooled_table(recs, methods, reference=a.reference if a.reference in methods else methods[0])
     n = {m: sum(r.method == m for r in recs) for m in methods}
-    print(f"Ladder: {a.trials} paired trials x {len(SCENARIOS)} lab scenarios x seed {' and '.join(map(str, a.seed))} per method "
+    seeds = " and ".join(map(str, a.seed))
+    print(f"Ladder: {a.trials} paired trials x {len(SCENARIOS)} lab scenarios x seed {seeds} per method "
           f"({', '.join(f'{m} n={k}' for m, k in n.items())}); collision = rigid contact or severe entrapment, of "
           "harvests; time in simulated seconds.\n")
     print(to_markdown(display_table(df, ["method"], pooled=True)))
