@@ -32,6 +32,7 @@ LEARNED = _ALGORITHMS  # these load a checkpoint; the registry (pushavoid_trl.al
 # rrt_connect_push: the earlier RRT baseline (planned pre-grasp, straight final approach), an extra; not default
 METHODS = (*LEARNED, "rrt_connect", "expert", "rrt_connect_push")
 SCENARIOS = ("single_flexible", "multi_flexible", "rigid", "hybrid")
+LOW_GRASP_BELOW = 0.005  # m: the ``low_grasp_below`` a config without the key gets (recipes/conf/evaluate.yaml)
 
 
 @dataclass(frozen=True)
@@ -118,7 +119,7 @@ def check_config(cfg: Mapping) -> None:
     if bad:
         shielded = [m for m in LEARNED if METHOD_ENV[m]["shield"]]
         raise ValueError(f"low_grasp: {bad} are not shielded learned methods {shielded}")
-    below = cfg.get("low_grasp_below", 0.005)
+    below = cfg.get("low_grasp_below", LOW_GRASP_BELOW)
     if isinstance(below, bool) or not isinstance(below, (int, float)) or not below >= 0:
         raise ValueError(f"low_grasp_below={below!r}: need a distance >= 0 (m)")
     video = cfg.get("video", True)
@@ -144,7 +145,7 @@ def make_specs(cfg: Mapping) -> list[EpisodeSpec]:
     overrides = dict(cfg.get("checkpoints") or {})
     filmed = video_methods(cfg)
     low_grasp_methods = tuple(cfg.get("low_grasp") or ())
-    low_grasp = {"below": float(cfg.get("low_grasp_below", 0.005))}
+    low_grasp = {"below": float(cfg.get("low_grasp_below", LOW_GRASP_BELOW))}
     specs = []
     for s in cfg["scenarios"]:
         for i in range(int(cfg["trials"])):

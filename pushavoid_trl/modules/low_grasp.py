@@ -5,7 +5,9 @@ Why: the shipped actor's harvests in ``multi_flexible`` are harmful in 4 of 29 w
 below the fruit's centre at the grasp, against 23 of 44 level with it and 11 of 14 a step above (99 harvests;
 docs/agents.md, "Session 35"); presumably the top finger of a cage closed level with the fruit or above it reaches
 the branches that cross above the fruit. Whether the height itself is the cause, rather than a marker of how the
-actor came in, is tested by changing the height alone at the close, which this does. It reads only ``proprio``
+actor came in, is tested by changing the height alone at the close, which this does. On 160 fresh trials it is
+mostly a marker: 49 harmful harvests become 46 (docs/agents.md, "Session 36"), so the evaluator leaves it off
+unless ``low_grasp`` lists a method. It reads only ``proprio``
 (the map's fruit estimate, its visibility flag and the gripper's closure), so it needs no privileged state. The moves
 are written as preference vectors (+1 on the move, -1 elsewhere), so the shield still vets each of them; a
 masked lowering step is skipped.

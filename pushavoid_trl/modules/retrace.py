@@ -7,7 +7,9 @@ through its pass waypoints in reverse). The cloned actor's placing moves are its
 harmful harvests are a branch that slides into the closed fingers on the way out (``benchmarks/harmful_kinds.py``,
 docs/agents.md "Session 20"). The path the arm came in by is one it has just cleared, and the robot knows it
 from its own executed primitives, so this needs no simulator, no privileged state beyond the gripper's
-object-detected signal, and no learning.
+object-detected signal, and no learning. Measured, it does not help (64 clean harvests of 80 either way): the
+harm is flagged at the close itself, within 2 steps of the grasp, not on the way out (docs/agents.md, "Session
+35"); it stays as a measured option.
 
 The path is kept on the primitives' 1 cm lattice from the executed primitive of each step (``previous_primitive``),
 loop-erased: a move back onto a lattice point already on the path cuts the loop, so the retrace skips the
