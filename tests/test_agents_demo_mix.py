@@ -144,3 +144,22 @@ def test_shortest_per_scene_keeps_each_scenes_k_quickest_clean_harvests(tmp_path
     for bad in (["algo.bc.shortest_per_scene=1"], clean + ["algo.bc.shortest_per_scene=-1"]):
         with pytest.raises(ConfigError, match="algo.bc.shortest_per_scene"):
             load_expert_buffer(compose(toy_overrides("bc", tmp_path / "run", demos) + bad))
+
+
+def test_contested_scenes_only_keeps_the_clean_harvests_of_scenes_where_another_rollout_failed_or_collided(tmp_path):
+    from pushavoid_trl.algorithms.ae_td3 import load_expert_buffer
+    from tests.toy_env import compose, toy_overrides
+
+    # scene 7: clean, harmful, clean (kept: 0, 2); scene 8: both clean (nothing to learn: dropped); scene 9: only a
+    # rigid contact; scene 0: a clean harvest (6) and the folder's logged failure of the same scene (kept)
+    episodes = [(7, 300, 0, 0), (7, 250, 2, 0), (7, 280, 0, 0), (8, 260, 0, 0), (8, 200, 0, 0), (9, 150, 0, 4),
+                (0, 220, 0, 0)]
+    demos = _demo_folder(tmp_path / "demos", episodes=episodes)
+    clean = ["algo.bc.clean_demos_only=true"]
+    rb = load_expert_buffer(compose(toy_overrides("bc", tmp_path / "run", demos) + clean
+                                    + ["algo.bc.contested_scenes_only=true"]))
+    assert rb[: len(rb)]["episode"].unique().tolist() == [0, 2, 6] and len(rb) == 30
+    for bad in (["algo.bc.contested_scenes_only=true"],
+                clean + ["algo.bc.contested_scenes_only=true", "algo.bc.shortest_per_scene=1"]):
+        with pytest.raises(ConfigError, match="algo.bc.contested_scenes_only"):
+            load_expert_buffer(compose(toy_overrides("bc", tmp_path / "run", demos) + bad))

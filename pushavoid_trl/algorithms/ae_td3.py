@@ -233,22 +233,41 @@ def shortest_clean_harvests(path: Path, k: int) -> set[int]:
     return {episode for runs in by_scene.values() for _, episode in sorted(runs)[:k]}
 
 
+def contested_clean_harvests(path: Path) -> set[int]:
+    """The clean harvests of the scenes (``episodes.csv`` ``seed``) whose rollouts disagree: at least one other
+    rollout of the scene failed or collided. A scene every rollout passes cleanly teaches the actor nothing it
+    does not already do; where they disagree, the clean rollout is the deviation that avoided the harm (the
+    positive part of a per-scene baseline, as in advantage-weighted regression; not in the paper)."""
+    by_scene: dict[str, list[tuple[bool, int]]] = {}
+    for r in _episode_rows(path, "algo.bc.contested_scenes_only"):
+        by_scene.setdefault(r["seed"], []).append((r["harvested"] == "True" and not _is_harmful(r), int(r["episode"])))
+    return {episode for runs in by_scene.values() if not all(c for c, _ in runs) for clean, episode in runs if clean}
+
+
 def load_expert_buffer(cfg: DictConfig) -> TensorDictReplayBuffer:
     """The expert demos at ``algo.bc.expert_path``, in RAM, sampled with a generator seeded from ``seed + 1``.
     Real expert transitions: BC, the critic warm-up and the demo share of online batches read them.
     ``algo.bc.clean_demos_only`` drops the episodes with a harmful collision, so BC clones only harvests
     that never trap a branch severely or touch a rigid limb (filtered BC; not in the paper);
-    ``algo.bc.shortest_per_scene=k`` keeps only each scene's k shortest of those."""
+    ``algo.bc.shortest_per_scene=k`` keeps only each scene's k shortest of those, and
+    ``algo.bc.contested_scenes_only`` only those of scenes where another rollout failed or collided."""
     path = Path(str(cfg.algo.bc.expert_path))
     data = read_buffer_folder(path, "algo.bc.expert_path")
     shortest = int(cfg.algo.bc.get("shortest_per_scene", 0) or 0)
-    if shortest < 0 or (shortest and not cfg.algo.bc.get("clean_demos_only", False)):
+    contested = bool(cfg.algo.bc.get("contested_scenes_only", False))
+    clean_only = cfg.algo.bc.get("clean_demos_only", False)
+    if shortest < 0 or (shortest and not clean_only):
         raise ConfigError(f"algo.bc.shortest_per_scene={shortest} keeps each scene's k >= 1 shortest clean "
                           "harvests: it needs algo.bc.clean_demos_only=true (0: off)")
-    if cfg.algo.bc.get("clean_demos_only", False):
-        if shortest:
-            episodes = episode_index(data, path, "algo.bc.shortest_per_scene")
-            kept = torch.tensor(sorted(shortest_clean_harvests(path, shortest)), dtype=episodes.dtype)
+    if contested and (shortest or not clean_only):
+        raise ConfigError("algo.bc.contested_scenes_only=true keeps clean harvests: it needs "
+                          "algo.bc.clean_demos_only=true and algo.bc.shortest_per_scene=0")
+    if clean_only:
+        if shortest or contested:
+            key = "algo.bc.shortest_per_scene" if shortest else "algo.bc.contested_scenes_only"
+            episodes = episode_index(data, path, key)
+            picked = shortest_clean_harvests(path, shortest) if shortest else contested_clean_harvests(path)
+            kept = torch.tensor(sorted(picked), dtype=episodes.dtype)
             data = data[torch.isin(episodes, kept)]
         else:
             data = drop_harmful_episodes(data, path, "algo.bc.clean_demos_only")

@@ -38,6 +38,8 @@ bc:
                              # the hand-overs after which the episode stayed clean (handover=caged; not in the paper)
   shortest_per_scene: 0    # k > 0 (with clean_demos_only): keep each scene's k shortest clean harvests only, of
                            # several rollouts a scene (collect_expert.py scene_repeats; not in the paper)
+  contested_scenes_only: false  # true (with clean_demos_only): keep only the clean harvests of scenes where another
+                                # rollout failed or collided (scene_repeats; not in the paper; docs/agents.md)
   criterion: l2         # l2: the paper's || pi(o) - a* ||^2 | cross_entropy: the masked argmax of a* as the class of
                         # pi(o) / temperature over the feasible primitives (not in the paper; docs/agents.md)
   temperature: 0.1
