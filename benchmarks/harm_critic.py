@@ -270,15 +270,17 @@ def evaluate(checkpoint: str, critic_path: Path | None, threshold: float, seed: 
           f"{counter['steps']} steps")
 
 
-def compare(control: list[Path], masked_runs: list[Path], label: str = "mask", method: str = METHOD) -> None:
+def compare(control: list[Path], masked_runs: list[Path], label: str = "mask", method: str = METHOD,
+            treated_method: str | None = None) -> None:
     """Both arms on the same trials: harvests, harmful share of harvests, clean harvests and time, per scenario
     and pooled, with two-proportion z-tests (``evaluation.stats``). ``label`` names the second arm; ``method`` picks
-    the rows of an evaluator's ``records.csv``."""
+    the rows of an evaluator's ``records.csv``, and ``treated_method`` (default: ``method``) the second arm's, so
+    that two methods' runs of the same trials (bc against ae_td3) can be paired."""
     from statsmodels.stats.contingency_tables import mcnemar
 
     from pushavoid_trl.evaluation.stats import two_proportion_ztest, wilson
 
-    def read(paths: list[Path]) -> dict:
+    def read(paths: list[Path], method: str) -> dict:
         """JSON lines of this script's, or an evaluator's ``records.csv`` (its ``method`` rows)."""
         rows = []
         for p in paths:
@@ -289,7 +291,7 @@ def compare(control: list[Path], masked_runs: list[Path], label: str = "mask", m
                 rows += [json.loads(line) for line in p.read_text().splitlines()]
         return {(r["scenario"], r["seed"]): r for r in rows}
 
-    a, b = read(control), read(masked_runs)
+    a, b = read(control, method), read(masked_runs, treated_method or method)
     if set(a) != set(b):
         sys.exit(f"the arms played different trials: {len(set(a) ^ set(b))} differ")
 

@@ -149,10 +149,11 @@ def main() -> None:
     c.add_argument("--control", type=Path, nargs="+", required=True)
     c.add_argument("--treated", type=Path, nargs="+", required=True)
     c.add_argument("--method", default=METHOD, help="the rows of an evaluator's records.csv to compare")
+    c.add_argument("--treated-method", default=None, help="the treated files' method, if not --method's")
     a = ap.parse_args()
     torch.set_num_threads(1)
     if a.cmd == "compare":
-        compare(a.control, a.treated, label="treated", method=a.method)
+        compare(a.control, a.treated, label="treated", method=a.method, treated_method=a.treated_method)
         return
     if a.cmd == "heights":
         heights(a.files)

@@ -78,3 +78,26 @@ def test_the_close_window_auc_ranks_harmful_episodes_by_the_risk_before_their_fi
     assert harm.close_window_auc(ByObservation(), eps, window=2) == (1.0, 4, 2)
     eps[0]["steps"]["observation"][:, 0] = -3.0  # now the lowest score is a harmful one
     assert harm.close_window_auc(ByObservation(), eps, window=2)[0] == 0.5
+
+
+def _records(path: Path, method: str, outcomes: list[tuple[bool, bool]]) -> Path:
+    """An evaluator's records.csv: one multi_flexible trial per (harvested, harmful) outcome, seeds 0, 1, ..."""
+    rows = ["method,scenario,seed,localized,grasped,harvested,harmful_collision,time_s,steps,planning_s"]
+    rows += [f"{method},multi_flexible,{i},True,{h},{h},{x},{14.0 + i},{280 + 20 * i},0.0"
+             for i, (h, x) in enumerate(outcomes)]
+    path.write_text("\n".join(rows) + "\n")
+    return path
+
+
+def test_compare_pairs_two_methods_runs_of_the_same_trials_and_counts_the_discordant_clean_harvests(tmp_path, capsys):
+    import pytest
+
+    # trial 0 clean in both, 1 clean for bc only, 2 and 3 clean for ae_td3 only
+    bc = _records(tmp_path / "bc.csv", "bc", [(True, False), (True, False), (True, True), (False, False)])
+    ae = _records(tmp_path / "ae.csv", "ae_td3", [(True, False), (True, True), (True, False), (True, False)])
+    harm.compare([bc], [ae], label="treated", method="bc", treated_method="ae_td3")
+    out = capsys.readouterr().out
+    assert "| pooled | 4 | 3 / 4 | 1/3 / 1/4 | 2 / 3 |" in out
+    assert "clean in control only 1, in treated only 2, McNemar exact p = 1.000" in out
+    with pytest.raises(SystemExit, match="different trials: 4 differ"):  # ae_td3's file holds no bc rows
+        harm.compare([bc], [ae], label="treated", method="bc")
