@@ -1,9 +1,11 @@
-"""benchmarks/harm_critic.py labels the steps before an episode's first harm, and its mask never empties a row."""
+"""benchmarks/harm_critic.py labels the steps before an episode's first harm, its mask never empties a row, and
+its compare pairs two arms' runs of the same trials."""
 from __future__ import annotations
 
 import importlib.util
 from pathlib import Path
 
+import pytest
 import torch
 from tensordict import TensorDict
 
@@ -90,8 +92,6 @@ def _records(path: Path, method: str, outcomes: list[tuple[bool, bool]]) -> Path
 
 
 def test_compare_pairs_two_methods_runs_of_the_same_trials_and_counts_the_discordant_clean_harvests(tmp_path, capsys):
-    import pytest
-
     # trial 0 clean in both, 1 clean for bc only, 2 and 3 clean for ae_td3 only
     bc = _records(tmp_path / "bc.csv", "bc", [(True, False), (True, False), (True, True), (False, False)])
     ae = _records(tmp_path / "ae.csv", "ae_td3", [(True, False), (True, True), (True, False), (True, False)])

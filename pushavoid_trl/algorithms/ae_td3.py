@@ -200,6 +200,10 @@ def _is_harmful(row: dict[str, str]) -> bool:
             or not row["rigid_contact_steps"] or int(row["rigid_contact_steps"]) > 0)
 
 
+def _is_clean_harvest(row: dict[str, str]) -> bool:
+    return row["harvested"] == "True" and not _is_harmful(row)
+
+
 def harmful_episodes(path: Path, key: str = "algo.bc.clean_demos_only") -> set[int]:
     """The episodes of a ``recipes/collect_expert.py`` out_dir whose ``episodes.csv`` row logs a severe
     entrapment or a rigid contact: the paper's harmful collision (docs/learning_signal.md). ``key``: the option that
@@ -228,7 +232,7 @@ def shortest_clean_harvests(path: Path, k: int) -> set[int]:
     (best-of-K rejection sampling)."""
     by_scene: dict[str, list[tuple[int, int]]] = {}
     for r in _episode_rows(path, "algo.bc.shortest_per_scene"):
-        if r["harvested"] == "True" and not _is_harmful(r):
+        if _is_clean_harvest(r):
             by_scene.setdefault(r["seed"], []).append((int(r["steps"]), int(r["episode"])))
     return {episode for runs in by_scene.values() for _, episode in sorted(runs)[:k]}
 
@@ -240,7 +244,7 @@ def contested_clean_harvests(path: Path) -> set[int]:
     positive part of a per-scene baseline, as in advantage-weighted regression; not in the paper)."""
     by_scene: dict[str, list[tuple[bool, int]]] = {}
     for r in _episode_rows(path, "algo.bc.contested_scenes_only"):
-        by_scene.setdefault(r["seed"], []).append((r["harvested"] == "True" and not _is_harmful(r), int(r["episode"])))
+        by_scene.setdefault(r["seed"], []).append((_is_clean_harvest(r), int(r["episode"])))
     return {episode for runs in by_scene.values() if not all(c for c, _ in runs) for clean, episode in runs if clean}
 
 
