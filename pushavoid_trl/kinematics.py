@@ -13,6 +13,7 @@ import mujoco
 import numpy as np
 import pytorch_kinematics as pk
 import pytorch_kinematics.mjcf as _pk_mjcf
+import pytorch_kinematics.transforms as pk_tf
 import torch
 
 from pushavoid_trl.conventions import gripper as gripper_geometry
@@ -92,6 +93,10 @@ class ArmKinematics:
         T_cam[:3, :3] = cam[:3, :3] @ R_cv
         self.T_hand_eye = torch.tensor(T_cam, dtype=dtype)
         self.damping = damping
+        # built once: pytorch-kinematics turns a (B, 3) tool offset into a new Transform3d on every Jacobian call
+        # (~70 us here), and a (1, 4, 4) tool broadcasts over the batch to the same products
+        self._tcp_tool = pk_tf.Transform3d(pos=self.T_tcp[:3, 3][None], dtype=dtype)
+        self._damping_eye = damping**2 * torch.eye(3, dtype=dtype)
 
     # ----------------------------------------------------------------------------------------- poses
     def wrist_pose(self, q: torch.Tensor) -> torch.Tensor:
@@ -116,7 +121,7 @@ class ArmKinematics:
         """Positional Jacobian (..., 3, 4) of the tool-centre point."""
         q = torch.as_tensor(q, dtype=self.dtype)
         batch = q.shape[:-1]
-        J = self.chain.jacobian(q.reshape(-1, 4), locations=self.T_tcp[:3, 3].expand(q.reshape(-1, 4).shape[0], 3))
+        J = self.chain.jacobian(q.reshape(-1, 4), locations=self._tcp_tool)
         return J[:, :3].reshape(*batch, 3, 4)
 
     # ------------------------------------------------------------------------------------------- IK
@@ -137,7 +142,7 @@ class ArmKinematics:
 
     def _dls(self, q: torch.Tensor, dx: torch.Tensor) -> torch.Tensor:
         J = self.ee_jacobian(q)
-        JJt = J @ J.transpose(-1, -2) + self.damping**2 * torch.eye(3, dtype=self.dtype)
+        JJt = J @ J.transpose(-1, -2) + self._damping_eye
         dq = (J.transpose(-1, -2) @ torch.linalg.solve(JJt, dx.unsqueeze(-1))).squeeze(-1)
         return torch.clamp(q + dq, self.lower, self.upper)
 

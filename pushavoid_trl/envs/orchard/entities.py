@@ -74,6 +74,9 @@ class Arm(composer.Entity):
         physics.bind(self.actuators).ctrl = q_cmd
         return q_cmd
 
+    def after_compile(self, physics, random_state) -> None:
+        self.tcp_site_id = int(physics.bind(self.tcp_site).element_id)  # its row in data.site_xpos / site_xmat
+
     def _build_observables(self):
         return ArmObservables(self)
 
@@ -101,7 +104,7 @@ class ArmObservables(composer.Observables):
             q = np.zeros(4)
             import mujoco
 
-            mujoco.mju_mat2Quat(q, physics.bind(self._entity.tcp_site).xmat)
+            mujoco.mju_mat2Quat(q, physics.data.site_xmat[self._entity.tcp_site_id])
             return q.astype(np.float32)
 
         return observable.Generic(quat)
@@ -149,8 +152,13 @@ class Gripper(composer.Entity):
     def mjcf_model(self):
         return self._mjcf_root
 
+    def after_compile(self, physics, random_state) -> None:
+        # the fingers' qpos addresses: closure() runs twice a control step, and a bind costs more than the read
+        self._finger_qposadr = np.array(physics.bind(self.finger_joints).qposadr)
+
     def closure(self, physics) -> float:
-        return float(np.mean(physics.bind(self.finger_joints).qpos) / self.TRAVEL)
+        q = physics.data.qpos[self._finger_qposadr]
+        return float(q.sum() / q.size / self.TRAVEL)  # np.mean's sum and division, without its Python layer
 
     def set_command(self, physics, closed: bool) -> None:
         physics.bind(self.actuators).ctrl = self.TRAVEL if closed else 0.0
@@ -234,6 +242,10 @@ class EyeInHandCamera(composer.Entity):
         self.cached_segmentation = np.full((height, width), -1, np.int32)
         self._mjcf_root = root
 
+    def after_compile(self, physics, random_state) -> None:
+        # the camera's row in data.cam_xpos / cam_xmat, read every control step (a bind costs more than the read)
+        self._cam_id = int(physics.bind(self.camera).element_id)
+
     def _build_observables(self):
         return CameraObservables(self)
 
@@ -258,7 +270,6 @@ class EyeInHandCamera(composer.Entity):
                 entry[1].close()
             entry = (model, mujoco.Renderer(model, self.height, self.width))
             renderers[key] = entry
-            self._cam_id = physics.bind(self.camera).element_id
         return entry[1]
 
     def render_depth(self, physics) -> np.ndarray:
@@ -291,11 +302,10 @@ class EyeInHandCamera(composer.Entity):
         import mujoco
 
         m, d = physics.model, physics.data
-        cam = physics.bind(self.camera)
-        R = np.asarray(cam.xmat).reshape(3, 3)
+        R = d.cam_xmat[self._cam_id].reshape(3, 3)
         vec = self._rays_mj @ R.T  # world-frame rays, still unit z-depth
         zfar = float(m.vis.map.zfar * m.stat.extent)
-        mujoco.mj_multiRay(m.ptr, d.ptr, np.asarray(cam.xpos, np.float64), vec.reshape(-1), self._geomgroup, 1, -1,
+        mujoco.mj_multiRay(m.ptr, d.ptr, d.cam_xpos[self._cam_id], vec.reshape(-1), self._geomgroup, 1, -1,
                            self._ray_geom, self._ray_dist, None, vec.shape[0], zfar)
         dist, geom = self._ray_dist, self._ray_geom
         hit = (geom >= 0) & (dist >= 0) & (dist < zfar)
@@ -312,8 +322,8 @@ class EyeInHandCamera(composer.Entity):
             self.cached_segmentation = self.render_segmentation(physics)
 
     def pose(self, physics) -> np.ndarray:
-        cam = physics.bind(self.camera)
-        return mujoco_camera_pose(cam.xpos, cam.xmat).astype(np.float32)
+        d = physics.data
+        return mujoco_camera_pose(d.cam_xpos[self._cam_id], d.cam_xmat[self._cam_id]).astype(np.float32)
 
 
 class CameraObservables(composer.Observables):

@@ -86,6 +86,12 @@ class RewardConfig:
         return max(0.0, min(c, self.danger_cap - charged))
 
 
+def _norm(v: np.ndarray) -> float:
+    """``np.linalg.norm`` of a 1-d vector, computed as it computes it (``sqrt(v . v)``), without its Python layer:
+    the task takes a few norms every control step."""
+    return math.sqrt(v.dot(v))
+
+
 def _quat_x_to(direction: np.ndarray) -> np.ndarray:
     """Quaternion (wxyz) that turns the +x axis onto ``direction``."""
     d = direction / np.linalg.norm(direction)
@@ -231,7 +237,7 @@ class HarvestTask(composer.Task):
             "info/localized": observable.Generic(lambda p: np.array([self._localized])),
             "info/sim_time": observable.Generic(lambda p: np.array([self._sim_time], dtype=np.float32)),
             "info/fruit_pos": observable.Generic(
-                lambda p: np.asarray(p.bind(self.fruit.body).xpos, dtype=np.float32).copy()),
+                lambda p: np.asarray(p.data.xpos[self._fruit_body_id], dtype=np.float32).copy()),
         }
         if cage_geometry:
             self._task_observables["info/cage_geometry"] = observable.Generic(self.cage_geometry)
@@ -256,7 +262,7 @@ class HarvestTask(composer.Task):
 
     def _reset_state(self):
         self._phase = OBSERVATION
-        self._rigid_contact = self._entrapment = self._grasped = self._ever_grasped = False
+        self._rigid_contact = self._step_rigid = self._entrapment = self._grasped = self._ever_grasped = False
         self._severe = self._closed_cmd = self._was_danger = self._episode_collision = False
         self._entrap_run = 0
         self._closing = self._caught = False  # the fingers are closing / the current entrapment began in a closing
@@ -280,6 +286,10 @@ class HarvestTask(composer.Task):
         self._robot_mask[ids(self.arm.link_geoms + self.gripper.finger_geoms + [self.gripper.palm_geom])] = True
         self._rigid_mask = np.zeros(ngeom, bool)
         self._rigid_mask[ids([self.tree.trunk_geom] + self.tree.rigid_geoms)] = True
+        # harmful[g1][g2]: a robot-rigid pair, either way round, as nested lists for after_substep's scan
+        robot, rigid = self._robot_mask, self._rigid_mask
+        harmful = (robot[:, None] & rigid[None, :]) | (rigid[:, None] & robot[None, :])
+        self._harmful_pair = harmful.tolist()
         self._flex_ids = ids(self.tree.all_flex_geoms)
         self._tree_ids = np.concatenate([ids([self.tree.trunk_geom] + self.tree.rigid_geoms), self._flex_ids])
         self._finger_ids = ids(self.gripper.finger_geoms)
@@ -287,6 +297,7 @@ class HarvestTask(composer.Task):
         self._detector_id = int(physics.bind(self.gripper.detector).element_id)
         self._stem_id = int(physics.bind(self._stem).element_id)
         self._grasp_id = int(physics.bind(self._grasp).element_id)
+        self._fruit_body_id = int(physics.bind(self.fruit.body).element_id)  # its row in data.xpos, read every step
         gc = np.zeros(ngeom, np.int64)
         gc[ids([self.tree.trunk_geom] + self.tree.rigid_geoms)] = classes.RIGID
         gc[self._flex_ids] = classes.FLEXIBLE
@@ -435,13 +446,18 @@ class HarvestTask(composer.Task):
         self._q_next = q
 
     def after_substep(self, physics, random_state):
-        d = physics.data
+        """Flag a robot-rigid contact at this substep. Runs 25 times a control step, so it reads MuJoCo's own
+        ``MjData`` and scans the few contacts in Python (a lookup table, not numpy masks: ~0.9 us against ~6.6 us
+        a call), and stops once the step is flagged."""
+        if self._step_rigid:
+            return
+        d = physics.data.ptr
         if d.ncon:
-            g = d.contact.geom[: d.ncon]
-            g1, g2 = g[:, 0], g[:, 1]
-            hit = (self._robot_mask[g1] & self._rigid_mask[g2]) | (self._robot_mask[g2] & self._rigid_mask[g1])
-            if hit.any():
-                self._step_rigid = True
+            harmful = self._harmful_pair
+            for g1, g2 in d.contact.geom.tolist():
+                if harmful[g1][g2]:
+                    self._step_rigid = True
+                    return
 
     def after_step(self, physics, random_state):
         self._suppress.close()
@@ -491,22 +507,22 @@ class HarvestTask(composer.Task):
         if self._phase == OBSERVATION and self._localized:
             self._phase = APPROACH
             completed += 1
-        tcp = physics.bind(self.arm.tcp_site).xpos
-        fruit = physics.bind(self.fruit.body).xpos
+        tcp = physics.data.site_xpos[self.arm.tcp_site_id]
+        fruit = physics.data.xpos[self._fruit_body_id]
         gate = self.scene.fruit_radius if self.grasp_radius is None else self.grasp_radius
         if a == CLOSE and not self._grasped and self._phase == APPROACH:
-            if np.linalg.norm(tcp - fruit) < gate:
+            if _norm(tcp - fruit) < gate:
                 self._phase = GRASPING
                 completed += 1
         if (not self._grasped and self._phase == GRASPING and a == CLOSE and self._fingers_on_fruit(physics) >= 2
-                and np.linalg.norm(tcp - fruit) < gate + 0.01):
+                and _norm(tcp - fruit) < gate + 0.01):
             self._grasped = self._ever_grasped = True
             self._set_weld(physics, self._grasp_id, self.gripper.palm, self.fruit.body)
             d.eq_active[self._grasp_id] = 1
             self._phase = PLACING
             completed += 1
         if self._grasped and not self._stem_broken:
-            pull = np.linalg.norm(fruit - self._fruit_rest)
+            pull = _norm(fruit - self._fruit_rest)
             if self._stem_force(physics) > self.stem_break_force or pull > self.stem_break_distance:
                 d.eq_active[self._stem_id] = 0
                 self._stem_broken = True
@@ -556,18 +572,18 @@ class HarvestTask(composer.Task):
             self._localized = True
 
     def _distances(self, physics) -> dict:
-        tcp = physics.bind(self.arm.tcp_site).xpos
-        fruit = physics.bind(self.fruit.body).xpos
+        tcp = physics.data.site_xpos[self.arm.tcp_site_id]
+        fruit = physics.data.xpos[self._fruit_body_id]
         goal = self.phase_target(physics)
-        return {"phase": self._phase, "goal": float(np.linalg.norm(tcp - goal)),
-                "fruit": float(np.linalg.norm(tcp - fruit)), "bin": float(np.linalg.norm(tcp - self.bin_drop_point))}
+        return {"phase": self._phase, "goal": _norm(tcp - goal), "fruit": _norm(tcp - fruit),
+                "bin": _norm(tcp - self.bin_drop_point)}
 
     @property
     def bin_drop_point(self) -> np.ndarray:
         return BIN_POS + np.array([0.0, 0.0, 0.6])
 
     def pregrasp_point(self, physics) -> np.ndarray:
-        fruit = physics.bind(self.fruit.body).xpos.copy()
+        fruit = physics.data.xpos[self._fruit_body_id].copy()
         horiz = np.append(fruit[:2] / np.linalg.norm(fruit[:2]), 0.0)
         return fruit - horiz * self.pregrasp_standoff
 
@@ -575,7 +591,7 @@ class HarvestTask(composer.Task):
         if self._phase in (OBSERVATION, APPROACH):
             return self.pregrasp_point(physics)
         if self._phase == GRASPING:
-            return physics.bind(self.fruit.body).xpos.copy()
+            return physics.data.xpos[self._fruit_body_id].copy()
         return self.bin_drop_point
 
     def _in_bin(self, p: np.ndarray) -> bool:
