@@ -3,7 +3,7 @@
 A refactor that claims "same behaviour" must print the same hash as its base commit:
     git archive <base> pushavoid_trl | tar -x -C /tmp/base && PYTHONPATH=/tmp/base python benchmarks/trajectory_hash.py
     PYTHONPATH=$PWD python benchmarks/trajectory_hash.py
-(~15-60 s of CPU.)
+(~15-60 s of CPU.) Random actions rarely grasp: ``expert_trajectory_hash.py`` covers grasps and stem breaks.
 """
 import hashlib
 import numpy as np, torch

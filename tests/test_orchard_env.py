@@ -337,3 +337,24 @@ def test_every_entry_point_names_an_unknown_scenario_before_building_anything():
                   lambda: pushavoid_trl.make_env("orchard", 0, num_envs=2)):
         with pytest.raises(ValueError, match=r"unknown scenario 'orchard'; expected one of .*'lab'"):
             build()
+
+
+def test_the_phase_update_reads_a_forwarded_physics_after_before_steps_ctrl_writes(monkeypatch):
+    """before_step writes ctrl through bindings, which leaves the physics dirty; the task's per-step reads go
+    straight to MjData rows, which never trigger dm_control's lazy forward, so the task runs it itself before the
+    phase machine (whose stem force reads efc_force), where the first binding read used to trigger it."""
+    from pushavoid_trl.envs.orchard.task import HarvestTask
+
+    env = make_orchard_env("single_flexible", seed=0)
+    dirty_at = {"contacts": [], "phase": []}
+    contacts, render = HarvestTask._update_contacts, HarvestTask._render
+    monkeypatch.setattr(HarvestTask, "_update_contacts",
+                        lambda self, ph: (dirty_at["contacts"].append(ph.is_dirty), contacts(self, ph))[1])
+    monkeypatch.setattr(HarvestTask, "_render", lambda self, ph: (dirty_at["phase"].append(ph.is_dirty), render(self, ph))[1])
+    env.reset()
+    dirty_at["contacts"].clear()
+    dirty_at["phase"].clear()
+    for a in (0, 4, 7, 6, 2):
+        _step(env, a)
+    assert dirty_at["contacts"] == [True] * 5
+    assert dirty_at["phase"] == [False] * 5
