@@ -219,7 +219,15 @@ class BatchedOrchardEnv(EnvBase):
         action = tensordict.get("action")
         if action.shape[: 1] != (self.num_envs,):
             raise ValueError(f"action must have batch shape ({self.num_envs},), got shape {tuple(action.shape)}")
-        prims = [env.read_action(action[i]) for i, env in enumerate(self.envs)]  # validates each
+        # one validation and one conversion for the batch (per-row read_action costs ~5 us an env); the same
+        # errors: an integer index per env
+        a = action.detach().cpu()
+        if a.is_floating_point() or a.dtype == torch.bool:
+            raise ValueError(f"action must be an integer primitive index in 0..7, got dtype {a.dtype}: {a.tolist()}")
+        if a.numel() != self.num_envs:
+            raise ValueError(f"action must be one primitive index per env (batch shape ({self.num_envs},)), "
+                             f"got shape {tuple(a.shape)}")
+        prims = a.reshape(-1).tolist()
         # one IK call for every env that moves its arm this step
         arm = [i for i, a in enumerate(prims) if 0 <= int(a) < OPEN]
         if arm:

@@ -34,6 +34,17 @@ from dm_control.composer.observation import updater as composer_updater
 class FastSubstepEnvironment(composer.Environment):
     """``composer.Environment`` with a control step whose substeps call MuJoCo directly (see module docstring)."""
 
+    _plain_substeps: bool | None = None  # _substeps_are_plain(), kept from one reset (or added hook) to the next
+
+    def reset(self) -> dm_env.TimeStep:
+        # composer rebuilds its entity hooks at reset: check the shortcut's conditions then, not every step (~10 us)
+        self._plain_substeps = None
+        return super().reset()
+
+    def add_extra_hook(self, hook_name, hook_callable) -> None:
+        self._plain_substeps = None
+        super().add_extra_hook(hook_name, hook_callable)
+
     def _substeps_are_plain(self) -> bool:
         hooks = self._hooks
         task = self._task
@@ -67,7 +78,11 @@ class FastSubstepEnvironment(composer.Environment):
     _plain_observables = False
 
     def step(self, action) -> dm_env.TimeStep:
-        if self._reset_next_step or not self._substeps_are_plain():
+        if self._reset_next_step:
+            return super().step(action)
+        if self._plain_substeps is None:
+            self._plain_substeps = self._substeps_are_plain()
+        if not self._plain_substeps:
             return super().step(action)
         self._hooks.before_step(self._physics_proxy, action, self._random_state)
         updater = self._observation_updater

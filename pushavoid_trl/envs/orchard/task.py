@@ -590,7 +590,7 @@ class HarvestTask(composer.Task):
 
     def pregrasp_point(self, physics) -> np.ndarray:
         fruit = physics.data.xpos[self._fruit_body_id].copy()
-        horiz = np.append(fruit[:2] / np.linalg.norm(fruit[:2]), 0.0)
+        horiz = np.append(fruit[:2] / _norm(fruit[:2]), 0.0)
         return fruit - horiz * self.pregrasp_standoff
 
     def phase_target(self, physics) -> np.ndarray:
@@ -641,8 +641,9 @@ class HarvestTask(composer.Task):
         """Ids of the tree's geoms whose bounding spheres come within ``margin`` of the detector's centre."""
         m, d = physics.model, physics.data
         det = d.geom_xpos[self._detector_id]
-        return self._tree_ids[np.linalg.norm(d.geom_xpos[self._tree_ids] - det, axis=1)
-                              < m.geom_rbound[self._tree_ids] + margin]
+        v = d.geom_xpos[self._tree_ids] - det
+        # np.linalg.norm(v, axis=1) as it computes it (sqrt of the row sums of squares), without its Python layer
+        return self._tree_ids[np.sqrt((v * v).sum(1)) < m.geom_rbound[self._tree_ids] + margin]
 
     def _check_entrapment(self, physics, closure: float) -> bool:
         """A branch (flexible or rigid) inside the finger cage (the detector cylinder, ``_size_detector``)."""
