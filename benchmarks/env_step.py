@@ -22,6 +22,7 @@ import inspect
 import os
 import platform
 import pstats
+import statistics
 import subprocess
 import time
 
@@ -88,14 +89,14 @@ class RawPhysics:
         return total / steps
 
 
-def interleaved(envs: dict[str, Stepper], raw: RawPhysics, steps: int, rounds: int) -> dict[str, float]:
-    """Total time per env-step of each env, and of raw physics, over ``rounds`` interleaved rounds."""
-    tot = {k: 0.0 for k in envs} | {"raw": 0.0}
+def interleaved(envs: dict[str, Stepper], raw: RawPhysics, steps: int, rounds: int) -> dict[str, list[float]]:
+    """Time per env-step of each env, and of raw physics, in each of ``rounds`` interleaved rounds."""
+    per_round: dict[str, list[float]] = {k: [] for k in envs} | {"raw": []}
     for _ in range(rounds):
-        tot["raw"] += raw(steps * 2)
+        per_round["raw"].append(raw(steps * 2))
         for k, st in envs.items():
-            tot[k] += st(steps)
-    return {k: v / rounds for k, v in tot.items()}
+            per_round[k].append(st(steps))
+    return per_round
 
 
 def stage_profile(stepper: Stepper, steps: int) -> list[tuple[str, float]]:
@@ -165,11 +166,15 @@ def main() -> None:
     }
     raw = RawPhysics(full_b.base_env.envs)  # the states the batched full pipeline visits
     interleaved(steppers, raw, 3, 1)  # warm-up
-    t = interleaved(steppers, raw, args.steps, args.rounds)
+    per_round = interleaved(steppers, raw, args.steps, args.rounds)
+    t = {k: statistics.fmean(v) for k, v in per_round.items()}
     print(f"raw mj_step x{raw.n_sub} (from the envs' states): {1e3 * t['raw']:.3f} ms per control step")
     for k in steppers:
+        # the machine's load swings within a run (KVM neighbours): each round's own ratio shows by how much
+        ratios = [e / r for e, r in zip(per_round[k], per_round["raw"])]
         print(f"{k:45s} {1e3 * t[k]:8.3f} ms per env-step ({1 / t[k]:6.1f} env-steps/s)  "
-              f"ratio to raw physics {t[k] / t['raw']:5.2f}x")
+              f"ratio to raw physics {t[k] / t['raw']:5.2f}x (rounds: median {statistics.median(ratios):5.2f}x, "
+              f"{min(ratios):5.2f}-{max(ratios):5.2f}x)")
     if not args.no_profile:
         print(f"per-stage profile, full pipeline, {n} envs batched (cProfile, cumulative ms per env-step):")
         print("| stage | ms per env-step |\n|---|---|")

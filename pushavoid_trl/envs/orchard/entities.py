@@ -29,6 +29,16 @@ FRUIT_BITS = dict(contype=16, conaffinity=0)
 HIDDEN_Z = -20.0  # unused tree slots are parked below the floor
 
 
+_PRIMITIVE_STEPS = (PRIMITIVE_DIRECTIONS * STEP).float()  # row i: the Cartesian step of arm primitive i
+
+
+def _write_ctrl(physics, actuator_ids: np.ndarray, value) -> None:
+    """``physics.bind(actuators).ctrl = value`` without the bind: the same write, and the same dirty mark, so that
+    dm_control's lazy forward (and the task's, ``HarvestTask._update_phase``) runs as after a binding write."""
+    physics.data.ctrl[actuator_ids] = value
+    physics.mark_as_dirty()
+
+
 def _f32(value, random_state=None):
     """Observables are float32 like the rest of the pipeline (a corruptor is composer's post-process hook)."""
     return np.asarray(value, dtype=np.float32)
@@ -56,11 +66,10 @@ class Arm(composer.Entity):
         """(q_cmd', q (4,), dx (3,)): the IK step that arm primitive ``primitive`` (0..5) asks for, integrated on
         the commanded configuration ``q_cmd`` (returned re-synchronised when the arm is held back, so that the
         commanded target never runs away from a blocked arm)."""
-        q_meas = physics.bind(self.joints).qpos.copy()
+        q_meas = physics.data.qpos[self.qpos_adr]  # a fancy index: a copy
         if np.max(np.abs(q_meas - q_cmd) * self.RESYNC_WEIGHTS) > self.RESYNC_TOL:
             q_cmd = q_meas
-        dx = (PRIMITIVE_DIRECTIONS[int(primitive)] * STEP).float()
-        return q_cmd, torch.as_tensor(q_cmd, dtype=torch.float32), dx
+        return q_cmd, torch.as_tensor(q_cmd, dtype=torch.float32), _PRIMITIVE_STEPS[int(primitive)]
 
     def execute_primitive(self, physics, kin, primitive: int, q_cmd: np.ndarray,
                           q_solved: torch.Tensor | None = None) -> np.ndarray:
@@ -71,11 +80,14 @@ class Arm(composer.Entity):
             _, q0, dx = self.ik_request(physics, primitive, q_cmd)
             q_solved = kin.ik_step(q0, dx)
         q_cmd = q_solved.double().numpy()
-        physics.bind(self.actuators).ctrl = q_cmd
+        _write_ctrl(physics, self.actuator_ids, q_cmd)
         return q_cmd
 
     def after_compile(self, physics, random_state) -> None:
-        self.tcp_site_id = int(physics.bind(self.tcp_site).element_id)  # its row in data.site_xpos / site_xmat
+        # rows and addresses read or written every control step (a bind costs more than the access)
+        self.tcp_site_id = int(physics.bind(self.tcp_site).element_id)  # in data.site_xpos / site_xmat
+        self.qpos_adr = np.array(physics.bind(self.joints).qposadr)
+        self.actuator_ids = np.array(physics.bind(self.actuators).element_id)
 
     def _build_observables(self):
         return ArmObservables(self)
@@ -155,13 +167,14 @@ class Gripper(composer.Entity):
     def after_compile(self, physics, random_state) -> None:
         # the fingers' qpos addresses: closure() runs twice a control step, and a bind costs more than the read
         self._finger_qposadr = np.array(physics.bind(self.finger_joints).qposadr)
+        self.actuator_ids = np.array(physics.bind(self.actuators).element_id)
 
     def closure(self, physics) -> float:
         q = physics.data.qpos[self._finger_qposadr]
         return float(q.sum() / q.size / self.TRAVEL)  # np.mean's sum and division, without its Python layer
 
     def set_command(self, physics, closed: bool) -> None:
-        physics.bind(self.actuators).ctrl = self.TRAVEL if closed else 0.0
+        _write_ctrl(physics, self.actuator_ids, self.TRAVEL if closed else 0.0)
 
 
 class GripperObservables(composer.Observables):
