@@ -340,7 +340,7 @@ def test_every_entry_point_names_an_unknown_scenario_before_building_anything():
 
 
 def test_the_phase_update_reads_a_forwarded_physics_after_before_steps_ctrl_writes(monkeypatch):
-    """before_step writes ctrl through bindings, which leaves the physics dirty; the task's per-step reads go
+    """before_step's ctrl writes leave the physics dirty, as binding writes do; the task's per-step reads go
     straight to MjData rows, which never trigger dm_control's lazy forward, so the task runs it itself before the
     phase machine (whose stem force reads efc_force), where the first binding read used to trigger it."""
     from pushavoid_trl.envs.orchard.task import HarvestTask
@@ -350,7 +350,8 @@ def test_the_phase_update_reads_a_forwarded_physics_after_before_steps_ctrl_writ
     contacts, render = HarvestTask._update_contacts, HarvestTask._render
     monkeypatch.setattr(HarvestTask, "_update_contacts",
                         lambda self, ph: (dirty_at["contacts"].append(ph.is_dirty), contacts(self, ph))[1])
-    monkeypatch.setattr(HarvestTask, "_render", lambda self, ph: (dirty_at["phase"].append(ph.is_dirty), render(self, ph))[1])
+    monkeypatch.setattr(HarvestTask, "_render",
+                        lambda self, ph: (dirty_at["phase"].append(ph.is_dirty), render(self, ph))[1])
     env.reset()
     dirty_at["contacts"].clear()
     dirty_at["phase"].clear()

@@ -503,10 +503,11 @@ class HarvestTask(composer.Task):
         d = physics.data
         completed = 0
         a = self._action
-        # before_step wrote the actuators' ctrl through bindings, which marks the physics dirty; dm_control runs
-        # mj_forward at the next read of a derived quantity through a binding. This step's reads are direct
-        # (data rows by id), so the forward runs here, where the first such read used to trigger it: _stem_force
-        # reads efc_force, which only a forward brings up to date for this state
+        # before_step's ctrl writes mark the physics dirty (as a binding write does, entities._write_ctrl), and
+        # dm_control runs mj_forward at the next read of a derived quantity through a binding. The task's reads
+        # are direct (data rows by id), so the forward runs here, where the first binding read (the TCP position,
+        # or the camera pose) used to trigger it: _stem_force reads efc_force, which only a forward brings up to
+        # date for this state
         if physics.is_dirty:
             physics.forward()
         self._render(physics)
