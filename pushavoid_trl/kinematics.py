@@ -92,11 +92,16 @@ class ArmKinematics:
         T_cam = cam.copy()
         T_cam[:3, :3] = cam[:3, :3] @ R_cv
         self.T_hand_eye = torch.tensor(T_cam, dtype=dtype)
-        self.damping = damping
+        self._damping = damping
         # built once: pytorch-kinematics turns a (B, 3) tool offset into a new Transform3d on every Jacobian call
         # (~70 us here), and a (1, 4, 4) tool broadcasts over the batch to the same products
         self._tcp_tool = pk_tf.Transform3d(pos=self.T_tcp[:3, 3][None], dtype=dtype)
         self._damping_eye = damping**2 * torch.eye(3, dtype=dtype)
+
+    @property
+    def damping(self) -> float:
+        """The damped least squares' damping, fixed at construction (``_damping_eye`` is built from it)."""
+        return self._damping
 
     # ----------------------------------------------------------------------------------------- poses
     def wrist_pose(self, q: torch.Tensor) -> torch.Tensor:

@@ -30,6 +30,14 @@ def _nest(name: str) -> tuple[str, str]:
     return parts[-2], parts[-1]
 
 
+def _integer_actions(action: torch.Tensor) -> torch.Tensor:
+    """``action`` on the CPU, refused unless it holds integer primitive indices (one env's or a batch's)."""
+    a = action.detach().cpu()
+    if a.is_floating_point() or a.dtype == torch.bool:
+        raise ValueError(f"action must be an integer primitive index in 0..7, got dtype {a.dtype}: {a.tolist()}")
+    return a
+
+
 class OrchardEnv(DMControlWrapper):
     """TorchRL env of one :class:`HarvestTask`. Action: ``Categorical(8)`` primitive index."""
 
@@ -77,9 +85,7 @@ class OrchardEnv(DMControlWrapper):
         return out
 
     def read_action(self, action):
-        a = action.detach().cpu()
-        if a.is_floating_point() or a.dtype == torch.bool:
-            raise ValueError(f"action must be an integer primitive index in 0..7, got dtype {a.dtype}: {a.tolist()}")
+        a = _integer_actions(action)
         if a.numel() != 1:
             raise ValueError(f"action must be one primitive index (shape () or (1,)), got shape {tuple(a.shape)}")
         return a.reshape(()).numpy()
@@ -219,19 +225,16 @@ class BatchedOrchardEnv(EnvBase):
         action = tensordict.get("action")
         if action.shape[: 1] != (self.num_envs,):
             raise ValueError(f"action must have batch shape ({self.num_envs},), got shape {tuple(action.shape)}")
-        # one validation and one conversion for the batch (per-row read_action costs ~5 us an env); the same
-        # errors: an integer index per env
-        a = action.detach().cpu()
-        if a.is_floating_point() or a.dtype == torch.bool:
-            raise ValueError(f"action must be an integer primitive index in 0..7, got dtype {a.dtype}: {a.tolist()}")
+        # one validation and one conversion for the batch (per-row read_action costs ~5 us an env)
+        a = _integer_actions(action)
         if a.numel() != self.num_envs:
             raise ValueError(f"action must be one primitive index per env (batch shape ({self.num_envs},)), "
                              f"got shape {tuple(a.shape)}")
         prims = a.reshape(-1).tolist()
         # one IK call for every env that moves its arm this step
-        arm = [i for i, a in enumerate(prims) if 0 <= int(a) < OPEN]
+        arm = [i for i, p in enumerate(prims) if 0 <= p < OPEN]
         if arm:
-            reqs = [self.envs[i].task.ik_request(self.envs[i].physics, int(prims[i])) for i in arm]
+            reqs = [self.envs[i].task.ik_request(self.envs[i].physics, prims[i]) for i in arm]
             q = self.envs[0].task.kin.ik_step(torch.stack([r[0] for r in reqs]), torch.stack([r[1] for r in reqs]))
             for k, i in enumerate(arm):
                 self.envs[i].task.set_ik_solution(q[k])
