@@ -100,7 +100,7 @@ def test_evaluate_recipe_runs_with_mujoco_gl_unset(tmp_path):
     out = _run_without_gl(f"""
         import runpy, sys
         sys.argv = ["recipes/evaluate.py", "methods=[td3]", "reference=td3", "scenarios=[single_flexible]", "trials=1",
-                    "max_steps=15", "video=true", "run_dir={tmp_path}"]
+                    "max_steps=15", "video=true", "run_dir={tmp_path}", "hydra.run.dir={tmp_path / 'hydra'}"]
         runpy.run_path("recipes/evaluate.py", run_name="__main__")
     """)
     assert out.returncode == 0, out.stderr[-3000:]
