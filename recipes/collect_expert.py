@@ -27,6 +27,9 @@ learner's own clean harvests (filtered BC, or self-imitation, Oh et al. 2018)::
         scene_repeats=4 seed=5000000 episodes=400 scenarios=[single_flexible,multi_flexible,rigid,hybrid] \
         out_dir=data/self/lab400
 
+``direct_place=true`` carries each held fruit under :class:`~pushavoid_trl.modules.direct_place.DirectPlace`
+(straight to the bin, unexplored), so the demos show the learner's own approach and the short place.
+
 Each stored transition carries the configured keys plus ``episode`` and ``seed``. The buffer lives in
 ``out_dir/buffer`` (TorchRL's ``dumps`` layout, refreshed after every stored episode, so an interrupted run keeps
 what it finished); ``out_dir/episodes.csv`` has one row per attempted episode (seed, scenario, harvested, steps).
@@ -91,6 +94,7 @@ from pushavoid_trl.evaluation.runner import episode_queue
 from pushavoid_trl.evaluation.seeding import seed_pipeline
 from pushavoid_trl.modules.dagger import ExpertLabelledPolicy, HandoverPolicy, TriggeredHandoverPolicy, check_handover
 from pushavoid_trl.modules.expert import BatchedExpert, ExpertConfig, PushAndGraspExpert
+from pushavoid_trl.modules.direct_place import DirectPlace
 from pushavoid_trl.modules.exploration import EpisodeSeededSwitch
 from pushavoid_trl.modules.random_policy import RandomPolicy
 from pushavoid_trl.pipeline import REPLAY_EXCLUDED_KEYS
@@ -166,6 +170,12 @@ def check_config(cfg) -> None:
         raise ValueError(f"explore_eps must lie in [0, 1], got {eps!r}")
     if eps and labels != "learner":
         raise ValueError("explore_eps: only a learner that labels itself explores (labels=learner)")
+    direct_place = cfg.get("direct_place", False)
+    if not isinstance(direct_place, bool):
+        raise ValueError(f"direct_place must be true or false, got {direct_place!r}")
+    if direct_place and labels != "learner":
+        raise ValueError("direct_place: only a learner that labels itself places under DirectPlace (labels=learner); "
+                         "the expert's own option is expert={place: direct}")
     repeats = cfg.get("scene_repeats", 1)
     if isinstance(repeats, bool) or not isinstance(repeats, int) or repeats < 1:
         raise ValueError(f"scene_repeats must be a positive int, got {repeats!r}")
@@ -362,8 +372,10 @@ def _batched_episodes(cfg, expert_cfg, pending: list[tuple[int, str, int]]) -> I
         if _self_labelled(cfg):  # the learner drives, exploring with per-episode draws
             env = pushavoid_trl.make_env(scenario, seed=eps[0][2], max_steps=cfg.max_steps, shield=True,
                                          action="preference", num_envs=n, **_env_inputs(cfg))
-            policy = EpisodeSeededSwitch(load_actor(str(cfg.learner), env)[0], float(cfg.explore_eps), n)
-            on_assign = lambda slot, k: policy.reseed(slot, exploration_seed(cfg, eps[k][0]))  # noqa: E731
+            switch = EpisodeSeededSwitch(load_actor(str(cfg.learner), env)[0], float(cfg.explore_eps), n)
+            # direct_place: the held fruit's carry is DirectPlace's, unexplored (its moves are the label to learn)
+            policy = DirectPlace(switch) if cfg.get("direct_place", False) else switch
+            on_assign = lambda slot, k: switch.reseed(slot, exploration_seed(cfg, eps[k][0]))  # noqa: E731
         else:
             env = pushavoid_trl.make_env(scenario, seed=eps[0][2], max_steps=cfg.max_steps, shield=True,
                                          action="preference", num_envs=n, **_env_inputs(cfg))

@@ -162,8 +162,21 @@ def test_low_grasp_wraps_only_the_listed_shielded_methods_and_bad_entries_are_na
             check_config(config(bad))
 
 
-def test_load_policy_puts_the_committed_actor_under_low_grasp():
+def test_direct_place_wraps_only_the_listed_shielded_methods_and_bad_entries_are_named():
+    assert config()["direct_place"] == []  # off by default: the paper's protocol
+    assert not any(s.direct_place for s in make_specs(config("trials=1")))
+    specs = make_specs(config("trials=1", "direct_place=[ae_td3]"))
+    assert {s.method: s.direct_place for s in specs} == {"ae_td3": True, "td3": False, "dqn": False,
+                                                          "rrt_connect": False}
+    for bad, name in [("direct_place=[dqn]", "dqn"), ("direct_place=[expert]", "expert"),
+                      ("direct_place=ae_td3", "direct_place")]:
+        with pytest.raises(ValueError, match=name):
+            check_config(config(bad))
+
+
+def test_load_policy_puts_the_committed_actor_under_low_grasp_and_direct_place():
     from pushavoid_trl.evaluation.methods import load_policy, make_method_env
+    from pushavoid_trl.modules.direct_place import DirectPlace
     from pushavoid_trl.modules.low_grasp import LowGrasp
 
     ckpt = ROOT / "assets" / "checkpoints" / "ae_td3.pt"
@@ -171,6 +184,10 @@ def test_load_policy_puts_the_committed_actor_under_low_grasp():
     try:
         policy = load_policy("ae_td3", env=env, checkpoint=ckpt, low_grasp={"below": 0.01})
         assert isinstance(policy, LowGrasp) and policy.below == 0.01
+        both = load_policy("ae_td3", env=env, checkpoint=ckpt, low_grasp={}, direct_place=True)
+        assert isinstance(both, DirectPlace) and isinstance(both.policy, LowGrasp)
+        with pytest.raises(ValueError, match="direct_place: td3 runs unshielded"):
+            load_policy("td3", env=env, checkpoint=ROOT / "assets" / "checkpoints" / "td3.pt", direct_place=True)
         with pytest.raises(ValueError, match="td3 runs unshielded"):
             load_policy("td3", env=env, checkpoint=ROOT / "assets" / "checkpoints" / "td3.pt", low_grasp={})
     finally:

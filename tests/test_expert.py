@@ -11,11 +11,12 @@ import numpy as np
 import pytest
 import torch
 
-from pushavoid_trl.envs import make_orchard_env
+from pushavoid_trl.envs import make_orchard_env, orchard_base
+from pushavoid_trl.envs.orchard.task import BIN_POS
 from pushavoid_trl.kinematics import CLOSE, OPEN
 from pushavoid_trl.modules.expert import (
-    MOTION_SCALE, BatchedExpert, ExpertConfig, PushAndGraspExpert, approach_frame, finger_push_direction,
-    graded_preference, preference_vector,
+    MOTION_SCALE, PLACE_HEIGHTS, BatchedExpert, ExpertConfig, PushAndGraspExpert, approach_frame,
+    finger_push_direction, graded_preference, preference_vector,
 )
 from pushavoid_trl.modules.pilot import ScriptedPilot
 
@@ -243,3 +244,40 @@ def test_finger_push_falls_back_to_the_push_from_below_between_fingers():
     assert finger_push_direction(_branch(90.0, lat, z)[None], fruit, max_misalignment_deg=30.0) is not None
     # along the approach: no cross-section direction
     assert finger_push_direction(h[None], fruit) is None
+
+
+def _place_plan(expert, record):
+    def check(td):
+        if expert.stage == "place" and expert._place is not None and "plan" not in record:
+            record["plan"] = [p.copy() for p in expert._place]
+            record["h"] = expert._h.copy()
+            record["tcp"] = td["arm", "ee_pos"].double().numpy().reshape(3)
+    return check
+
+
+def test_direct_place_backs_out_then_releases_inside_the_bin_sooner_than_the_reverse_place():
+    env = make_orchard_env("single_flexible", seed=0, render_camera=False)
+    out = {}
+    try:
+        for place in ("reverse", "direct"):
+            expert = PushAndGraspExpert(env, config=ExpertConfig(lookahead=False, place=place))
+            record = {}
+            out[place] = (_episode(env, expert, 0, check=_place_plan(expert, record)), record)
+        half = orchard_base(env).task.bin.half
+    finally:
+        env.close()
+    (rev, _), (direct, plan) = out["reverse"], out["direct"]
+    assert rev["harvested"] and direct["harvested"]
+    assert direct["steps"] < rev["steps"], (direct["steps"], rev["steps"])
+    clear, release = plan["plan"]
+    back = float(np.dot(plan["tcp"] - clear, plan["h"]))
+    assert back >= ExpertConfig().place_back - 1e-9, back  # out of the canopy's front first
+    rel = release - BIN_POS
+    assert (np.abs(rel[:2]) <= half[:2] - ExpertConfig().place_margin + 1e-9).all() and PLACE_HEIGHTS[0] <= rel[2] <= PLACE_HEIGHTS[1]
+
+
+@pytest.mark.parametrize("field,value", [("place", "teleport"), ("place_back", -0.1), ("place_back", float("nan")),
+                                         ("place_margin", "4 cm")])
+def test_a_bad_place_option_is_refused_naming_it(field, value):
+    with pytest.raises(ValueError, match=field):
+        ExpertConfig(**{field: value})

@@ -40,6 +40,15 @@ def test_a_self_labelled_collection_stores_what_the_learner_executed_on_repeated
     assert not torch.equal(a["expert_index"], b["expert_index"])  # ... explored apart (eps 0.5)
 
 
+def test_a_self_labelled_collection_under_direct_place_runs_on_the_batched_pipeline(tmp_path):
+    """DirectPlace finds its keys (proprio, is_init) in the batched pipeline, and the stored label is still what ran."""
+    collect_expert.collect(_cfg(tmp_path, direct_place=True, explore_eps=0.0, scene_repeats=1))
+    rb = collect_expert.make_buffer(tmp_path / "self" / "buffer", 100)
+    rb.loads(tmp_path / "self" / "buffer")
+    td = rb[:]
+    assert torch.equal(td["action"].argmax(-1), td["expert_index"].reshape(-1))
+
+
 @pytest.mark.parametrize("over,match", [
     ({"labels": "teacher"}, "labels must be 'expert' or 'learner'"),
     ({"learner": None}, "labels=learner: .*learner=<actor checkpoint>"),
@@ -48,6 +57,9 @@ def test_a_self_labelled_collection_stores_what_the_learner_executed_on_repeated
     ({"explore_eps": 1.5}, r"explore_eps must lie in \[0, 1\]"),
     ({"scene_repeats": 0}, "scene_repeats must be a positive int"),
     ({"labels": "expert", "learner": None, "explore_eps": 0.0}, "scene_repeats: a scene replays"),
+    ({"labels": "expert", "learner": None, "explore_eps": 0.0, "scene_repeats": 1, "direct_place": True},
+     "direct_place: only a learner"),
+    ({"direct_place": "yes"}, "direct_place must be true or false"),
 ])
 def test_bad_self_imitation_config_is_named(tmp_path, over, match):
     with pytest.raises(ValueError, match=match):

@@ -182,7 +182,7 @@ def load_actor(checkpoint: str | Path, env: EnvBase) -> tuple[TensorDictModuleBa
 
 def load_policy(method: str, *, env: EnvBase, checkpoint: str | Path | None, seed: int = 0,
                 planner: dict[str, Any] | None = None,
-                low_grasp: dict[str, Any] | None = None) -> TensorDictModuleBase:
+                low_grasp: dict[str, Any] | None = None, direct_place: bool = False) -> TensorDictModuleBase:
     """The evaluator's hook (``pushavoid_trl.evaluation.runner.orchard_episode``) for learned methods.
 
     The evaluator runs it under ``ExplorationType.DETERMINISTIC``: the TD3-family actors have no
@@ -190,6 +190,8 @@ def load_policy(method: str, *, env: EnvBase, checkpoint: str | Path | None, see
     a deterministic actor has nothing to seed. ``planner`` is the RRT methods' config block (``RRTConfig`` keys).
     ``low_grasp``: a shielded learned method's actor under ``modules.low_grasp.LowGrasp`` with these keyword
     arguments (the evaluator's ``low_grasp`` option; not the paper's, docs/agents.md "Session 35").
+    ``direct_place``: that actor (under LowGrasp, if also given) under ``modules.direct_place.DirectPlace``, which
+    carries a held fruit straight to the bin (the evaluator's ``direct_place`` option; docs/agents.md "Session 39").
     """
     if method in RRT_METHODS:
         return _rrt_connect_policy(env, seed, method, planner)
@@ -206,10 +208,15 @@ def load_policy(method: str, *, env: EnvBase, checkpoint: str | Path | None, see
     actor, saved = load_actor(checkpoint, env)
     if saved["algo"] != method:
         raise ValueError(f"checkpoint {checkpoint} holds a {saved['algo']!r} actor, not {method!r}")
-    if low_grasp is None:
-        return actor
-    if not METHOD_ENV[method]["shield"]:
-        raise ValueError(f"low_grasp: {method} runs unshielded; LowGrasp reads the shield's action_mask")
-    from pushavoid_trl.modules.low_grasp import LowGrasp
+    if (low_grasp is not None or direct_place) and not METHOD_ENV[method]["shield"]:
+        option = "low_grasp" if low_grasp is not None else "direct_place"
+        raise ValueError(f"{option}: {method} runs unshielded; the scripted wrappers need the shield's action_mask")
+    if low_grasp is not None:
+        from pushavoid_trl.modules.low_grasp import LowGrasp
 
-    return LowGrasp(actor, **low_grasp)
+        actor = LowGrasp(actor, **low_grasp)
+    if direct_place:
+        from pushavoid_trl.modules.direct_place import DirectPlace
+
+        actor = DirectPlace(actor)
+    return actor

@@ -48,6 +48,7 @@ class EpisodeSpec:
     planner: Mapping = field(default_factory=dict)  # RRT methods: the config's ``planner.<method>`` block
     video_fps: float = 10.0
     low_grasp: Mapping | None = None  # a shielded learned method under ``LowGrasp``: its keyword arguments
+    direct_place: bool = False  # a shielded learned method under ``DirectPlace`` (its defaults: the expert's)
 
 
 @dataclass
@@ -119,6 +120,13 @@ def check_config(cfg: Mapping) -> None:
     if bad:
         shielded = [m for m in LEARNED if METHOD_ENV[m]["shield"]]
         raise ValueError(f"low_grasp: {bad} are not shielded learned methods {shielded}")
+    direct_place = cfg.get("direct_place") or []
+    if isinstance(direct_place, str) or not all(isinstance(m, str) for m in direct_place):
+        raise ValueError(f"direct_place={direct_place!r}: expected a list of methods")
+    bad = [m for m in direct_place if m not in LEARNED or not METHOD_ENV[m]["shield"]]
+    if bad:
+        shielded = [m for m in LEARNED if METHOD_ENV[m]["shield"]]
+        raise ValueError(f"direct_place: {bad} are not shielded learned methods {shielded}")
     below = cfg.get("low_grasp_below", LOW_GRASP_BELOW)
     if isinstance(below, bool) or not isinstance(below, (int, float)) or not below >= 0:
         raise ValueError(f"low_grasp_below={below!r}: need a distance >= 0 (m)")
@@ -146,6 +154,7 @@ def make_specs(cfg: Mapping) -> list[EpisodeSpec]:
     filmed = video_methods(cfg)
     low_grasp_methods = tuple(cfg.get("low_grasp") or ())
     low_grasp = {"below": float(cfg.get("low_grasp_below", LOW_GRASP_BELOW))}
+    direct_place = tuple(cfg.get("direct_place") or ())
     specs = []
     for s in cfg["scenarios"]:
         for i in range(int(cfg["trials"])):
@@ -156,7 +165,8 @@ def make_specs(cfg: Mapping) -> list[EpisodeSpec]:
                                          m in filmed and i == 0, dict(cfg.get("episode") or {}),
                                          planner=dict((cfg.get("planner") or {}).get(m) or {}) if m in RRT_METHODS else {},
                                          video_fps=float(cfg.get("video_fps", 10)),
-                                         low_grasp=low_grasp if m in low_grasp_methods else None))
+                                         low_grasp=low_grasp if m in low_grasp_methods else None,
+                                         direct_place=m in direct_place))
     return specs
 
 
@@ -413,10 +423,12 @@ def kept_step(nxt: TensorDictBase) -> TensorDict:
 
 def policy_options(spec: EpisodeSpec) -> dict:
     """What ``load_policy`` takes beside the method, env and checkpoint for ``spec``: an RRT method's planner block,
-    a method's ``LowGrasp`` arguments."""
+    a method's ``LowGrasp`` arguments, whether it places directly (``DirectPlace``)."""
     out = {"planner": dict(spec.planner)} if spec.method in RRT_METHODS else {}
     if spec.low_grasp is not None:
         out["low_grasp"] = dict(spec.low_grasp)
+    if spec.direct_place:
+        out["direct_place"] = True
     return out
 
 
@@ -568,9 +580,10 @@ def orchard_episodes(specs: Sequence[EpisodeSpec], num_envs: int) -> list[Episod
         if not batchable(s):
             raise ValueError(f"orchard_episodes runs learned methods without video; got {s.method!r} "
                              f"(record_video={s.record_video}): use orchard_episode")
-        if (s.method, s.scenario, s.checkpoint, dict(s.options), s.low_grasp) != (
-                s0.method, s0.scenario, s0.checkpoint, dict(s0.options), s0.low_grasp):
-            raise ValueError(f"orchard_episodes wants one method, scenario, checkpoint, options and low_grasp; got "
+        if (s.method, s.scenario, s.checkpoint, dict(s.options), s.low_grasp, s.direct_place) != (
+                s0.method, s0.scenario, s0.checkpoint, dict(s0.options), s0.low_grasp, s0.direct_place):
+            raise ValueError(f"orchard_episodes wants one method, scenario, checkpoint, options, low_grasp and "
+                             f"direct_place; got "
                              f"{(s0.method, s0.scenario)} and {(s.method, s.scenario)}")
     if s0.checkpoint is not None and not Path(s0.checkpoint).is_file():
         raise FileNotFoundError(f"{s0.method}: checkpoint {s0.checkpoint} does not exist")

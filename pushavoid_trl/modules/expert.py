@@ -83,6 +83,11 @@ from pushavoid_trl.modules.pipeline_copy import PipelineCopy, replay_episode, su
 from pushavoid_trl.modules.shield_forecast import ShieldForecast, pipeline_shield
 
 PAPER_PREGRASP_OFFSET = (0.45, 0.4)  # (back along the approach axis, below), paper section 2.4, metres
+PLACES = ("reverse", "direct")  # ExpertConfig.place
+PLACE_HEIGHTS = (0.35, 0.65)  # m over the bin's base: the direct place's release height is the TCP's, clamped to this:
+                              # over the bin's 0.2 m walls, and 15 cm under the release box's 0.8 m top, since the
+                              # held fruit sits up to 3 cm over the TCP and a clone opens a step or two off (at 0.75
+                              # one let go with the fruit at 0.851: docs/expert.md "Session 39")
 
 
 @dataclass
@@ -162,6 +167,19 @@ class ExpertConfig:
                                  # pipeline: a forecast grasp about to become the best runs through that copy instead
                                  # of the blind forecast, and its counts replace the forecast's; where no forecast
                                  # grasps cleanly, the plans rank again through the copy (session 31, 3.95)
+    place: str = "reverse"  # how the held fruit goes to the bin: "reverse" back along the approach, through its pass
+                            # waypoints to where the plan began, then to the drop point over the bin's centre
+                            # (sessions 7-38); "direct" back along the axis by the larger of the lift depth (the
+                            # stem breaks on the pull) and place_back, then straight to the nearest point of the
+                            # bin's release box, place_margin inside it (session 39: about 2 s faster a lab harvest
+                            # on the bare env, with no more entrapment; docs/expert.md "Session 39")
+    place_margin: float = 0.09  # m: the direct place's release point lies this far inside the bin's release box
+                                # (HarvestTask._in_bin: the fruit's centre over the bin's 0.28 m footprint, under
+                                # 0.8 m); at 0.04 a clone that opened a step early, with the fruit held 2 cm off the
+                                # TCP, dropped it outside the bin (docs/expert.md "Session 39")
+    place_back: float = 0.2  # m: the direct place backs the fruit off along the approach axis by at least this, out of
+                             # the canopy's front before it turns to the bin (0.095 trapped branches on the carry in
+                             # multi_flexible: docs/expert.md "Session 39")
     replan_on_cage: bool = False  # with lookahead: the first time a branch is in the finger cage, rehearse carrying on
                                   # against every variant planned afresh from there (replay_history), keep the better
                                   # (carrying on wins a tie); not in the paper
@@ -175,6 +193,14 @@ class ExpertConfig:
             raise ValueError(f"lookahead_steps must be a positive int, got {self.lookahead_steps!r}")
         if not isinstance(self.place_steps, int) or isinstance(self.place_steps, bool) or self.place_steps < 0:
             raise ValueError(f"place_steps must be an int >= 0, got {self.place_steps!r}")
+        if self.place not in PLACES:
+            raise ValueError(f"place must be one of {PLACES}, got {self.place!r}")
+        if isinstance(self.place_margin, bool) or not isinstance(self.place_margin, (int, float)) \
+                or not math.isfinite(self.place_margin) or self.place_margin < 0:
+            raise ValueError(f"place_margin must be a finite distance >= 0 (m), got {self.place_margin!r}")
+        if isinstance(self.place_back, bool) or not isinstance(self.place_back, (int, float)) \
+                or not math.isfinite(self.place_back) or self.place_back < 0:
+            raise ValueError(f"place_back must be a finite distance >= 0 (m), got {self.place_back!r}")
         if not isinstance(self.lookahead_enough, int) or isinstance(self.lookahead_enough, bool) \
                 or self.lookahead_enough < 0:
             raise ValueError(f"lookahead_enough must be an int >= 0, got {self.lookahead_enough!r}")
@@ -322,6 +348,21 @@ def finger_push_direction(directions: np.ndarray, fruit: np.ndarray,
 def preference_vector(index: torch.Tensor, n: int = 8) -> torch.Tensor:
     """+1 for the chosen primitive, -1 elsewhere (shape (..., n), float32)."""
     return torch.nn.functional.one_hot(index.long(), n).float() * 2.0 - 1.0
+
+
+def release_point(p: np.ndarray, bin_half: np.ndarray, margin: float) -> np.ndarray:
+    """The point of the bin's release box nearest ``p``, ``margin`` inside its footprint (the centre at most), at
+    ``p``'s height clamped to PLACE_HEIGHTS: where a direct place opens the gripper (the expert's, and
+    ``direct_place.DirectPlace``'s)."""
+    half = np.maximum(np.asarray(bin_half, dtype=np.float64)[:2] - margin, 0.0)
+    xy = np.clip(p[:2], BIN_POS[:2] - half, BIN_POS[:2] + half)
+    return np.array([xy[0], xy[1], BIN_POS[2] + float(np.clip(p[2] - BIN_POS[2], *PLACE_HEIGHTS))])
+
+
+def greedy_primitive(error: np.ndarray) -> int:
+    """The Cartesian primitive along ``error``'s largest axis (+x, -x, +y, -y, +z, -z are 0-5)."""
+    axis = int(np.argmax(np.abs(error)))
+    return axis * 2 + int(error[axis] < 0)
 
 
 MOTION_SCALE = 0.8  # graded motion preferences lie in [-0.8, 0.8]: below the chosen primitive's +1
@@ -923,8 +964,7 @@ class PushAndGraspExpert(TensorDictModuleBase):
     def _greedy(self, error: np.ndarray) -> int:
         """The primitive along the largest error axis; remembers the error for the preference ranking."""
         self._last_err = np.asarray(error, dtype=np.float64).copy()
-        axis = int(np.argmax(np.abs(error)))
-        return axis * 2 + int(error[axis] < 0)
+        return greedy_primitive(self._last_err)
 
     def _gripper_to(self, want: str | None, closure: float) -> int | None:
         """The gripper command still needed for ``want``; None when there (or when the fingers are blocked,
@@ -978,10 +1018,15 @@ class PushAndGraspExpert(TensorDictModuleBase):
         h = self._h
         if phase == PLACING:
             if self._place is None:
-                # pull the fruit back along the approach axis (the stem breaks), then fly to the drop point
-                drop = np.array([BIN_POS[0], BIN_POS[1], BIN_POS[2] + 0.6])
-                # reverse of the approach: back along the axis, then through the pass waypoints
-                self._place = [tcp - h * self.plan_info["candidate"]["d_rise"]] + list(self._retreat[1:]) + [drop]
+                # pull the fruit back along the approach axis (the stem breaks), then fly to the bin
+                back = tcp - h * self.plan_info["candidate"]["d_rise"]
+                if cfg.place == "direct":
+                    clear = tcp - h * max(self.plan_info["candidate"]["d_rise"], cfg.place_back)
+                    self._place = [clear, release_point(clear, self._task.bin.half, cfg.place_margin)]
+                else:
+                    # reverse of the approach: back along the axis, through the pass waypoints, to the drop point
+                    drop = np.array([BIN_POS[0], BIN_POS[1], BIN_POS[2] + 0.6])
+                    self._place = [back] + list(self._retreat[1:]) + [drop]
             while self._place:
                 err = self._place[0] - tcp
                 if np.abs(err).max() <= cfg.tol:

@@ -45,6 +45,8 @@ labels: expert                    # learner (with learner=): the learner drives,
                                   # vector is the stored label (self-imitation demos: BC on the learner's own harvests)
 explore_eps: 0.0                  # labels=learner: share of steps whose top preference moves to a random other Cartesian
                                   # move (never open/close: EpisodeSeededSwitch, seeded per episode from seed)
+direct_place: false               # labels=learner: the held fruit goes straight to the bin under DirectPlace
+                                  # (modules/direct_place.py; its moves are the stored labels, never explored)
 scene_repeats: 1                  # episode i plays scene seed + i // scene_repeats (labels=learner: K explored rollouts
                                   # of each scene)
 expert_share: 1.0                 # DAgger's beta: share of steps that execute the expert's action (learner only)

@@ -17,6 +17,10 @@ low_grasp: []                                  # shielded learned methods (those
                                                # (modules/low_grasp.py; not in the paper, so off: [] is its
                                                # protocol; [ae_td3] measured in docs/agents.md "Session 36")
 low_grasp_below: 0.005                         # m under the fruit's centre to close at
+direct_place: []                               # shielded learned methods whose held fruit is carried straight to the
+                                               # bin: back 0.2 m toward the arm's base, then the bin's release point,
+                                               # then open (modules/direct_place.py, the expert's place="direct"; not
+                                               # in the paper, so off; measured in docs/agents.md "Session 39")
 video: true                                    # film trial 0 of each scenario: true (every method), false, or [methods]
 video_fps: 10
 checkpoints_dir: assets/checkpoints            # <dir>/<method>.pt for the learned methods

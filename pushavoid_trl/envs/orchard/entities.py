@@ -428,10 +428,13 @@ class Fruit(composer.Entity):
         return self._mjcf_root
 
 
+BIN_HALF = (0.14, 0.14, 0.1)  # m: the bin's half extents (x, y, wall height)
+
+
 class Bin(composer.Entity):
     """An open box that fruit is released into."""
 
-    def _build(self, name: str = "bin", half: tuple[float, float, float] = (0.14, 0.14, 0.1)):
+    def _build(self, name: str = "bin", half: tuple[float, float, float] = BIN_HALF):
         root = mjcf.RootElement(model=name)
         hx, hy, hz = half
         t = 0.01
