@@ -18,6 +18,9 @@
 #   4. AE-TD3's shipped actor chosen on 80 validation trials between its starting actor and keep_best's (below);
 #   4b. its self-imitation round (SELF=1, the default): that actor drives 800 explored lab episodes and is
 #      fine-tuned on its own clean harvests; the result ships if it makes more clean harvests on 160 validation trials;
+#   4c. its direct-place round (DIRECT=1, the default; session 39): the picked actor drives 320 explored lab
+#      episodes (2 rollouts of 160 scenes) with its held fruit carried by DirectPlace, and is fine-tuned (10000 BC
+#      steps at 3e-4) on its clean harvests, so it learns the short place; it ships by the same rule, on seed=7|8;
 #   5. the actors copied to assets/checkpoints/ and their table and training curves written.
 # Every run batches its 8 envs in one process (collector.envs_per_worker=8) with one torch thread.
 set -euo pipefail
@@ -123,30 +126,47 @@ fi
 # on the 80 of seed 1 alone, session 21's pick was luck, docs/agents.md "Session 22").
 SELF=${SELF:-1}
 clean_harvests() { $PY -c "import csv, sys; print(sum(r['harvested'] == 'True' and r['harmful_collision'] == 'False' for f in sys.argv[1:] for r in csv.DictReader(open(f))))" "$@"; }
-validate() {  # validate NAME ACTOR: 2 x 80 validation trials, redone once the actor file is newer than their records
-  local seed
-  for seed in 1 2; do
-    [ "$RUNS/validation_seed$seed/$1/records.csv" -nt "$2" ] || $PY recipes/evaluate.py methods=[ae_td3] reference=ae_td3 \
-      seed=$seed trials=20 video=false workers=2 checkpoints.ae_td3="$2" run_dir="$RUNS/validation_seed$seed/$1" \
-      > "$RUNS/validation_seed${seed}_$1.log" 2>&1
+validate() {  # validate NAME ACTOR SEED...: 80 validation trials a seed, redone once the actor file is newer than their records
+  local name=$1 actor=$2 seed; shift 2
+  for seed in "$@"; do
+    [ "$RUNS/validation_seed$seed/$name/records.csv" -nt "$actor" ] || $PY recipes/evaluate.py methods=[ae_td3] \
+      reference=ae_td3 seed=$seed trials=20 video=false workers=2 checkpoints.ae_td3="$actor" \
+      run_dir="$RUNS/validation_seed$seed/$name" > "$RUNS/validation_seed${seed}_$name.log" 2>&1
   done
 }
-if [[ "$SELF" = 1 && " $ONLY " == *" ae_td3 "* && -f "$ae_pick" ]]; then
-  self=(learner="$ae_pick" labels=learner explore_eps=0.05 scene_repeats=4 seed=5000000 max_transitions=120000)
-  collect data/self/lab_0 0 400 "$lab" "${self[@]}" & collect data/self/lab_1 400 800 "$lab" "${self[@]}" &
+self_round() {  # self_round NAME EPISODES STEPS LR "SEEDS" [collect overrides...]: the picked actor's explored lab
+                # rollouts in two shards side by side, merged into data/self/NAME; BC fine-tunes it (STEPS at LR) on
+                # their clean harvests (algo=ae_td3 with no frames: its BC pre-training alone, = algo=bc's bit for
+                # bit); the result becomes the pick if it makes more clean harvests on the trials of SEEDS
+  local name=$1 n=$2 steps=$3 lr=$4 seeds=$5 half=$(($2 / 2)) seed; shift 5
+  local self=(learner="$ae_pick" labels=learner explore_eps=0.05 max_transitions=120000 "$@")
+  collect data/self/${name}_0 0 $half "$lab" "${self[@]}" & collect data/self/${name}_1 $half $n "$lab" "${self[@]}" &
   wait
-  [ -f data/self/lab800/episodes.csv ] || $PY recipes/collect_expert.py "+merge=[data/self/lab_0,data/self/lab_1]" \
-    out_dir=data/self/lab800 max_transitions=220000
-  # algo=ae_td3 with no frames: its BC pre-training alone (= algo=bc's, bit for bit) from the picked actor
-  [ -f "$RUNS/ae_td3_self/actor.pt" ] || $PY -m recipes.train algo=ae_td3 train.total_frames=0 preset=cpu scenario=$SCENARIO seed=0 num_threads=1 \
-    progress=false algo.bc.expert_path=data/self/lab800 algo.bc.collect_episodes=0 algo.bc.clean_demos_only=true \
-    algo.bc.init_actor="$ae_pick" algo.bc.pretrain_steps=3000 algo.bc.pretrain_lr=1e-4 run_dir="$RUNS/ae_td3_self" \
-    > "$RUNS/ae_td3_self.log" 2>&1
-  validate ae_td3_pick "$ae_pick"
-  validate ae_td3_self "$RUNS/ae_td3_self/actor.pt"
-  if [ "$(clean_harvests "$RUNS"/validation_seed{1,2}/ae_td3_self/records.csv)" -gt \
-       "$(clean_harvests "$RUNS"/validation_seed{1,2}/ae_td3_pick/records.csv)" ]; then
-    ae_pick="$RUNS/ae_td3_self/actor.pt"
+  [ -f data/self/$name/episodes.csv ] || $PY recipes/collect_expert.py "+merge=[data/self/${name}_0,data/self/${name}_1]" \
+    out_dir=data/self/$name max_transitions=220000
+  [ -f "$RUNS/ae_td3_$name/actor.pt" ] || $PY -m recipes.train algo=ae_td3 train.total_frames=0 preset=cpu scenario=$SCENARIO seed=0 num_threads=1 \
+    progress=false algo.bc.expert_path=data/self/$name algo.bc.collect_episodes=0 algo.bc.clean_demos_only=true \
+    algo.bc.init_actor="$ae_pick" algo.bc.pretrain_steps=$steps algo.bc.pretrain_lr=$lr run_dir="$RUNS/ae_td3_$name" \
+    > "$RUNS/ae_td3_$name.log" 2>&1
+  validate ae_td3_pick "$ae_pick" $seeds
+  validate ae_td3_$name "$RUNS/ae_td3_$name/actor.pt" $seeds
+  local files_new=() files_pick=()
+  for seed in $seeds; do
+    files_new+=("$RUNS/validation_seed$seed/ae_td3_$name/records.csv")
+    files_pick+=("$RUNS/validation_seed$seed/ae_td3_pick/records.csv")
+  done
+  if [ "$(clean_harvests "${files_new[@]}")" -gt "$(clean_harvests "${files_pick[@]}")" ]; then
+    ae_pick="$RUNS/ae_td3_$name/actor.pt"
+  fi
+}
+if [[ " $ONLY " == *" ae_td3 "* && -f "$ae_pick" ]]; then
+  # 4b. session 21's round: 4 explored rollouts of each of 200 lab scenes, judged on seed=1|2
+  if [ "$SELF" = 1 ]; then self_round lab800 800 3000 1e-4 "1 2" scene_repeats=4 seed=5000000; fi
+  # 4c. session 39's direct-place round: 2 rollouts of each of 160 new scenes, the held fruit carried by
+  # DirectPlace, so the demos show the actor's own approach and the short place; judged on seed=7|8
+  DIRECT=${DIRECT:-1}
+  if [ "$DIRECT" = 1 ]; then
+    self_round dp_lab320 320 10000 3e-4 "7 8" scene_repeats=2 seed=9500000 direct_place=true
   fi
 fi
 

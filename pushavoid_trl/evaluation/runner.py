@@ -113,20 +113,14 @@ def check_config(cfg: Mapping) -> None:
     n = cfg.get("envs_per_worker", 1)
     if isinstance(n, bool) or not isinstance(n, int) or n < 1:
         raise ValueError(f"envs_per_worker={n!r}: need a positive int (1 = one env per episode)")
-    low_grasp = cfg.get("low_grasp") or []
-    if isinstance(low_grasp, str) or not all(isinstance(m, str) for m in low_grasp):
-        raise ValueError(f"low_grasp={low_grasp!r}: expected a list of methods")
-    bad = [m for m in low_grasp if m not in LEARNED or not METHOD_ENV[m]["shield"]]
-    if bad:
-        shielded = [m for m in LEARNED if METHOD_ENV[m]["shield"]]
-        raise ValueError(f"low_grasp: {bad} are not shielded learned methods {shielded}")
-    direct_place = cfg.get("direct_place") or []
-    if isinstance(direct_place, str) or not all(isinstance(m, str) for m in direct_place):
-        raise ValueError(f"direct_place={direct_place!r}: expected a list of methods")
-    bad = [m for m in direct_place if m not in LEARNED or not METHOD_ENV[m]["shield"]]
-    if bad:
-        shielded = [m for m in LEARNED if METHOD_ENV[m]["shield"]]
-        raise ValueError(f"direct_place: {bad} are not shielded learned methods {shielded}")
+    for wrapper in ("low_grasp", "direct_place"):  # the scripted wrappers read the shield's mask
+        listed = cfg.get(wrapper) or []
+        if isinstance(listed, str) or not all(isinstance(m, str) for m in listed):
+            raise ValueError(f"{wrapper}={listed!r}: expected a list of methods")
+        bad = [m for m in listed if m not in LEARNED or not METHOD_ENV[m]["shield"]]
+        if bad:
+            shielded = [m for m in LEARNED if METHOD_ENV[m]["shield"]]
+            raise ValueError(f"{wrapper}: {bad} are not shielded learned methods {shielded}")
     below = cfg.get("low_grasp_below", LOW_GRASP_BELOW)
     if isinstance(below, bool) or not isinstance(below, (int, float)) or not below >= 0:
         raise ValueError(f"low_grasp_below={below!r}: need a distance >= 0 (m)")
