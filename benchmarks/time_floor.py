@@ -24,13 +24,12 @@ import statistics
 
 import numpy as np
 
-from pushavoid_trl.envs.orchard.task import BIN_POS
+from pushavoid_trl.envs.orchard.task import BIN_POS, RELEASE_TOP
 from pushavoid_trl.envs.torchrl_env import make_orchard_env
 from pushavoid_trl.evaluation.runner import paired_seed
 from pushavoid_trl.kinematics import STEP
 
 LAB = ("single_flexible", "multi_flexible", "rigid", "hybrid")
-BIN_TOP = 0.8  # m over the bin's base: HarvestTask._in_bin's release box
 
 
 def box_l1(p: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> float:
@@ -39,8 +38,10 @@ def box_l1(p: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> float:
 
 
 def floor_steps(env, seed: int) -> dict:
-    """The step floor of one scene (module docstring)."""
-    env.set_seed(seed)
+    """The step floor of one scene (module docstring): the scene the evaluator plays for ``seed``. ``seed_scene``
+    then one reset draws it, as an env built with the seed does; ``set_seed`` resets at once, so a reset after it
+    would draw the next scene."""
+    env.seed_scene(seed)
     env.reset()
     task, physics = env.task, env.physics
     tcp = physics.data.site_xpos[task.arm.tcp_site_id].copy()
@@ -49,7 +50,7 @@ def floor_steps(env, seed: int) -> dict:
     reach = max(0, math.ceil((float(np.abs(fruit - tcp).sum()) - radius * math.sqrt(3.0)) / STEP - 1e-9))
     half = task.bin.half
     lo = np.array([BIN_POS[0] - half[0], BIN_POS[1] - half[1], BIN_POS[2]])
-    hi = np.array([BIN_POS[0] + half[0], BIN_POS[1] + half[1], BIN_POS[2] + BIN_TOP])
+    hi = np.array([BIN_POS[0] + half[0], BIN_POS[1] + half[1], BIN_POS[2] + RELEASE_TOP])
     carry = math.ceil(box_l1(fruit, lo, hi) / STEP - 1e-9)
     detach = 1 + math.ceil(task.stem_break_distance / STEP - 1e-9)
     steps = reach + detach + carry + 1

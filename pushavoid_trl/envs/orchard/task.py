@@ -28,6 +28,7 @@ from pushavoid_trl.kinematics import CLOSE, OPEN, ArmKinematics
 OBSERVATION, APPROACH, GRASPING, PLACING = range(4)
 PHASES = ("observation", "approach", "grasping", "placing")
 BIN_POS = np.array([0.35, -0.55, 0.0])
+RELEASE_TOP = 0.8  # m over the bin's base: a fruit released under this, over the bin's footprint, is binned (_in_bin)
 
 
 CLOSED_SEVERITIES = ("at_close", "while_closed")  # HarvestTask(closed_severity=...): see there
@@ -603,7 +604,7 @@ class HarvestTask(composer.Task):
 
     def _in_bin(self, p: np.ndarray) -> bool:
         rel = p - BIN_POS
-        return bool(abs(rel[0]) < self.bin.half[0] and abs(rel[1]) < self.bin.half[1] and 0.0 < rel[2] < 0.8)
+        return bool(abs(rel[0]) < self.bin.half[0] and abs(rel[1]) < self.bin.half[1] and 0.0 < rel[2] < RELEASE_TOP)
 
     def _geoms_on_fruit(self, physics) -> np.ndarray:
         """Ids of the geoms in contact with the fruit now."""
