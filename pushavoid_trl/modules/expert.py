@@ -195,12 +195,10 @@ class ExpertConfig:
             raise ValueError(f"place_steps must be an int >= 0, got {self.place_steps!r}")
         if self.place not in PLACES:
             raise ValueError(f"place must be one of {PLACES}, got {self.place!r}")
-        if isinstance(self.place_margin, bool) or not isinstance(self.place_margin, (int, float)) \
-                or not math.isfinite(self.place_margin) or self.place_margin < 0:
-            raise ValueError(f"place_margin must be a finite distance >= 0 (m), got {self.place_margin!r}")
-        if isinstance(self.place_back, bool) or not isinstance(self.place_back, (int, float)) \
-                or not math.isfinite(self.place_back) or self.place_back < 0:
-            raise ValueError(f"place_back must be a finite distance >= 0 (m), got {self.place_back!r}")
+        for name in ("place_margin", "place_back"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
+                raise ValueError(f"{name} must be a finite distance >= 0 (m), got {v!r}")
         if not isinstance(self.lookahead_enough, int) or isinstance(self.lookahead_enough, bool) \
                 or self.lookahead_enough < 0:
             raise ValueError(f"lookahead_enough must be an int >= 0, got {self.lookahead_enough!r}")
@@ -1019,14 +1017,14 @@ class PushAndGraspExpert(TensorDictModuleBase):
         if phase == PLACING:
             if self._place is None:
                 # pull the fruit back along the approach axis (the stem breaks), then fly to the bin
-                back = tcp - h * self.plan_info["candidate"]["d_rise"]
+                d_rise = self.plan_info["candidate"]["d_rise"]
                 if cfg.place == "direct":
-                    clear = tcp - h * max(self.plan_info["candidate"]["d_rise"], cfg.place_back)
+                    clear = tcp - h * max(d_rise, cfg.place_back)
                     self._place = [clear, release_point(clear, self._task.bin.half, cfg.place_margin)]
                 else:
                     # reverse of the approach: back along the axis, through the pass waypoints, to the drop point
                     drop = np.array([BIN_POS[0], BIN_POS[1], BIN_POS[2] + 0.6])
-                    self._place = [back] + list(self._retreat[1:]) + [drop]
+                    self._place = [tcp - h * d_rise] + list(self._retreat[1:]) + [drop]
             while self._place:
                 err = self._place[0] - tcp
                 if np.abs(err).max() <= cfg.tol:
