@@ -10,6 +10,9 @@ It reads an evaluation's ``records.csv``, reruns each non-harvested trial of ``-
 a count per kind. An evaluation that ran batched (``envs_per_worker > 1``) rounds the batched actor's and map's
 float ops differently, which can flip a near-tie, so a rerun can end differently from its record; such rows say so.
 
+``--loop-break R`` reruns each failed trial with the actor under ``modules.loop_break.LoopBreak(revisits=R)`` (the
+evaluator's ``loop_break``), so a row then says whether the loop break harvests it.
+
 ``--by-grasp-height`` instead tabulates every trial of the records by the grasp offset that the expert plans for
 its scene (``plan_info["candidate"]["e_final"]``, on the bare env: no episode is run), harvested or not.
 
@@ -38,6 +41,7 @@ from pushavoid_trl.evaluation.methods import checkpoint_env_options, load_policy
 from pushavoid_trl.evaluation.seeding import seed_pipeline
 from pushavoid_trl.kinematics import PRIMITIVE_NAMES
 from pushavoid_trl.modules.expert import ExpertConfig, PushAndGraspExpert, approach_frame
+from pushavoid_trl.modules.loop_break import LoopBreak
 
 OPPOSITE = {frozenset(p) for p in (("+x", "-x"), ("+y", "-y"), ("+z", "-z"), ("open", "close"))}
 TAIL = 200  # the steps whose primitives are classified
@@ -76,16 +80,22 @@ def rerun_steps(method: str, scenario: str, seed: int, checkpoint: str, max_step
         env.close()
 
 
-def trace(method: str, scenario: str, seed: int, checkpoint: str, max_steps: int) -> dict:
-    """One episode, one env: the final TCP in the approach frame (cm), the phase, the tail's primitives."""
+def trace(method: str, scenario: str, seed: int, checkpoint: str, max_steps: int, loop_break: int | None = None) -> dict:
+    """One episode, one env: the final TCP in the approach frame (cm), the phase, the tail's primitives; with
+    ``loop_break`` (its ``revisits``) the actor runs under ``LoopBreak``."""
+    make_policy = None
+    if loop_break is not None:
+        def make_policy(env):
+            return LoopBreak(load_policy(method, env=env, checkpoint=checkpoint, seed=seed), revisits=loop_break)
     executed = []
-    for _, nxt in rerun_steps(method, scenario, seed, checkpoint, max_steps):
+    for _, nxt in rerun_steps(method, scenario, seed, checkpoint, max_steps, make_policy=make_policy):
         executed.append(PRIMITIVE_NAMES[int(nxt["shield", "action_index"].reshape(()))])
     tcp = nxt["arm", "ee_pos"].reshape(3).double().numpy()
     fruit = nxt["info", "fruit_pos"].reshape(3).double().numpy()
     h, lat, _ = approach_frame(fruit)
     rel = (tcp - fruit) * 100.0
     return {"steps": len(executed), "harvested": bool(nxt["info", "harvested"].reshape(())),
+            "harmful": bool(nxt["info", "episode_collision"].reshape(())),
             "phase": PHASES[int(nxt["task", "phase"].reshape(()))], "along": float(rel @ h),
             "lateral": float(rel @ lat), "dz": float(rel[2]), "dist": float(np.linalg.norm(rel)),
             "kind": cycle_kind(executed[-TAIL:]), "top": Counter(executed[-TAIL:]).most_common(2)}
@@ -137,6 +147,8 @@ def main() -> None:
     p.add_argument("--method", default="bc")
     p.add_argument("--checkpoint", default=None, help="default: assets/checkpoints/<method>.pt")
     p.add_argument("--max-steps", type=int, default=600)
+    p.add_argument("--loop-break", type=int, default=None, metavar="R",
+                   help="rerun the failures under LoopBreak(revisits=R)")
     p.add_argument("--by-grasp-height", action="store_true", help="tabulate all trials by the expert's planned grasp offset")
     a = p.parse_args()
     torch.set_num_threads(1)
@@ -156,8 +168,9 @@ def main() -> None:
     print("|---|---|---|---|---|---|---|---|")
     kinds: Counter = Counter()
     for r in rows:
-        t = trace(a.method, r["scenario"], int(r["seed"]), ckpt, a.max_steps)
-        kind = t["kind"] if not t["harvested"] else "harvested when rerun unbatched"
+        t = trace(a.method, r["scenario"], int(r["seed"]), ckpt, a.max_steps, a.loop_break)
+        rerun = "rerun unbatched" if a.loop_break is None else f"rerun under LoopBreak({a.loop_break})"
+        kind = t["kind"] if not t["harvested"] else f"harvested when {rerun}" + (", harmful" if t["harmful"] else "")
         kinds[(t["phase"], kind)] += 1
         top = ", ".join(f"{n} {c}" for n, c in t["top"])
         print(f"| {r['scenario']} | {r['seed']} | {t['steps']} | {t['phase']} | {t['along']:.1f} / {t['lateral']:.1f} / "

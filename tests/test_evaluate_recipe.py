@@ -174,9 +174,22 @@ def test_direct_place_wraps_only_the_listed_shielded_methods_and_bad_entries_are
             check_config(config(bad))
 
 
-def test_load_policy_puts_the_committed_actor_under_low_grasp_and_direct_place():
+def test_loop_break_wraps_only_the_listed_shielded_methods_and_bad_entries_are_named():
+    assert config()["loop_break"] == []  # off by default: the paper's protocol
+    assert not any(s.loop_break for s in make_specs(config("trials=1")))
+    specs = make_specs(config("trials=1", "loop_break=[ae_td3]", "loop_break_revisits=4"))
+    assert {s.method: s.loop_break for s in specs} == {"ae_td3": {"revisits": 4}, "td3": None, "dqn": None,
+                                                        "rrt_connect": None}
+    for bad, name in [("loop_break=[dqn]", "dqn"), ("loop_break=[rrt_connect]", "rrt_connect"),
+                      ("loop_break=ae_td3", "loop_break"), ("loop_break_revisits=0", "loop_break_revisits")]:
+        with pytest.raises(ValueError, match=name):
+            check_config(config(bad))
+
+
+def test_load_policy_puts_the_committed_actor_under_low_grasp_direct_place_and_loop_break():
     from pushavoid_trl.evaluation.methods import load_policy, make_method_env
     from pushavoid_trl.modules.direct_place import DirectPlace
+    from pushavoid_trl.modules.loop_break import LoopBreak
     from pushavoid_trl.modules.low_grasp import LowGrasp
 
     ckpt = ROOT / "assets" / "checkpoints" / "ae_td3.pt"
@@ -186,6 +199,11 @@ def test_load_policy_puts_the_committed_actor_under_low_grasp_and_direct_place()
         assert isinstance(policy, LowGrasp) and policy.below == 0.01
         both = load_policy("ae_td3", env=env, checkpoint=ckpt, low_grasp={}, direct_place=True)
         assert isinstance(both, DirectPlace) and isinstance(both.policy, LowGrasp)
+        inner = load_policy("ae_td3", env=env, checkpoint=ckpt, direct_place=True, loop_break={"revisits": 3})
+        assert isinstance(inner, DirectPlace) and isinstance(inner.policy, LoopBreak)  # the actor's own choices
+        assert inner.policy.revisits == 3
+        with pytest.raises(ValueError, match="loop_break: td3 runs unshielded"):
+            load_policy("td3", env=env, checkpoint=ROOT / "assets" / "checkpoints" / "td3.pt", loop_break={})
         with pytest.raises(ValueError, match="direct_place: td3 runs unshielded"):
             load_policy("td3", env=env, checkpoint=ROOT / "assets" / "checkpoints" / "td3.pt", direct_place=True)
         with pytest.raises(ValueError, match="td3 runs unshielded"):

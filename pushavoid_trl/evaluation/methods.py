@@ -182,7 +182,8 @@ def load_actor(checkpoint: str | Path, env: EnvBase) -> tuple[TensorDictModuleBa
 
 def load_policy(method: str, *, env: EnvBase, checkpoint: str | Path | None, seed: int = 0,
                 planner: dict[str, Any] | None = None,
-                low_grasp: dict[str, Any] | None = None, direct_place: bool = False) -> TensorDictModuleBase:
+                low_grasp: dict[str, Any] | None = None, direct_place: bool = False,
+                loop_break: dict[str, Any] | None = None) -> TensorDictModuleBase:
     """The evaluator's hook (``pushavoid_trl.evaluation.runner.orchard_episode``) for learned methods.
 
     The evaluator runs it under ``ExplorationType.DETERMINISTIC``: the TD3-family actors have no
@@ -192,6 +193,9 @@ def load_policy(method: str, *, env: EnvBase, checkpoint: str | Path | None, see
     arguments (the evaluator's ``low_grasp`` option; not the paper's, docs/agents.md "Session 35").
     ``direct_place``: that actor (under LowGrasp, if also given) under ``modules.direct_place.DirectPlace``, which
     carries a held fruit straight to the bin (the evaluator's ``direct_place`` option; docs/agents.md "Session 39").
+    ``loop_break``: the actor itself under ``modules.loop_break.LoopBreak`` with these keyword arguments (inside
+    the other two), which runs an untried primitive where the actor comes back to a state again (the evaluator's
+    ``loop_break`` option; docs/agents.md "Session 40").
     """
     if method in RRT_METHODS:
         return _rrt_connect_policy(env, seed, method, planner)
@@ -208,9 +212,14 @@ def load_policy(method: str, *, env: EnvBase, checkpoint: str | Path | None, see
     actor, saved = load_actor(checkpoint, env)
     if saved["algo"] != method:
         raise ValueError(f"checkpoint {checkpoint} holds a {saved['algo']!r} actor, not {method!r}")
-    if (low_grasp is not None or direct_place) and not METHOD_ENV[method]["shield"]:
-        option = "low_grasp" if low_grasp is not None else "direct_place"
+    wrappers = {"loop_break": loop_break is not None, "low_grasp": low_grasp is not None, "direct_place": direct_place}
+    if any(wrappers.values()) and not METHOD_ENV[method]["shield"]:
+        option = next(k for k, on in wrappers.items() if on)
         raise ValueError(f"{option}: {method} runs unshielded; the scripted wrappers need the shield's action_mask")
+    if loop_break is not None:
+        from pushavoid_trl.modules.loop_break import LoopBreak
+
+        actor = LoopBreak(actor, **loop_break)
     if low_grasp is not None:
         from pushavoid_trl.modules.low_grasp import LowGrasp
 

@@ -49,6 +49,7 @@ class EpisodeSpec:
     video_fps: float = 10.0
     low_grasp: Mapping | None = None  # a shielded learned method under ``LowGrasp``: its keyword arguments
     direct_place: bool = False  # a shielded learned method under ``DirectPlace`` (its defaults: the expert's)
+    loop_break: Mapping | None = None  # a shielded learned method under ``LoopBreak``: its keyword arguments
 
 
 @dataclass
@@ -113,7 +114,7 @@ def check_config(cfg: Mapping) -> None:
     n = cfg.get("envs_per_worker", 1)
     if isinstance(n, bool) or not isinstance(n, int) or n < 1:
         raise ValueError(f"envs_per_worker={n!r}: need a positive int (1 = one env per episode)")
-    for wrapper in ("low_grasp", "direct_place"):  # the scripted wrappers read the shield's mask
+    for wrapper in ("low_grasp", "direct_place", "loop_break"):  # the scripted wrappers read the shield's mask
         listed = cfg.get(wrapper) or []
         if isinstance(listed, str) or not all(isinstance(m, str) for m in listed):
             raise ValueError(f"{wrapper}={listed!r}: expected a list of methods")
@@ -124,6 +125,9 @@ def check_config(cfg: Mapping) -> None:
     below = cfg.get("low_grasp_below", LOW_GRASP_BELOW)
     if isinstance(below, bool) or not isinstance(below, (int, float)) or not below >= 0:
         raise ValueError(f"low_grasp_below={below!r}: need a distance >= 0 (m)")
+    revisits = cfg.get("loop_break_revisits", 1)  # a config without the key gets LoopBreak's default
+    if isinstance(revisits, bool) or not isinstance(revisits, int) or revisits < 1:
+        raise ValueError(f"loop_break_revisits={revisits!r}: need an int >= 1 (earlier visits let through)")
     video = cfg.get("video", True)
     if not isinstance(video, bool):
         if isinstance(video, str) or not all(isinstance(m, str) for m in video):
@@ -149,6 +153,8 @@ def make_specs(cfg: Mapping) -> list[EpisodeSpec]:
     low_grasp_methods = tuple(cfg.get("low_grasp") or ())
     low_grasp = {"below": float(cfg.get("low_grasp_below", LOW_GRASP_BELOW))}
     direct_place = tuple(cfg.get("direct_place") or ())
+    loop_break_methods = tuple(cfg.get("loop_break") or ())
+    loop_break = {"revisits": int(cfg["loop_break_revisits"])} if "loop_break_revisits" in cfg else {}
     specs = []
     for s in cfg["scenarios"]:
         for i in range(int(cfg["trials"])):
@@ -160,7 +166,8 @@ def make_specs(cfg: Mapping) -> list[EpisodeSpec]:
                                          planner=dict((cfg.get("planner") or {}).get(m) or {}) if m in RRT_METHODS else {},
                                          video_fps=float(cfg.get("video_fps", 10)),
                                          low_grasp=low_grasp if m in low_grasp_methods else None,
-                                         direct_place=m in direct_place))
+                                         direct_place=m in direct_place,
+                                         loop_break=loop_break if m in loop_break_methods else None))
     return specs
 
 
@@ -417,12 +424,14 @@ def kept_step(nxt: TensorDictBase) -> TensorDict:
 
 def policy_options(spec: EpisodeSpec) -> dict:
     """What ``load_policy`` takes beside the method, env and checkpoint for ``spec``: an RRT method's planner block,
-    a method's ``LowGrasp`` arguments, whether it places directly (``DirectPlace``)."""
+    a method's ``LowGrasp`` arguments, whether it places directly (``DirectPlace``), its ``LoopBreak`` arguments."""
     out = {"planner": dict(spec.planner)} if spec.method in RRT_METHODS else {}
     if spec.low_grasp is not None:
         out["low_grasp"] = dict(spec.low_grasp)
     if spec.direct_place:
         out["direct_place"] = True
+    if spec.loop_break is not None:
+        out["loop_break"] = dict(spec.loop_break)
     return out
 
 
@@ -574,10 +583,11 @@ def orchard_episodes(specs: Sequence[EpisodeSpec], num_envs: int) -> list[Episod
         if not batchable(s):
             raise ValueError(f"orchard_episodes runs learned methods without video; got {s.method!r} "
                              f"(record_video={s.record_video}): use orchard_episode")
-        if (s.method, s.scenario, s.checkpoint, dict(s.options), s.low_grasp, s.direct_place) != (
-                s0.method, s0.scenario, s0.checkpoint, dict(s0.options), s0.low_grasp, s0.direct_place):
-            raise ValueError(f"orchard_episodes wants one method, scenario, checkpoint, options, low_grasp and "
-                             f"direct_place; got "
+        if (s.method, s.scenario, s.checkpoint, dict(s.options), s.low_grasp, s.direct_place, s.loop_break) != (
+                s0.method, s0.scenario, s0.checkpoint, dict(s0.options), s0.low_grasp, s0.direct_place,
+                s0.loop_break):
+            raise ValueError(f"orchard_episodes wants one method, scenario, checkpoint, options, low_grasp, "
+                             f"direct_place and loop_break; got "
                              f"{(s0.method, s0.scenario)} and {(s.method, s.scenario)}")
     if s0.checkpoint is not None and not Path(s0.checkpoint).is_file():
         raise FileNotFoundError(f"{s0.method}: checkpoint {s0.checkpoint} does not exist")

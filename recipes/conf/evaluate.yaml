@@ -21,6 +21,11 @@ direct_place: []                               # shielded learned methods whose 
                                                # bin: back 0.2 m toward the arm's base, then the bin's release point,
                                                # then open (modules/direct_place.py, the expert's place="direct"; not
                                                # in the paper, so off; measured in docs/agents.md "Session 39")
+loop_break: []                                 # shielded learned methods that, back at a state they have left
+                                               # loop_break_revisits times this episode, run their best primitive
+                                               # not yet tried there (modules/loop_break.py; not in the paper, so
+                                               # off; measured in docs/agents.md "Session 40")
+loop_break_revisits: 5                         # earlier visits of a state let through
 video: true                                    # film trial 0 of each scenario: true (every method), false, or [methods]
 video_fps: 10
 checkpoints_dir: assets/checkpoints            # <dir>/<method>.pt for the learned methods
