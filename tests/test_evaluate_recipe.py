@@ -162,26 +162,19 @@ def test_low_grasp_wraps_only_the_listed_shielded_methods_and_bad_entries_are_na
             check_config(config(bad))
 
 
-def test_direct_place_wraps_only_the_listed_shielded_methods_and_bad_entries_are_named():
-    assert config()["direct_place"] == []  # off by default: the paper's protocol
-    assert not any(s.direct_place for s in make_specs(config("trials=1")))
-    specs = make_specs(config("trials=1", "direct_place=[ae_td3]"))
-    assert {s.method: s.direct_place for s in specs} == {"ae_td3": True, "td3": False, "dqn": False,
-                                                          "rrt_connect": False}
-    for bad, name in [("direct_place=[dqn]", "dqn"), ("direct_place=[expert]", "expert"),
-                      ("direct_place=ae_td3", "direct_place")]:
-        with pytest.raises(ValueError, match=name):
-            check_config(config(bad))
-
-
-def test_loop_break_wraps_only_the_listed_shielded_methods_and_bad_entries_are_named():
-    assert config()["loop_break"] == []  # off by default: the paper's protocol
-    assert not any(s.loop_break for s in make_specs(config("trials=1")))
-    specs = make_specs(config("trials=1", "loop_break=[ae_td3]", "loop_break_revisits=4"))
-    assert {s.method: s.loop_break for s in specs} == {"ae_td3": {"revisits": 4}, "td3": None, "dqn": None,
-                                                        "rrt_connect": None}
-    for bad, name in [("loop_break=[dqn]", "dqn"), ("loop_break=[rrt_connect]", "rrt_connect"),
-                      ("loop_break=ae_td3", "loop_break"), ("loop_break_revisits=0", "loop_break_revisits")]:
+@pytest.mark.parametrize("wrapper,extra,on,off,also_bad", [
+    ("direct_place", [], True, False, []),
+    ("loop_break", ["loop_break_revisits=4"], {"revisits": 4}, None, [("loop_break_revisits=0", "loop_break_revisits")]),
+])
+def test_direct_place_and_loop_break_wrap_only_the_listed_shielded_methods_and_bad_entries_are_named(
+        wrapper, extra, on, off, also_bad):
+    assert config()[wrapper] == []  # off by default: the paper's protocol
+    assert not any(getattr(s, wrapper) for s in make_specs(config("trials=1")))
+    specs = make_specs(config("trials=1", f"{wrapper}=[ae_td3]", *extra))
+    assert {s.method: getattr(s, wrapper) for s in specs} == {"ae_td3": on, "td3": off, "dqn": off,
+                                                                "rrt_connect": off}
+    for bad, name in [(f"{wrapper}=[dqn]", "dqn"), (f"{wrapper}=[expert]", "expert"),
+                      (f"{wrapper}=ae_td3", wrapper), *also_bad]:
         with pytest.raises(ValueError, match=name):
             check_config(config(bad))
 
