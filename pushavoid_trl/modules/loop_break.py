@@ -7,8 +7,9 @@ on ``seed=9|10`` are two opposite moves alternating until the 600-step limit, 4 
 in the approach (``benchmarks/bc_failures.py``; docs/agents.md "Session 40"). Each failure also counts its full
 30 s in the paper's time metric (every localized attempt), so the loops cost most of the time target's gap. Under
 this wrapper (``revisits=5``) the actor harvests 153 of those 160 trials against 148, in 13.53 s against 14.02 s,
-with as many clean harvests (115 against 113); at ``revisits=2`` it also disturbs episodes that would have ended
-cleanly (24 trials change their clean outcome against 8).
+with as many clean harvests (115 against 113), and on ``seed=7|8`` the same 151 in 13.58 s against 13.76 s; at
+``revisits=2`` it also disturbs episodes that would have ended cleanly (24 trials change their clean outcome
+against 8).
 
 A state is the TCP's lattice cell (its position rounded to the primitive step), the gripper open or closed, and
 the task's phase, all read from ``proprio``. At a state visited for the ``revisits + 1``-th time or more, the
