@@ -125,8 +125,8 @@ def check_config(cfg: Mapping) -> None:
     below = cfg.get("low_grasp_below", LOW_GRASP_BELOW)
     if isinstance(below, bool) or not isinstance(below, (int, float)) or not below >= 0:
         raise ValueError(f"low_grasp_below={below!r}: need a distance >= 0 (m)")
-    revisits = cfg.get("loop_break_revisits", 1)  # a config without the key gets LoopBreak's default
-    if isinstance(revisits, bool) or not isinstance(revisits, int) or revisits < 1:
+    revisits = cfg.get("loop_break_revisits")  # absent: LoopBreak's default
+    if revisits is not None and (isinstance(revisits, bool) or not isinstance(revisits, int) or revisits < 1):
         raise ValueError(f"loop_break_revisits={revisits!r}: need an int >= 1 (earlier visits let through)")
     video = cfg.get("video", True)
     if not isinstance(video, bool):
@@ -154,7 +154,7 @@ def make_specs(cfg: Mapping) -> list[EpisodeSpec]:
     low_grasp = {"below": float(cfg.get("low_grasp_below", LOW_GRASP_BELOW))}
     direct_place = tuple(cfg.get("direct_place") or ())
     loop_break_methods = tuple(cfg.get("loop_break") or ())
-    loop_break = {"revisits": int(cfg["loop_break_revisits"])} if "loop_break_revisits" in cfg else {}
+    loop_break = {} if cfg.get("loop_break_revisits") is None else {"revisits": int(cfg["loop_break_revisits"])}
     specs = []
     for s in cfg["scenarios"]:
         for i in range(int(cfg["trials"])):

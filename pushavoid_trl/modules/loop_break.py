@@ -21,17 +21,14 @@ paper).
 """
 from __future__ import annotations
 
-import math
-
 import numpy as np
-import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 
 from pushavoid_trl.conventions.gripper import OPEN_CLOSURE
 from pushavoid_trl.kinematics import STEP
-from pushavoid_trl.modules.scripted import batch_rows, read_rows
+from pushavoid_trl.modules.scripted import batch_rows, play, read_rows, shield_choice
 from pushavoid_trl.transforms.perception import PROPRIO_SLOTS
 
 __all__ = ["LoopBreak", "lattice_state"]
@@ -98,11 +95,8 @@ class LoopBreak(TensorDictModuleBase):
                 if not bool(allowed.any()):  # every feasible move was tried here: start over with the policy's
                     tried.clear()
                 else:
-                    move = int(torch.where(allowed, flat[i], torch.full_like(flat[i], -math.inf)).argmax())
-                    flat[i].fill_(-1.0)
-                    flat[i, move] = 1.0
+                    play(flat[i], int(shield_choice(flat[i], allowed)))
                     self.broken += 1
-            # the shield runs the masked argmax of what is written (its executed primitive)
-            tried.add(int(torch.where(mask[i], flat[i], torch.full_like(flat[i], -math.inf)).argmax()))
+            tried.add(int(shield_choice(flat[i], mask[i])))  # what the shield will run from here
         td.set(self.action_key, flat.reshape(action.shape).to(action.dtype))
         return td

@@ -23,7 +23,7 @@ from tensordict.utils import NestedKey
 
 from pushavoid_trl.conventions.gripper import OPEN_CLOSURE
 from pushavoid_trl.kinematics import CLOSE, PRIMITIVE_NAMES, STEP
-from pushavoid_trl.modules.scripted import batch_rows, play_queued, read_rows
+from pushavoid_trl.modules.scripted import batch_rows, play_queued, read_rows, shield_choice
 from pushavoid_trl.transforms.perception import PROPRIO_SLOTS
 
 __all__ = ["LowGrasp"]
@@ -76,7 +76,7 @@ class LowGrasp(TensorDictModuleBase):
         self.policy(td)
         action = td.get(self.action_key)
         flat = action.reshape(n, -1).clone()
-        executed = torch.where(mask, flat, torch.full_like(flat, -math.inf)).argmax(-1)  # the shield's argmax
+        executed = shield_choice(flat, mask)
         rel = proprio[:, PROPRIO_SLOTS["fruit_rel"]]
         seen = proprio[:, PROPRIO_SLOTS["fruit_visible"]].reshape(n) > 0.5
         open_ = proprio[:, PROPRIO_SLOTS["gripper"]].reshape(n) <= OPEN_CLOSURE

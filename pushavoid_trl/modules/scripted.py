@@ -1,15 +1,18 @@
-"""What the scripted policy wrappers (``retrace.RetraceAfterGrasp``, ``low_grasp.LowGrasp``) share: reading their
-inputs row by row from a batch of envs, and playing a queued primitive through the shield's preference vector.
+"""What the scripted policy wrappers (``retrace.RetraceAfterGrasp``, ``low_grasp.LowGrasp``, ``loop_break.LoopBreak``,
+``direct_place.DirectPlace``) share: reading their inputs row by row from a batch of envs, the primitive the shield
+will run for a preference vector, and playing a chosen primitive through the shield's preference vector.
 
 Neither torchrl nor tensordict ships a trigger-then-script policy wrapper, hence these few lines.
 """
 from __future__ import annotations
 
+import math
+
 import torch
 from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 
-__all__ = ["batch_rows", "play_queued", "read_rows"]
+__all__ = ["batch_rows", "play", "play_queued", "read_rows", "shield_choice"]
 
 
 def batch_rows(td: TensorDictBase, owner: str) -> int:
@@ -27,6 +30,20 @@ def read_rows(td: TensorDictBase, key: NestedKey, n: int, owner: str) -> torch.T
     return value.reshape(n, -1)
 
 
+def shield_choice(preference: torch.Tensor, feasible: torch.Tensor) -> torch.Tensor:
+    """The primitive the shield's masked argmax runs for ``preference`` (..., A) under ``feasible`` (its mask, ...,
+    A): the best feasible one. (``MaskedArgmax`` breaks an exact tie by margin; a wrapper reads the choice before the
+    shield's margins exist, and an actor's tanh preferences do not tie.)"""
+    return torch.where(feasible, preference, torch.full_like(preference, -math.inf)).argmax(-1)
+
+
+def play(preference: torch.Tensor, move: int) -> None:
+    """Write ``move`` into ``preference`` (one env's row) as +1 on it and -1 elsewhere, so the shield runs it where
+    its mask allows it."""
+    preference.fill_(-1.0)
+    preference[move] = 1.0
+
+
 def play_queued(queue: list[int], preference: torch.Tensor, feasible: torch.Tensor) -> tuple[int | None, int]:
     """Pop ``queue``'s moves until one is ``feasible`` (the shield's mask row) and write it into ``preference`` (one
     env's row) as +1 on it and -1 elsewhere, so the shield's masked argmax runs it. Returns that move (None when
@@ -35,8 +52,7 @@ def play_queued(queue: list[int], preference: torch.Tensor, feasible: torch.Tens
     while queue:
         move = queue.pop(0)
         if bool(feasible[move]):
-            preference.fill_(-1.0)
-            preference[move] = 1.0
+            play(preference, move)
             return move, skipped
         skipped += 1
     return None, skipped
