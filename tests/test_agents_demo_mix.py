@@ -163,3 +163,65 @@ def test_contested_scenes_only_keeps_the_clean_harvests_of_scenes_where_another_
                 clean + ["algo.bc.contested_scenes_only=true", "algo.bc.shortest_per_scene=1"]):
         with pytest.raises(ConfigError, match="algo.bc.contested_scenes_only"):
             load_expert_buffer(compose(toy_overrides("bc", tmp_path / "run", demos) + bad))
+
+
+def test_loop_erasure_keeps_the_step_that_finally_leaves_each_revisited_state():
+    from pushavoid_trl.algorithms.ae_td3 import loop_erased_steps
+
+    a, b, c, d, e = [(i,) for i in range(5)]
+    assert loop_erased_steps([a, b, a, c, d, c, e]) == [2, 5, 6]  # a..a and c..c are loops: their last exits stay
+    assert loop_erased_steps([a, b, c]) == [0, 1, 2]
+    assert loop_erased_steps([a, a, a]) == [2]  # a held state (a close while the fingers travel) keeps its last step
+    assert loop_erased_steps([]) == []
+
+
+def _lattice_walks(heights: list[list[int]]) -> torch.Tensor:
+    """425-d observations whose proprio tail puts the TCP at z = h primitive steps, open, in the approach phase."""
+    from pushavoid_trl.kinematics import STEP
+    from pushavoid_trl.transforms.perception import PROPRIO_DIM, PROPRIO_SLOTS
+
+    rows = [h for walk in heights for h in walk]
+    obs = torch.zeros(len(rows), 425)
+    proprio = obs[:, -PROPRIO_DIM:]
+    proprio[:, PROPRIO_SLOTS["ee_pos"].start + 2] = torch.tensor(rows, dtype=torch.float32) * STEP
+    proprio[:, PROPRIO_SLOTS["phase"].start + 1] = 1.0  # Approach
+    return obs
+
+
+def test_loop_erase_drops_each_demo_episodes_dithering_steps_and_a_bad_value_is_named(tmp_path):
+    from pushavoid_trl.algorithms.ae_td3 import load_expert_buffer
+    from tests.toy_env import compose, toy_overrides
+
+    dither = [0, 1, 0, 1, 0, 1, 2, 3, 4, 5]  # a +z/-z two-cycle, then straight up: steps 4.. are the way out
+    straight = list(range(10))
+    obs = _lattice_walks([dither, straight, straight, straight])
+    demos = _demo_folder(tmp_path / "demos", extra={"observation": obs})
+    over = toy_overrides("bc", tmp_path / "run", demos)
+    every = load_expert_buffer(compose(over))
+    erased = load_expert_buffer(compose(over + ["algo.bc.loop_erase=true"]))
+    assert len(every) == 40 and len(erased) == 36
+    rows = erased[: len(erased)]
+    first = rows[rows["episode"] == 0]
+    # the kept rows are the stored ones, whole: step 4 (z = 0, last left) onward
+    assert torch.equal(first["observation"], obs[4:10])
+    assert torch.equal(first["action"], every[:10]["action"][4:10])
+    with pytest.raises(ConfigError, match="algo.bc.loop_erase must be true or false"):
+        load_expert_buffer(compose(over + ["algo.bc.loop_erase=3"]))
+    with pytest.raises(ConfigError, match="algo.bc.loop_erase_gripper_step must be a number >= 0"):
+        load_expert_buffer(compose(over + ["algo.bc.loop_erase=true", "algo.bc.loop_erase_gripper_step=-1"]))
+    apart = _demo_folder(tmp_path / "apart", extra={"observation": obs,
+                                                    "episode": torch.tensor([0, 1] * 5 + [1] * 30)})
+    with pytest.raises(ConfigError, match=r"algo.bc.loop_erase: .*apart.* stores an episode's rows apart"):
+        load_expert_buffer(compose(toy_overrides("bc", tmp_path / "run", apart) + ["algo.bc.loop_erase=true"]))
+
+
+def test_loop_erase_with_a_gripper_step_keeps_a_close_held_while_the_fingers_travel(tmp_path):
+    from pushavoid_trl.algorithms.ae_td3 import erase_loops
+    from pushavoid_trl.transforms.perception import PROPRIO_DIM, PROPRIO_SLOTS
+
+    obs = _lattice_walks([[3, 3, 3, 3, 4]])  # the TCP holds its cell while the fingers close, then lifts
+    grip = torch.tensor([0.0, 0.03, 0.06, 0.09, 1.0])  # closure below OPEN_CLOSURE: 'open' to the lattice state
+    obs[:, -PROPRIO_DIM + PROPRIO_SLOTS["gripper"].start] = grip
+    data = TensorDict({"observation": obs, "episode": torch.zeros(5, dtype=torch.long)}, [5])
+    assert torch.equal(erase_loops(data, tmp_path)["observation"], obs[3:])  # the held close collapses to one step
+    assert torch.equal(erase_loops(data, tmp_path, gripper_step=0.01)["observation"], obs)  # finger travel: no loop

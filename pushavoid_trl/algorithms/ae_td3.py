@@ -9,6 +9,7 @@ import csv
 import json
 from pathlib import Path
 
+import numpy as np
 import torch
 from omegaconf import DictConfig
 from tensordict import TensorDict, TensorDictBase
@@ -19,9 +20,11 @@ from torchrl.objectives import LossModule, SoftUpdate
 from pushavoid_trl.algorithms import td3
 from pushavoid_trl.algorithms.base import Agent, Algorithm, ConfigError, check_positive
 from pushavoid_trl.envs.orchard.entities import check_camera_pitch, same_camera_pitch
+from pushavoid_trl.modules.loop_break import lattice_state
 from pushavoid_trl.objectives import AETD3Loss
 from pushavoid_trl.objectives.bc import CRITERIA as BC_CRITERIA
 from pushavoid_trl.transforms.cage_sensor import CAGE_SENSOR_KEY, cage_sensor_option
+from pushavoid_trl.transforms.perception import PROPRIO_DIM, PROPRIO_SLOTS
 from pushavoid_trl.transforms.previous_primitive import (
     PREVIOUS_PRIMITIVE_KEY,
     previous_primitive_from_transitions,
@@ -248,13 +251,58 @@ def contested_clean_harvests(path: Path) -> set[int]:
     return {episode for runs in by_scene.values() if not all(c for c, _ in runs) for clean, episode in runs if clean}
 
 
+def loop_erased_steps(states: list[tuple[int, ...]]) -> list[int]:
+    """The steps an episode keeps once its loops are erased (chronological loop erasure): from the first step, jump
+    to the last visit of the current state, keep that step, and go on from the step after it. Each kept step is a
+    real (observation, action) pair, the action the demonstrator finally left that state with."""
+    last = {s: k for k, s in enumerate(states)}
+    kept, k = [], 0
+    while k < len(states):
+        k = last[states[k]]
+        kept.append(k)
+        k += 1
+    return kept
+
+
+def erase_loops(data: TensorDict, path: Path, gripper_step: float = 0.0, key: str = "algo.bc.loop_erase") -> TensorDict:
+    """``data``'s rows less every step that its episode later comes back from: a revisited state (the TCP's lattice
+    cell, the gripper open or closed and the phase, as :class:`~pushavoid_trl.modules.loop_break.LoopBreak` reads
+    them from the observation's ``proprio`` tail) keeps only the step that finally left it. The learner's own
+    rollouts dither (two opposite moves, a close held while the fingers travel): about 10% of the steps of its clean
+    harvests (docs/agents.md "Session 41"), which BC would clone as part of the way. ``gripper_step`` > 0 also
+    tells the fingers' closure apart on that grid, so that a held 'close' or 'open' while the fingers travel is
+    progress, not a loop. Rows of an episode must be contiguous and in order, as ``recipes/collect_expert.py``
+    stores them."""
+    episodes = episode_index(data, path, key)
+    if data.numel() == 0:
+        return data
+    change = torch.nonzero(episodes[1:] != episodes[:-1]).reshape(-1) + 1
+    starts = torch.cat([torch.zeros(1, dtype=torch.long), change]).tolist()
+    ends = [*starts[1:], episodes.numel()]
+    if len(set(episodes[starts].tolist())) != len(starts):
+        raise ConfigError(f"{key}: {str(path)!r} stores an episode's rows apart from each other: loops are erased "
+                          "per episode, in step order")
+    # the observation ends with proprio (transforms/perception.py: CatTensors([render, proprio]))
+    proprio = data["observation"][:, -PROPRIO_DIM:].double().numpy()
+    if gripper_step > 0:
+        travel = np.rint(proprio[:, PROPRIO_SLOTS["gripper"].start] / gripper_step).astype(np.int64).tolist()
+        states = [(*lattice_state(p), g) for p, g in zip(proprio, travel)]
+    else:
+        states = [lattice_state(p) for p in proprio]
+    keep = []
+    for a, b in zip(starts, ends):
+        keep += [a + k for k in loop_erased_steps(states[a:b])]
+    return data[torch.tensor(keep, dtype=torch.long)]
+
+
 def load_expert_buffer(cfg: DictConfig) -> TensorDictReplayBuffer:
     """The expert demos at ``algo.bc.expert_path``, in RAM, sampled with a generator seeded from ``seed + 1``.
     Real expert transitions: BC, the critic warm-up and the demo share of online batches read them.
     ``algo.bc.clean_demos_only`` drops the episodes with a harmful collision, so BC clones only harvests
     that never trap a branch severely or touch a rigid limb (filtered BC; not in the paper);
     ``algo.bc.shortest_per_scene=k`` keeps only each scene's k shortest of those, and
-    ``algo.bc.contested_scenes_only`` only those of scenes where another rollout failed or collided."""
+    ``algo.bc.contested_scenes_only`` only those of scenes where another rollout failed or collided;
+    ``algo.bc.loop_erase`` then drops every step an episode later comes back from (:func:`erase_loops`)."""
     path = Path(str(cfg.algo.bc.expert_path))
     data = read_buffer_folder(path, "algo.bc.expert_path")
     shortest = int(cfg.algo.bc.get("shortest_per_scene", 0) or 0)
@@ -288,6 +336,14 @@ def load_expert_buffer(cfg: DictConfig) -> TensorDictReplayBuffer:
         primitive_history_from_transitions(data, history)
     if td3.reads_cage_sensor(cfg):
         check_cage_sensor_rows(cfg, data, "algo.bc.expert_path", cfg.algo.bc.expert_path)
+    loop_erase = cfg.algo.bc.get("loop_erase", False)
+    if not isinstance(loop_erase, bool):
+        raise ConfigError(f"algo.bc.loop_erase must be true or false, got {loop_erase!r}")
+    gripper_step = cfg.algo.bc.get("loop_erase_gripper_step", 0.0)
+    if isinstance(gripper_step, bool) or not isinstance(gripper_step, (int, float)) or not gripper_step >= 0:
+        raise ConfigError(f"algo.bc.loop_erase_gripper_step must be a number >= 0, got {gripper_step!r}")
+    if loop_erase:  # after the memory inputs are rebuilt: they come from the steps as they ran
+        data = erase_loops(data, path, float(gripper_step))
     return _in_ram_buffer(data, int(cfg.algo.bc.batch_size), int(cfg.seed) + 1)
 
 

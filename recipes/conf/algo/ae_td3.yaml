@@ -40,6 +40,11 @@ bc:
                            # several rollouts a scene (collect_expert.py scene_repeats; not in the paper)
   contested_scenes_only: false  # true (with clean_demos_only): keep only the clean harvests of scenes where another
                                 # rollout failed or collided (scene_repeats; not in the paper; docs/agents.md)
+  loop_erase: false       # true: drop every demo step whose state (TCP lattice cell, gripper, phase) the episode
+                          # comes back to later, keeping the step that finally left it: BC clones the way without
+                          # its dithering loops (not in the paper; docs/agents.md "Session 41")
+  loop_erase_gripper_step: 0.0  # > 0: the state also holds the fingers' closure on this grid (0: open or closed
+                                # only), so a 'close' held while the fingers travel is not a loop
   criterion: l2         # l2: the paper's || pi(o) - a* ||^2 | cross_entropy: the masked argmax of a* as the class of
                         # pi(o) / temperature over the feasible primitives (not in the paper; docs/agents.md)
   temperature: 0.1

@@ -1,0 +1,56 @@
+"""How much of a demonstration collection's clean harvests are loops: per scenario, the steps stored and the steps
+``algo.bc.loop_erase`` keeps (``pushavoid_trl.algorithms.ae_td3.erase_loops``), at each gripper grid asked for,
+and how many 'open' and 'close' labels survive.
+
+Run: ``.venv/bin/python benchmarks/loop_share.py data/self/dp_lab320 [--gripper-steps 0 0.01]`` (a few seconds a
+collection; the out_dir of ``recipes/collect_expert.py``, with its ``buffer/`` and ``episodes.csv``).
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+from pathlib import Path
+
+import torch
+
+from pushavoid_trl.algorithms.ae_td3 import drop_harmful_episodes, erase_loops, read_buffer_folder
+from pushavoid_trl.kinematics import CLOSE, OPEN
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("demos", type=Path, help="a recipes/collect_expert.py out_dir")
+    ap.add_argument("--gripper-steps", type=float, nargs="+", default=[0.0, 0.01])
+    args = ap.parse_args()
+    data = drop_harmful_episodes(read_buffer_folder(args.demos, "demos"), args.demos, "demos")
+    harvested = _harvested_episodes(args.demos)
+    data = data[torch.isin(data["episode"].reshape(-1), torch.tensor(sorted(harvested)))]
+    scenario = _scenario_of(args.demos)
+    print(f"{args.demos}: {data['episode'].unique().numel()} clean harvests, {data.numel()} steps")
+    print("| scenario | steps | " + " | ".join(f"kept at gripper step {g:g}" for g in args.gripper_steps) + " |")
+    print("|---|---|" + "---|" * len(args.gripper_steps))
+    kept = {g: erase_loops(data, args.demos, g) for g in args.gripper_steps}
+    names = sorted({scenario[int(e)] for e in data["episode"].reshape(-1).tolist()})
+    for name in [*names, "all"]:
+        def rows(td):
+            ep = td["episode"].reshape(-1).tolist()
+            return sum(1 for e in ep if name == "all" or scenario[int(e)] == name)
+        n = rows(data)
+        print(f"| {name} | {n} | " + " | ".join(f"{rows(kept[g])} ({rows(kept[g]) / n:.1%})" for g in kept) + " |")
+    for label, index in (("open", OPEN), ("close", CLOSE)):
+        count = lambda td: int((td["action"].argmax(-1) == index).sum())  # noqa: E731
+        print(f"{label!r} labels: {count(data)} stored, " + ", ".join(f"{count(kept[g])} kept at {g:g}" for g in kept))
+
+
+def _harvested_episodes(path: Path) -> set[int]:
+    with (path / "episodes.csv").open() as f:
+        return {int(r["episode"]) for r in csv.DictReader(f) if r["harvested"] == "True"}
+
+
+def _scenario_of(path: Path) -> dict[int, str]:
+    with (path / "episodes.csv").open() as f:
+        return {int(r["episode"]): r["scenario"] for r in csv.DictReader(f)}
+
+
+if __name__ == "__main__":
+    main()
