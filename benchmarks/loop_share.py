@@ -1,6 +1,7 @@
 """How much of a demonstration collection's clean harvests are loops: per scenario, the steps stored and the steps
 ``algo.bc.loop_erase`` keeps (``pushavoid_trl.algorithms.ae_td3.erase_loops``), at each gripper grid asked for,
-and how many 'open' and 'close' labels survive.
+how many 'open' and 'close' labels survive, and how often the shield masked a Cartesian move at the kept and the
+erased steps.
 
 Run: ``.venv/bin/python benchmarks/loop_share.py data/self/dp_lab320 [--gripper-steps 0 0.01]`` (a few seconds a
 collection; the out_dir of ``recipes/collect_expert.py``, with its ``buffer/`` and ``episodes.csv``).
@@ -13,8 +14,10 @@ from pathlib import Path
 
 import torch
 
-from pushavoid_trl.algorithms.ae_td3 import drop_harmful_episodes, erase_loops, read_buffer_folder
+from pushavoid_trl.algorithms.ae_td3 import drop_harmful_episodes, erase_loops, loop_erased_rows, read_buffer_folder
 from pushavoid_trl.kinematics import CLOSE, OPEN
+
+CARTESIAN = 6  # the primitives before 'open' and 'close' (kinematics.PRIMITIVE_NAMES)
 
 
 def main() -> None:
@@ -37,6 +40,16 @@ def main() -> None:
             return sum(1 for e in ep if name == "all" or scenario[int(e)] == name)
         n = rows(data)
         print(f"| {name} | {n} | " + " | ".join(f"{rows(kept[g])} ({rows(kept[g]) / n:.1%})" for g in kept) + " |")
+    # where the loops are: the share of steps at which the shield masked a Cartesian move, kept against erased
+    g0 = args.gripper_steps[0]
+    is_kept = torch.zeros(data.numel(), dtype=torch.bool)
+    is_kept[loop_erased_rows(data, args.demos, g0)] = True
+    masked = (~data["action_mask"][:, :CARTESIAN].bool()).any(-1)
+    print(f"steps with a Cartesian move masked by the shield (gripper step {g0:g}), kept / erased:")
+    for name in names:
+        rows = torch.tensor([scenario[int(e)] == name for e in data["episode"].reshape(-1).tolist()])
+        share = lambda sel: float(masked[sel].float().mean()) if bool(sel.any()) else float("nan")  # noqa: E731
+        print(f"  {name}: {share(rows & is_kept):.1%} / {share(rows & ~is_kept):.1%}")
     for label, index in (("open", OPEN), ("close", CLOSE)):
         count = lambda td: int((td["action"].argmax(-1) == index).sum())  # noqa: E731
         print(f"{label!r} labels: {count(data)} stored, " + ", ".join(f"{count(kept[g])} kept at {g:g}" for g in kept))

@@ -29,6 +29,8 @@ learner's own clean harvests (filtered BC, or self-imitation, Oh et al. 2018)::
 
 ``direct_place=true`` carries each held fruit under :class:`~pushavoid_trl.modules.direct_place.DirectPlace`
 (straight to the bin, unexplored), so the demos show the learner's own approach and the short place.
+``low_grasp=true`` runs the learner under :class:`~pushavoid_trl.modules.low_grasp.LowGrasp`: its first close on the
+fruit waits for the lowering steps, so the demos show the lower close (a rule of ``proprio`` alone, so BC can learn it).
 
 Each stored transition carries the configured keys plus ``episode`` and ``seed``. The buffer lives in
 ``out_dir/buffer`` (TorchRL's ``dumps`` layout, refreshed after every stored episode, so an interrupted run keeps
@@ -95,6 +97,7 @@ from pushavoid_trl.evaluation.seeding import seed_pipeline
 from pushavoid_trl.modules.dagger import ExpertLabelledPolicy, HandoverPolicy, TriggeredHandoverPolicy, check_handover
 from pushavoid_trl.modules.expert import BatchedExpert, ExpertConfig, PushAndGraspExpert
 from pushavoid_trl.modules.direct_place import DirectPlace
+from pushavoid_trl.modules.low_grasp import LowGrasp
 from pushavoid_trl.modules.exploration import EpisodeSeededSwitch
 from pushavoid_trl.modules.random_policy import RandomPolicy
 from pushavoid_trl.pipeline import REPLAY_EXCLUDED_KEYS
@@ -176,6 +179,11 @@ def check_config(cfg) -> None:
     if direct_place and labels != "learner":
         raise ValueError("direct_place: only a learner that labels itself places under DirectPlace (labels=learner); "
                          "the expert's own option is expert={place: direct}")
+    low_grasp = cfg.get("low_grasp", False)
+    if not isinstance(low_grasp, bool):
+        raise ValueError(f"low_grasp must be true or false, got {low_grasp!r}")
+    if low_grasp and labels != "learner":
+        raise ValueError("low_grasp: only a learner that labels itself closes under LowGrasp (labels=learner)")
     repeats = cfg.get("scene_repeats", 1)
     if isinstance(repeats, bool) or not isinstance(repeats, int) or repeats < 1:
         raise ValueError(f"scene_repeats must be a positive int, got {repeats!r}")
@@ -373,8 +381,10 @@ def _batched_episodes(cfg, expert_cfg, pending: list[tuple[int, str, int]]) -> I
             env = pushavoid_trl.make_env(scenario, seed=eps[0][2], max_steps=cfg.max_steps, shield=True,
                                          action="preference", num_envs=n, **_env_inputs(cfg))
             switch = EpisodeSeededSwitch(load_actor(str(cfg.learner), env)[0], float(cfg.explore_eps), n)
+            # low_grasp: the first close on the fruit waits for LowGrasp's lowering steps (stored as the labels)
+            policy = LowGrasp(switch) if cfg.get("low_grasp", False) else switch
             # direct_place: the held fruit's carry is DirectPlace's, unexplored (its moves are the label to learn)
-            policy = DirectPlace(switch) if cfg.get("direct_place", False) else switch
+            policy = DirectPlace(policy) if cfg.get("direct_place", False) else policy
             on_assign = lambda slot, k: switch.reseed(slot, exploration_seed(cfg, eps[k][0]))  # noqa: E731
         else:
             env = pushavoid_trl.make_env(scenario, seed=eps[0][2], max_steps=cfg.max_steps, shield=True,

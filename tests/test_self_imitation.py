@@ -40,9 +40,11 @@ def test_a_self_labelled_collection_stores_what_the_learner_executed_on_repeated
     assert not torch.equal(a["expert_index"], b["expert_index"])  # ... explored apart (eps 0.5)
 
 
-def test_a_self_labelled_collection_under_direct_place_runs_on_the_batched_pipeline(tmp_path):
-    """DirectPlace finds its keys (proprio, is_init) in the batched pipeline, and the stored label is still what ran."""
-    collect_expert.collect(_cfg(tmp_path, direct_place=True, explore_eps=0.0, scene_repeats=1))
+@pytest.mark.parametrize("wrappers", [{"direct_place": True}, {"direct_place": True, "low_grasp": True}])
+def test_a_self_labelled_collection_under_direct_place_and_low_grasp_runs_on_the_batched_pipeline(tmp_path, wrappers):
+    """DirectPlace and LowGrasp find their keys (proprio, action_mask, is_init) in the batched pipeline, and the
+    stored label is still what ran."""
+    collect_expert.collect(_cfg(tmp_path, explore_eps=0.0, scene_repeats=1, **wrappers))
     rb = collect_expert.make_buffer(tmp_path / "self" / "buffer", 100)
     rb.loads(tmp_path / "self" / "buffer")
     td = rb[:]
@@ -60,6 +62,9 @@ def test_a_self_labelled_collection_under_direct_place_runs_on_the_batched_pipel
     ({"labels": "expert", "learner": None, "explore_eps": 0.0, "scene_repeats": 1, "direct_place": True},
      "direct_place: only a learner"),
     ({"direct_place": "yes"}, "direct_place must be true or false"),
+    ({"low_grasp": 1}, "low_grasp must be true or false"),
+    ({"labels": "expert", "learner": None, "explore_eps": 0.0, "scene_repeats": 1, "low_grasp": True},
+     "low_grasp: only a learner"),
 ])
 def test_bad_self_imitation_config_is_named(tmp_path, over, match):
     with pytest.raises(ValueError, match=match):

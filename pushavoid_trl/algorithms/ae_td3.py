@@ -265,7 +265,13 @@ def loop_erased_steps(states: list[tuple[int, ...]]) -> list[int]:
 
 
 def erase_loops(data: TensorDict, path: Path, gripper_step: float = 0.0, key: str = "algo.bc.loop_erase") -> TensorDict:
-    """``data``'s rows less every step that its episode later comes back from: a revisited state (the TCP's lattice
+    """``data`` at :func:`loop_erased_rows`."""
+    return data[loop_erased_rows(data, path, gripper_step, key)]
+
+
+def loop_erased_rows(data: TensorDict, path: Path, gripper_step: float = 0.0,
+                     key: str = "algo.bc.loop_erase") -> torch.Tensor:
+    """The rows of ``data`` that are not a step its episode later comes back from: a revisited state (the TCP's lattice
     cell, the gripper open or closed and the phase, as :class:`~pushavoid_trl.modules.loop_break.LoopBreak` reads
     them from the observation's ``proprio`` tail) keeps only the step that finally left it. The learner's own
     rollouts dither (two opposite moves, a close held while the fingers travel): about 10% of the steps of its clean
@@ -275,7 +281,7 @@ def erase_loops(data: TensorDict, path: Path, gripper_step: float = 0.0, key: st
     stores them."""
     episodes = episode_index(data, path, key)
     if data.numel() == 0:
-        return data
+        return torch.zeros(0, dtype=torch.long)
     change = torch.nonzero(episodes[1:] != episodes[:-1]).reshape(-1) + 1
     starts = torch.cat([torch.zeros(1, dtype=torch.long), change]).tolist()
     ends = [*starts[1:], episodes.numel()]
@@ -292,7 +298,7 @@ def erase_loops(data: TensorDict, path: Path, gripper_step: float = 0.0, key: st
     keep = []
     for a, b in zip(starts, ends):
         keep += [a + k for k in loop_erased_steps(states[a:b])]
-    return data[torch.tensor(keep, dtype=torch.long)]
+    return torch.tensor(keep, dtype=torch.long)
 
 
 def load_expert_buffer(cfg: DictConfig) -> TensorDictReplayBuffer:

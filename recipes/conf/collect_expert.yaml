@@ -47,6 +47,8 @@ explore_eps: 0.0                  # labels=learner: share of steps whose top pre
                                   # move (never open/close: EpisodeSeededSwitch, seeded per episode from seed)
 direct_place: false               # labels=learner: the held fruit goes straight to the bin under DirectPlace
                                   # (modules/direct_place.py; its moves are the stored labels, never explored)
+low_grasp: false                  # labels=learner: the learner's first close on the fruit runs under LowGrasp
+                                  # (modules/low_grasp.py: lowered first; its steps are the stored labels)
 scene_repeats: 1                  # episode i plays scene seed + i // scene_repeats (labels=learner: K explored rollouts
                                   # of each scene)
 expert_share: 1.0                 # DAgger's beta: share of steps that execute the expert's action (learner only)
