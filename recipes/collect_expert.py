@@ -30,7 +30,8 @@ learner's own clean harvests (filtered BC, or self-imitation, Oh et al. 2018)::
 ``direct_place=true`` carries each held fruit under :class:`~pushavoid_trl.modules.direct_place.DirectPlace`
 (straight to the bin, unexplored), so the demos show the learner's own approach and the short place.
 ``low_grasp=true`` runs the learner under :class:`~pushavoid_trl.modules.low_grasp.LowGrasp`: its first close on the
-fruit waits for the lowering steps, so the demos show the lower close (a rule of ``proprio`` alone, so BC can learn it).
+fruit waits for the lowering steps, so the demos show the lower close (a rule of ``proprio`` alone, so BC can learn it;
+the fine-tune on one such round made 5 more clean harvests of 160 but 6 fewer harvests, docs/agents.md "Session 41").
 
 Each stored transition carries the configured keys plus ``episode`` and ``seed``. The buffer lives in
 ``out_dir/buffer`` (TorchRL's ``dumps`` layout, refreshed after every stored episode, so an interrupted run keeps

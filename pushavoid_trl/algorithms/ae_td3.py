@@ -273,9 +273,11 @@ def loop_erased_rows(data: TensorDict, path: Path, gripper_step: float = 0.0,
                      key: str = "algo.bc.loop_erase") -> torch.Tensor:
     """The rows of ``data`` that are not a step its episode later comes back from: a revisited state (the TCP's lattice
     cell, the gripper open or closed and the phase, as :class:`~pushavoid_trl.modules.loop_break.LoopBreak` reads
-    them from the observation's ``proprio`` tail) keeps only the step that finally left it. The learner's own
-    rollouts dither (two opposite moves, a close held while the fingers travel): about 10% of the steps of its clean
-    harvests (docs/agents.md "Session 41"), which BC would clone as part of the way. ``gripper_step`` > 0 also
+    them from the observation's ``proprio`` tail) keeps only the step that finally left it. Why: the learner's own
+    rollouts dither (two opposite moves, a close held while the fingers travel), about 10% of the steps of its clean
+    harvests, which BC clones as part of the way. Measured worse (docs/agents.md "Session 41"): the loops mostly sit
+    where the shield masks the way around a rigid limb, and the clone without them harvests less, no faster, so the
+    option is off by default. ``gripper_step`` > 0 also
     tells the fingers' closure apart on that grid, so that a held 'close' or 'open' while the fingers travel is
     progress, not a loop. Rows of an episode must be contiguous and in order, as ``recipes/collect_expert.py``
     stores them."""

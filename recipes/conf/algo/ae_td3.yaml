@@ -42,7 +42,7 @@ bc:
                                 # rollout failed or collided (scene_repeats; not in the paper; docs/agents.md)
   loop_erase: false       # true: drop every demo step whose state (TCP lattice cell, gripper, phase) the episode
                           # comes back to later, keeping the step that finally left it: BC clones the way without
-                          # its dithering loops (not in the paper; docs/agents.md "Session 41")
+                          # its dithering loops (not in the paper; measured worse: docs/agents.md "Session 41")
   loop_erase_gripper_step: 0.0  # > 0: the state also holds the fingers' closure on this grid (0: open or closed
                                 # only), so a 'close' held while the fingers travel is not a loop
   criterion: l2         # l2: the paper's || pi(o) - a* ||^2 | cross_entropy: the masked argmax of a* as the class of
