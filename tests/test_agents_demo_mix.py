@@ -209,6 +209,8 @@ def test_loop_erase_drops_each_demo_episodes_dithering_steps_and_a_bad_value_is_
         load_expert_buffer(compose(over + ["algo.bc.loop_erase=3"]))
     with pytest.raises(ConfigError, match="algo.bc.loop_erase_gripper_step must be a number >= 0"):
         load_expert_buffer(compose(over + ["algo.bc.loop_erase=true", "algo.bc.loop_erase_gripper_step=-1"]))
+    with pytest.raises(ConfigError, match="algo.bc.loop_erase_gripper_step must be a number >= 0, got nan"):
+        load_expert_buffer(compose(over + ["algo.bc.loop_erase=true", "algo.bc.loop_erase_gripper_step=nan"]))
     apart = _demo_folder(tmp_path / "apart", extra={"observation": obs,
                                                     "episode": torch.tensor([0, 1] * 5 + [1] * 30)})
     with pytest.raises(ConfigError, match=r"algo.bc.loop_erase: .*apart.* stores an episode's rows apart"):

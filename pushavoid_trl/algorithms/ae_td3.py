@@ -27,6 +27,7 @@ from pushavoid_trl.transforms.cage_sensor import CAGE_SENSOR_KEY, cage_sensor_op
 from pushavoid_trl.transforms.perception import PROPRIO_DIM, PROPRIO_SLOTS
 from pushavoid_trl.transforms.previous_primitive import (
     PREVIOUS_PRIMITIVE_KEY,
+    episode_starts,
     previous_primitive_from_transitions,
     primitive_history_from_transitions,
 )
@@ -277,15 +278,13 @@ def loop_erased_rows(data: TensorDict, path: Path, gripper_step: float = 0.0,
     rollouts dither (two opposite moves, a close held while the fingers travel), about 10% of the steps of its clean
     harvests, which BC clones as part of the way. Measured worse (docs/agents.md "Session 41"): the loops mostly sit
     where the shield masks the way around a rigid limb, and the clone without them harvests less, no faster, so the
-    option is off by default. ``gripper_step`` > 0 also
-    tells the fingers' closure apart on that grid, so that a held 'close' or 'open' while the fingers travel is
-    progress, not a loop. Rows of an episode must be contiguous and in order, as ``recipes/collect_expert.py``
-    stores them."""
+    option is off by default. ``gripper_step`` > 0 also tells the fingers' closure apart on that grid, so that a
+    held 'close' or 'open' while the fingers travel is progress, not a loop. Rows of an episode must be contiguous
+    and in order, as ``recipes/collect_expert.py`` stores them."""
     episodes = episode_index(data, path, key)
     if data.numel() == 0:
         return torch.zeros(0, dtype=torch.long)
-    change = torch.nonzero(episodes[1:] != episodes[:-1]).reshape(-1) + 1
-    starts = torch.cat([torch.zeros(1, dtype=torch.long), change]).tolist()
+    starts = episode_starts(data).nonzero().reshape(-1).tolist()
     ends = [*starts[1:], episodes.numel()]
     if len(set(episodes[starts].tolist())) != len(starts):
         raise ConfigError(f"{key}: {str(path)!r} stores an episode's rows apart from each other: loops are erased "
@@ -347,11 +346,9 @@ def load_expert_buffer(cfg: DictConfig) -> TensorDictReplayBuffer:
     loop_erase = cfg.algo.bc.get("loop_erase", False)
     if not isinstance(loop_erase, bool):
         raise ConfigError(f"algo.bc.loop_erase must be true or false, got {loop_erase!r}")
-    gripper_step = cfg.algo.bc.get("loop_erase_gripper_step", 0.0)
-    if isinstance(gripper_step, bool) or not isinstance(gripper_step, (int, float)) or not gripper_step >= 0:
-        raise ConfigError(f"algo.bc.loop_erase_gripper_step must be a number >= 0, got {gripper_step!r}")
+    check_positive(cfg, "algo.bc.loop_erase_gripper_step", allow_zero=True, integer=False)
     if loop_erase:  # after the memory inputs are rebuilt: they come from the steps as they ran
-        data = erase_loops(data, path, float(gripper_step))
+        data = erase_loops(data, path, float(cfg.algo.bc.loop_erase_gripper_step))
     return _in_ram_buffer(data, int(cfg.algo.bc.batch_size), int(cfg.seed) + 1)
 
 

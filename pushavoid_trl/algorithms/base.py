@@ -31,7 +31,7 @@ def check_positive(cfg: DictConfig, key: str, *, allow_zero: bool = False, integ
     """``key`` (dotted) holds a positive integer (or number, or >= 0); else a ``ConfigError`` naming it."""
     value = OmegaConf.select(cfg, key)
     ok_type = isinstance(value, int) if integer else isinstance(value, (int, float))
-    if isinstance(value, bool) or not ok_type or value < 0 or (value == 0 and not allow_zero):
+    if isinstance(value, bool) or not ok_type or not value >= 0 or (value == 0 and not allow_zero):  # NaN fails too
         kind = "integer" if integer else "number"
         bound = ">= 0" if allow_zero else "> 0"
         raise ConfigError(f"{key} must be a {kind} {bound}, got {value!r}")

@@ -100,7 +100,7 @@ def previous_primitive_from_transitions(data: TensorDict, num_actions: int = 8) 
         raise ValueError(f"previous_primitive_from_transitions: 'action' {tuple(action.shape)} and 'action_mask' "
                          f"{tuple(mask.shape)} must both end in {num_actions}")
     executed = action.float().masked_fill(~mask.bool(), float("-inf")).argmax(-1, keepdim=True)
-    first = _episode_starts(data)  # rows that start an episode
+    first = episode_starts(data)  # rows that start an episode
     previous = torch.cat([torch.full((1, 1), -1, dtype=torch.int64), executed[:-1]])
     previous[first] = -1
     data.set(PREVIOUS_PRIMITIVE_KEY, _one_hot(previous, num_actions))
@@ -124,7 +124,9 @@ def make_primitive_history(length: int, num_actions: int = 8) -> CatFrames:
                      padding="constant", padding_value=0.0)
 
 
-def _episode_starts(data: TensorDict) -> torch.Tensor:
+def episode_starts(data: TensorDict) -> torch.Tensor:
+    """Which rows (n,) of stored transitions start an episode: where ``episode`` changes, or, without that key,
+    after a row whose ``("next", "done")`` is set. Rows must be in time order within each episode."""
     n = data.shape[0]
     first = torch.ones(n, dtype=torch.bool)
     if "episode" in data.keys():
@@ -153,7 +155,7 @@ def primitive_history_from_transitions(data: TensorDict, length: int, num_action
                          f"{tuple(prev.shape)}, expected (..., {num_actions})")
     n = prev.shape[0]
     rows = torch.arange(n)
-    start = torch.cummax(torch.where(_episode_starts(data), rows, torch.zeros_like(rows)), 0).values
+    start = torch.cummax(torch.where(episode_starts(data), rows, torch.zeros_like(rows)), 0).values
     age = rows - start  # steps since the episode's first row
     nxt = data.get(("next", PREVIOUS_PRIMITIVE_KEY), None)
     if nxt is None:
