@@ -9,10 +9,10 @@ collection; the out_dir of ``recipes/collect_expert.py``, with its ``buffer/`` a
 from __future__ import annotations
 
 import argparse
-import csv
 from pathlib import Path
 
 import torch
+from demo_stats import harvested, read_episodes
 
 from pushavoid_trl.algorithms.ae_td3 import drop_harmful_episodes, erase_loops, loop_erased_rows, read_buffer_folder
 from pushavoid_trl.kinematics import CLOSE, OPEN
@@ -25,10 +25,12 @@ def main() -> None:
     ap.add_argument("demos", type=Path, help="a recipes/collect_expert.py out_dir")
     ap.add_argument("--gripper-steps", type=float, nargs="+", default=[0.0, 0.01])
     args = ap.parse_args()
+    episodes = read_episodes(args.demos)
+    scenario = {int(r["episode"]): r["scenario"] for r in episodes}
+    # BC's own filter for harmful episodes (a row with no counts is not clean), then the harvests among the rest
     data = drop_harmful_episodes(read_buffer_folder(args.demos, "demos"), args.demos, "demos")
-    harvested = _harvested_episodes(args.demos)
-    data = data[torch.isin(data["episode"].reshape(-1), torch.tensor(sorted(harvested)))]
-    scenario = _scenario_of(args.demos)
+    kept_harvests = torch.tensor(sorted(int(r["episode"]) for r in episodes if harvested(r)))
+    data = data[torch.isin(data["episode"].reshape(-1), kept_harvests)]
     print(f"{args.demos}: {data['episode'].unique().numel()} clean harvests, {data.numel()} steps")
     print("| scenario | steps | " + " | ".join(f"kept at gripper step {g:g}" for g in args.gripper_steps) + " |")
     print("|---|---|" + "---|" * len(args.gripper_steps))
@@ -53,16 +55,6 @@ def main() -> None:
     for label, index in (("open", OPEN), ("close", CLOSE)):
         count = lambda td: int((td["action"].argmax(-1) == index).sum())  # noqa: E731
         print(f"{label!r} labels: {count(data)} stored, " + ", ".join(f"{count(kept[g])} kept at {g:g}" for g in kept))
-
-
-def _harvested_episodes(path: Path) -> set[int]:
-    with (path / "episodes.csv").open() as f:
-        return {int(r["episode"]) for r in csv.DictReader(f) if r["harvested"] == "True"}
-
-
-def _scenario_of(path: Path) -> dict[int, str]:
-    with (path / "episodes.csv").open() as f:
-        return {int(r["episode"]): r["scenario"] for r in csv.DictReader(f)}
 
 
 if __name__ == "__main__":
